@@ -1,0 +1,196 @@
+"""Configuration: one pydantic model per stage under one root, read from the TOML project file.
+
+The keys of ../shared/CONVENTIONS.md ([frame], [trajectory], [[scanner]]) are accepted exactly as
+written there; graphcal's own stages ([patches], [matching], [solver], [output]) add keys that all
+have defaults. Unknown keys and bad values are a :class:`~graphcal.errors.ConfigError` naming the
+key. Paths in the project file are relative to the project file.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from graphcal.errors import ConfigError
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class FrameConfig(_Section):
+    crs: str | None = Field(None, description="CRS of the point coordinates when the files carry none, e.g. 'EPSG:32633'")
+    origin_lat_deg: float | None = Field(None, ge=-90, le=90, description="Latitude of the local ENU origin; default: the trajectory's mean")
+    origin_lon_deg: float | None = Field(None, ge=-180, le=180, description="Longitude of the local ENU origin; default: the trajectory's mean")
+    origin_height_m: float | None = Field(None, description="Ellipsoidal height of the local ENU origin; default: the trajectory's mean")
+
+
+class CsvTrajectoryConfig(_Section):
+    delimiter: str = Field(",", description="Column delimiter")
+    time_column: str = Field("time", description="Column with the epoch time")
+    time_scale: float = Field(1.0, gt=0, description="Factor to seconds (1e-9 for nanoseconds)")
+    time_offset_s: float = Field(0.0, description="Added after scaling, to reach GPS seconds of week")
+    position: Literal["geodetic", "ecef", "local"] = Field("geodetic", description="How positions are given")
+    position_columns: list[str] = Field(["lat", "lon", "height"], min_length=3, max_length=3, description="Three position columns (lat, lon, h or x, y, z)")
+    angle_unit: Literal["deg", "rad"] = Field("deg", description="Unit of every angle column")
+    attitude: Literal["rph_ned", "rpy_ecef", "quaternion_ned", "quaternion_ecef"] = Field(
+        "rph_ned", description="rph_ned: roll/pitch/heading body->NED; rpy_ecef: R_ecef_body = Rz Ry Rx; quaternion_*: w, x, y, z")
+    attitude_columns: list[str] = Field(["roll", "pitch", "heading"], min_length=3, max_length=4, description="Attitude columns (3 angles or 4 quaternion components w, x, y, z)")
+    wander_column: str | None = Field(None, description="Wander angle column; true heading = heading - wander")
+
+
+class TrajectoryConfig(_Section):
+    path: str = Field(..., description="Trajectory file (SBET unless format says otherwise)")
+    accuracy: str | None = Field(None, description="smrmsg accuracy file; without it the [solver] default sigmas apply")
+    format: Literal["sbet", "csv"] = Field("sbet", description="Trajectory file format")
+    gps_week: int | None = Field(None, ge=0, description="GPS week of the trajectory, for LAS files in adjusted standard GPS time")
+    gap_factor: float = Field(5.0, gt=1, description="A step longer than this times the median step is a gap, never interpolated")
+    csv: CsvTrajectoryConfig = Field(default_factory=CsvTrajectoryConfig, description="Columns of a CSV trajectory")
+
+
+class ScannerConfig(_Section):
+    name: str = Field(..., min_length=1, description="Scanner name, the key of its result")
+    lever_arm_m: list[float] = Field(..., min_length=3, max_length=3, description="IMU origin to scanner origin, body frame, m")
+    rotation: list[list[float]] = Field([[1, 0, 0], [0, -1, 0], [0, 0, -1]], description="Nominal rotation C scanner -> body")
+    boresight_rpy_deg: list[float] = Field([0.0, 0.0, 0.0], min_length=3, max_length=3, description="Boresight the points were georeferenced with, deg")
+    points_frame: Literal["world", "scanner"] = Field("world", description="world: georeferenced as exported; scanner: SOCS coordinates")
+    runs: list[str] = Field(..., min_length=1, description="LAS/LAZ files, one run each, relative to the project file")
+    split_by_point_source_id: bool = Field(False, description="Split each file into runs by point_source_id")
+    reference: bool = Field(False, description="Hold this scanner's boresight fixed: its cloud is the reference for the others")
+
+    @field_validator("rotation")
+    @classmethod
+    def _rotation_is_orthonormal(cls, value: list[list[float]]) -> list[list[float]]:
+        C = np.asarray(value, dtype=float)
+        if C.shape != (3, 3):
+            raise ValueError("must be a 3x3 matrix")
+        if not np.allclose(C @ C.T, np.eye(3), atol=1e-6) or np.linalg.det(C) < 0.999:
+            raise ValueError("must be orthonormal with determinant +1")
+        return value
+
+
+class PatchConfig(_Section):
+    cell_size_m: float = Field(1.0, gt=0, description="Edge of the voxel cells that become plane patches, m")
+    min_points: int = Field(30, ge=5, description="Fewest points in a patch")
+    max_rms_m: float = Field(0.02, gt=0, description="Largest RMS distance of the points from the patch plane, m")
+    max_flatness: float = Field(0.05, gt=0, lt=1, description="Largest ratio of the smallest to the middle eigenvalue's square root")
+    min_extent_ratio: float = Field(0.2, gt=0, le=1, description="Smallest ratio of the middle to the largest eigenvalue's square root (rejects lines)")
+    sample_points: int = Field(48, ge=4, description="Points per patch carried into the factors (georeferenced each with its own time)")
+    point_stride: int = Field(1, ge=1, description="Use every n-th point (thinning for very dense drives)")
+
+
+class MatchingConfig(_Section):
+    search_radius_m: float = Field(1.0, gt=0, description="Largest centroid distance of corresponding patches, m")
+    angle_tolerance_deg: float = Field(5.0, gt=0, le=90, description="Largest angle between corresponding normals, deg")
+    max_normal_distance_m: float = Field(1.0, gt=0, description="Largest distance along the normal, m")
+    max_correspondences: int = Field(6000, ge=10, description="Most correspondences per outer iteration (evenly thinned)")
+
+
+class SolverConfig(_Section):
+    mode: Literal["joint", "boresight-only", "strip"] = Field("joint", description="joint: boresight + trajectory; boresight-only: the seed's method; strip: trajectory with the boresight held")
+    optimizer: Literal["isam2", "lm"] = Field("isam2", description="iSAM2 (incremental) or batch Levenberg-Marquardt")
+    max_iterations: int = Field(12, ge=1, description="Most outer iterations (re-associations)")
+    min_change_m: float = Field(0.0001, gt=0, description="Stop when the RMS changes by less than this, m")
+    node_interval_s: float = Field(2.0, gt=0, description="Spacing of trajectory correction nodes, s (below the navigation errors' shortest period)")
+    correlation_time_s: float = Field(20.0, gt=0, description="Correlation time of the navigation errors (Gauss-Markov), sets the between-factor sigmas")
+    default_position_sigma_m: list[float] = Field([0.02, 0.02, 0.03], min_length=3, max_length=3, description="North/east/down position sigma without smrmsg, m")
+    default_attitude_sigma_deg: list[float] = Field([0.005, 0.005, 0.015], min_length=3, max_length=3, description="Roll/pitch/heading sigma without smrmsg, deg")
+    boresight_prior_sigma_deg: float = Field(1.0, gt=0, description="Weak prior of the boresight around the nominal, deg")
+    estimate_lever_arm: bool = Field(False, description="Also estimate the lever arm")
+    lever_arm_prior_sigma_m: float = Field(0.05, gt=0, description="Prior of the lever arm when estimated, m")
+    observation_sigma_floor_m: float = Field(0.01, ge=0, description="Initial floor for unmodelled error in each observation, m (then estimated)")
+    estimate_variance: bool = Field(True, description="Estimate the observation variance component from the residuals")
+    robust_kernel: Literal["huber", "cauchy", "none"] = Field("huber", description="Robust kernel on the observations")
+    robust_k: float = Field(2.5, gt=0, description="Kernel width in observation sigmas")
+
+
+class OutputConfig(_Section):
+    rerun: bool = Field(True, description="Write the rerun recording graphcal.rrd")
+    max_points_per_run: int = Field(200_000, ge=1000, description="Points of each run logged to rerun")
+    cross_section_width_m: float = Field(0.5, gt=0, description="Width of the before/after cross-section, m")
+    las_format: Literal["same", "las", "laz"] = Field("same", description="Corrected point files: as the input, or LAS/LAZ")
+
+
+class ProjectConfig(_Section):
+    frame: FrameConfig = Field(default_factory=FrameConfig, description="Coordinate frames")
+    trajectory: TrajectoryConfig = Field(..., description="The IMU/GNSS navigation solution")
+    scanner: list[ScannerConfig] = Field(..., min_length=1, description="Scanners and their runs")
+    patches: PatchConfig = Field(default_factory=PatchConfig, description="Plane patch extraction")
+    matching: MatchingConfig = Field(default_factory=MatchingConfig, description="Patch correspondences")
+    solver: SolverConfig = Field(default_factory=SolverConfig, description="Factor graph and solver")
+    output: OutputConfig = Field(default_factory=OutputConfig, description="Outputs")
+
+
+class Project(BaseModel):
+    """A loaded project: the validated configuration and the folder its paths are relative to."""
+
+    model_config = ConfigDict(arbitrary_types_allowed=True)
+    config: ProjectConfig
+    path: Path
+
+    @property
+    def base_dir(self) -> Path:
+        return self.path.parent
+
+    def resolve(self, relative: str) -> Path:
+        p = Path(relative)
+        return p if p.is_absolute() else (self.base_dir / p)
+
+
+def _format_error(source: str, exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    loc = [str(x) for x in err["loc"]]
+    key = ".".join(loc) if loc else "(root)"
+    if err["type"] == "extra_forbidden":
+        return f"{source}: unknown key '{key}'; remove it or check its spelling (graphcal config lists every key)"
+    if err["type"] == "missing":
+        return f"{source}: missing key '{key}'"
+    return f"{source}: key '{key}': {err['msg']}"
+
+
+def parse_config(data: dict, *, source: str = "config") -> ProjectConfig:
+    """Validate a configuration dictionary, raising ConfigError naming the key."""
+    try:
+        return ProjectConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_error(source, exc)) from None
+
+
+def load_project(path: str | Path, overrides: dict | None = None) -> Project:
+    """Read and validate a TOML project file; ``overrides`` are merged per section."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: project file not found")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text (UTF-8) TOML file") from None
+    for section, values in (overrides or {}).items():
+        data.setdefault(section, {}).update(values)
+    return Project(config=parse_config(data, source=str(path)), path=path.resolve())
+
+
+def describe_defaults() -> list[tuple[str, str, str]]:
+    """(key, default, description) of every setting, for `graphcal config`."""
+    rows: list[tuple[str, str, str]] = []
+
+    def walk(model: type[BaseModel], prefix: str) -> None:
+        for name, info in model.model_fields.items():
+            ann = info.annotation
+            if isinstance(ann, type) and issubclass(ann, BaseModel):
+                walk(ann, f"{prefix}{name}.")
+                continue
+            if name == "scanner":
+                walk(ScannerConfig, "[[scanner]].")
+                continue
+            default = "(required)" if info.is_required() else repr(info.get_default(call_default_factory=True))
+            rows.append((f"{prefix}{name}", default, info.description or ""))
+
+    walk(ProjectConfig, "")
+    return rows

@@ -1,0 +1,98 @@
+"""Scanner mounting and the direct georeferencing equation, both directions.
+
+    x_b = R_body_scanner x_s + a_b,   R_body_scanner = R_bore(roll, pitch, yaw) C
+    x_l = p_l(t) + R_local_body(t) x_b
+
+with R_bore = Rz(yaw) Ry(pitch) Rx(roll) and R_local_body(t) = R_local_ned(t) R_ned_body(t), which is
+the ECEF equation of ../shared/CONVENTIONS.md rotated once into the local ENU frame. float64
+throughout; points are processed in chunks so memory stays bounded for long drives.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from graphcal.errors import ConfigError
+from graphcal.rotations import rpy_to_matrix
+from graphcal.trajectory import LocalTrajectory
+
+Array = NDArray[np.float64]
+
+CHUNK = 1_000_000
+
+
+@dataclass(frozen=True)
+class Mounting:
+    """How a scanner sits on the IMU.
+
+    Attributes
+    ----------
+    lever_arm : (3,) IMU origin to scanner origin, body frame, metres.
+    C : (3, 3) nominal axis rotation scanner -> body (orthonormal, det +1).
+    boresight_rpy : (3,) boresight roll, pitch, yaw about the body axes, RADIANS.
+    """
+
+    lever_arm: Array
+    C: Array
+    boresight_rpy: Array
+
+    @classmethod
+    def from_degrees(cls, lever_arm_m: ArrayLike, rotation: ArrayLike,
+                     boresight_rpy_deg: ArrayLike, *, name: str = "scanner") -> Mounting:
+        C = np.asarray(rotation, np.float64).reshape(3, 3)
+        if not np.allclose(C @ C.T, np.eye(3), atol=1e-6) or np.linalg.det(C) < 0.999:
+            raise ConfigError(f"scanner {name!r}: rotation must be orthonormal with det +1 "
+                              f"(got det {np.linalg.det(C):.4f})")
+        return cls(np.asarray(lever_arm_m, np.float64).reshape(3), C,
+                   np.radians(np.asarray(boresight_rpy_deg, np.float64).reshape(3)))
+
+    @property
+    def boresight_rpy_deg(self) -> Array:
+        return np.degrees(self.boresight_rpy)
+
+    @property
+    def R_body_scanner(self) -> Array:
+        return rpy_to_matrix(*self.boresight_rpy) @ self.C
+
+    def with_boresight(self, rpy_rad: ArrayLike, lever_arm: ArrayLike | None = None) -> Mounting:
+        return Mounting(self.lever_arm if lever_arm is None else np.asarray(lever_arm, np.float64),
+                        self.C, np.asarray(rpy_rad, np.float64))
+
+    def scanner_to_body(self, x_scanner: Array) -> Array:
+        """(N, 3) scanner-frame points to the body frame."""
+        return x_scanner @ self.R_body_scanner.T + self.lever_arm
+
+    def body_to_scanner(self, x_body: Array) -> Array:
+        """(N, 3) body-frame points to the scanner frame."""
+        return (x_body - self.lever_arm) @ self.R_body_scanner
+
+
+def georeference(x_scanner: Array, t: Array, trajectory: LocalTrajectory, mounting: Mounting,
+                 *, source: str = "points") -> Array:
+    """Scanner-frame points (N, 3) shot at times t (N,) to local ENU (N, 3) metres."""
+    x_scanner = np.asarray(x_scanner, np.float64)
+    trajectory.check_coverage(t, source=source)
+    out = np.empty_like(x_scanner)
+    for s in range(0, len(t), CHUNK):
+        sl = slice(s, s + CHUNK)
+        p, R = trajectory.interpolate(t[sl], source=source)
+        x_body = mounting.scanner_to_body(x_scanner[sl])
+        out[sl] = p + np.einsum("nij,nj->ni", R, x_body)
+    return out
+
+
+def ungeoreference(p_local: Array, t: Array, trajectory: LocalTrajectory, mounting: Mounting,
+                   *, source: str = "points") -> Array:
+    """Local ENU points (N, 3) shot at times t (N,) back to the scanner frame (N, 3)."""
+    p_local = np.asarray(p_local, np.float64)
+    trajectory.check_coverage(t, source=source)
+    out = np.empty_like(p_local)
+    for s in range(0, len(t), CHUNK):
+        sl = slice(s, s + CHUNK)
+        p, R = trajectory.interpolate(t[sl], source=source)
+        x_body = np.einsum("nji,nj->ni", R, p_local[sl] - p)
+        out[sl] = mounting.body_to_scanner(x_body)
+    return out

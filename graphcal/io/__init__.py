@@ -1,0 +1,1 @@
+"""Readers and writers of the survey formats graphcal handles (one module per format)."""

@@ -1,0 +1,276 @@
+"""Trajectories of the IMU: the navigation solution, its accuracy, and interpolation at shot times.
+
+A :class:`Trajectory` holds what an SBET holds, geodetic and in NED attitude angles. For the
+estimation it is expressed once in a :class:`~graphcal.geodesy.LocalFrame` as a
+:class:`LocalTrajectory`: IMU positions ``p_local`` and body-to-local rotations ``R_local_body``,
+which interpolate at millions of shot times at once (positions linearly, rotations by slerp) and
+never across a gap or beyond the ends.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from graphcal.errors import GeoreferenceError, InputError
+from graphcal.geodesy import LocalFrame, R_ENU_NED
+from graphcal.rotations import (
+    matrix_to_quaternion,
+    matrix_to_rpy,
+    quaternion_slerp,
+    quaternion_to_matrix,
+    rpy_to_matrix,
+)
+
+Array = NDArray[np.float64]
+
+DEFAULT_GAP_FACTOR = 5.0
+
+
+@dataclass
+class Trajectory:
+    """A navigation solution as an SBET holds it. Angles in radians, times GPS seconds of week.
+
+    Attributes
+    ----------
+    time : (N,) strictly increasing GPS seconds of the week.
+    lat, lon : (N,) WGS84 geodetic latitude and longitude, radians.
+    height : (N,) ellipsoidal height, metres.
+    roll, pitch, heading : (N,) attitude of body w.r.t. NED, ``R_ned_body = Rz(h) Ry(p) Rx(r)``,
+        heading is the TRUE heading (platform heading minus wander angle).
+    wander : (N,) wander angle, radians (zero where the source has none).
+    velocity : (N, 3) velocity in the wander frame (x, y, z), m/s.
+    acceleration, angular_rate : (N, 3) body-frame acceleration (m/s^2) and angular rate (rad/s).
+    source : name of the file it came from, for messages.
+    gps_week : GPS week of ``time`` when known (project file or data), else None.
+    """
+
+    time: Array
+    lat: Array
+    lon: Array
+    height: Array
+    roll: Array
+    pitch: Array
+    heading: Array
+    wander: Array = None  # type: ignore[assignment]
+    velocity: Array = None  # type: ignore[assignment]
+    acceleration: Array = None  # type: ignore[assignment]
+    angular_rate: Array = None  # type: ignore[assignment]
+    source: str = "trajectory"
+    gps_week: int | None = None
+
+    def __post_init__(self) -> None:
+        n = len(self.time)
+        for name in ("wander",):
+            if getattr(self, name) is None:
+                setattr(self, name, np.zeros(n))
+        for name in ("velocity", "acceleration", "angular_rate"):
+            if getattr(self, name) is None:
+                setattr(self, name, np.zeros((n, 3)))
+
+    def __len__(self) -> int:
+        return len(self.time)
+
+    @property
+    def R_ned_body(self) -> Array:
+        """(N, 3, 3) body-to-NED rotations."""
+        return rpy_to_matrix(self.roll, self.pitch, self.heading)
+
+    def in_frame(self, frame: LocalFrame, gap_factor: float = DEFAULT_GAP_FACTOR) -> LocalTrajectory:
+        """Express this trajectory in a local ENU frame (positions and body-to-local rotations)."""
+        p_local = frame.geodetic_to_local(self.lat, self.lon, self.height)
+        R_local_body = frame.R_local_ned(self.lat, self.lon) @ self.R_ned_body
+        return LocalTrajectory(self.time, p_local, R_local_body, source=self.source,
+                               gap_factor=gap_factor)
+
+    def slice_time(self, t0: float, t1: float) -> Trajectory:
+        """The epochs with t0 <= time <= t1."""
+        keep = (self.time >= t0) & (self.time <= t1)
+        return self.select(keep)
+
+    def select(self, keep: NDArray[np.bool_]) -> Trajectory:
+        """A trajectory of the chosen epochs (boolean or index array)."""
+        fields = ("time", "lat", "lon", "height", "roll", "pitch", "heading", "wander",
+                  "velocity", "acceleration", "angular_rate")
+        return Trajectory(**{k: getattr(self, k)[keep] for k in fields}, source=self.source,
+                          gps_week=self.gps_week)
+
+    def validate(self) -> None:
+        """Refuse NaN, non-increasing times and impossible latitudes/longitudes, naming the record."""
+        validate_epochs(self.time, self.source)
+        for name in ("lat", "lon", "height", "roll", "pitch", "heading", "wander"):
+            bad = ~np.isfinite(getattr(self, name))
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise InputError(f"{self.source}: record {i} has a non-finite {name}; "
+                                 "the trajectory file is corrupt, export it again")
+        bad = (np.abs(self.lat) > np.pi / 2) | (np.abs(self.lon) > 2 * np.pi)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise InputError(
+                f"{self.source}: record {i} has latitude {self.lat[i]:.6g} / longitude "
+                f"{self.lon[i]:.6g} outside the valid range (radians expected)"
+            )
+
+
+def validate_epochs(time: Array, source: str) -> None:
+    """Times must be finite and strictly increasing; the message names the first bad record."""
+    bad = ~np.isfinite(time)
+    if bad.any():
+        raise InputError(f"{source}: record {int(np.argmax(bad))} has a non-finite time")
+    if len(time) < 2:
+        raise InputError(f"{source}: holds {len(time)} record(s); a trajectory needs at least 2")
+    step = np.diff(time)
+    if np.any(step <= 0):
+        i = int(np.argmax(step <= 0)) + 1
+        raise InputError(
+            f"{source}: time is not increasing at record {i} ({time[i - 1]:.6f} -> {time[i]:.6f}); "
+            "sort the file or remove duplicate epochs"
+        )
+
+
+@dataclass
+class TrajectoryAccuracy:
+    """RMS accuracy of a navigation solution, as an smrmsg file holds it (SI units here).
+
+    Attributes
+    ----------
+    time : (M,) GPS seconds of the week.
+    position_rms : (M, 3) north, east, down position RMS, metres.
+    velocity_rms : (M, 3) north, east, down velocity RMS, m/s.
+    attitude_rms : (M, 3) roll, pitch, heading RMS, RADIANS (smrmsg stores arc-minutes).
+    """
+
+    time: Array
+    position_rms: Array
+    velocity_rms: Array
+    attitude_rms: Array
+    source: str = "accuracy"
+
+    def at(self, t: Array) -> tuple[Array, Array]:
+        """Position RMS (N, 3, NED m) and attitude RMS (N, 3, rad) at times t, held at the ends."""
+        t = np.asarray(t, np.float64)
+        pos = np.stack([np.interp(t, self.time, self.position_rms[:, k]) for k in range(3)], -1)
+        att = np.stack([np.interp(t, self.time, self.attitude_rms[:, k]) for k in range(3)], -1)
+        return pos, att
+
+    def validate(self) -> None:
+        validate_epochs(self.time, self.source)
+        for name in ("position_rms", "velocity_rms", "attitude_rms"):
+            values = getattr(self, name)
+            bad = ~np.isfinite(values).all(axis=1) | (values < 0).any(axis=1)
+            if bad.any():
+                raise InputError(f"{self.source}: record {int(np.argmax(bad))} has a negative or "
+                                 f"non-finite {name.replace('_', ' ')}")
+
+
+@dataclass
+class Coverage:
+    """Which shot times a trajectory can serve: inside its span and not inside a gap."""
+
+    inside: NDArray[np.bool_]
+    before: int
+    after: int
+    in_gap: int
+
+    @property
+    def ok(self) -> bool:
+        return bool(self.inside.all())
+
+
+@dataclass
+class LocalTrajectory:
+    """A trajectory in a local ENU frame, ready for vectorised interpolation.
+
+    Attributes
+    ----------
+    time : (N,) GPS seconds of week, strictly increasing.
+    p_local : (N, 3) IMU positions, local ENU metres.
+    R_local_body : (N, 3, 3) body-to-local rotations.
+    gap_factor : a step longer than ``gap_factor`` times the median step is a gap, never interpolated.
+    """
+
+    time: Array
+    p_local: Array
+    R_local_body: Array
+    source: str = "trajectory"
+    gap_factor: float = DEFAULT_GAP_FACTOR
+    q_local_body: Array = field(init=False, repr=False)
+    gap_after: NDArray[np.bool_] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        validate_epochs(self.time, self.source)
+        self.q_local_body = matrix_to_quaternion(self.R_local_body)
+        step = np.diff(self.time)
+        self.gap_after = step > self.gap_factor * np.median(step)
+
+    @property
+    def sample_interval(self) -> float:
+        return float(np.median(np.diff(self.time)))
+
+    def gaps(self) -> list[tuple[float, float]]:
+        """(start, end) times of every gap."""
+        idx = np.flatnonzero(self.gap_after)
+        return [(float(self.time[i]), float(self.time[i + 1])) for i in idx]
+
+    def coverage(self, t: Array) -> Coverage:
+        """Which of the times t (N,) can be interpolated."""
+        t = np.asarray(t, np.float64)
+        before = t < self.time[0]
+        after = t > self.time[-1]
+        seg = np.clip(np.searchsorted(self.time, t, side="right") - 1, 0, len(self.time) - 2)
+        in_gap = self.gap_after[seg] & ~before & ~after
+        inside = ~(before | after | in_gap)
+        return Coverage(inside, int(before.sum()), int(after.sum()), int(in_gap.sum()))
+
+    def check_coverage(self, t: Array, *, source: str) -> None:
+        """Raise a GeoreferenceError naming ``source`` if any time cannot be interpolated."""
+        cov = self.coverage(t)
+        if cov.ok:
+            return
+        parts = []
+        if cov.before or cov.after:
+            parts.append(f"{cov.before + cov.after} shot(s) outside the trajectory "
+                         f"{self.time[0]:.3f} .. {self.time[-1]:.3f} s")
+        if cov.in_gap:
+            parts.append(f"{cov.in_gap} shot(s) inside trajectory gaps")
+        tt = np.asarray(t)
+        raise GeoreferenceError(
+            f"{source}: {' and '.join(parts)} (shots span {tt.min():.3f} .. {tt.max():.3f} s); "
+            f"use a trajectory ({self.source}) that covers the run, or check the GPS week/time "
+            "encoding"
+        )
+
+    def interpolate(self, t: Array, *, source: str = "points") -> tuple[Array, Array]:
+        """IMU position (N, 3) and body-to-local rotation (N, 3, 3) at times t (N,).
+
+        Raises a GeoreferenceError for any time outside the trajectory or inside a gap.
+        """
+        t = np.asarray(t, np.float64)
+        self.check_coverage(t, source=source)
+        seg = np.clip(np.searchsorted(self.time, t, side="right") - 1, 0, len(self.time) - 2)
+        t0, t1 = self.time[seg], self.time[seg + 1]
+        alpha = (t - t0) / (t1 - t0)
+        p = self.p_local[seg] + alpha[:, None] * (self.p_local[seg + 1] - self.p_local[seg])
+        q = quaternion_slerp(self.q_local_body[seg], self.q_local_body[seg + 1], alpha)
+        return p, quaternion_to_matrix(q)
+
+    def to_trajectory(self, frame: LocalFrame, template: Trajectory) -> Trajectory:
+        """Back to geodetic/NED form at the same epochs, keeping ``template``'s other columns."""
+        lat, lon, h = frame.local_to_geodetic(self.p_local)
+        R_ned_body = np.swapaxes(frame.R_local_ned(lat, lon), -1, -2) @ self.R_local_body
+        rpy = matrix_to_rpy(R_ned_body)
+        return Trajectory(
+            time=self.time.copy(), lat=lat, lon=lon, height=h,
+            roll=rpy[:, 0], pitch=rpy[:, 1], heading=rpy[:, 2],
+            wander=template.wander.copy(), velocity=template.velocity.copy(),
+            acceleration=template.acceleration.copy(), angular_rate=template.angular_rate.copy(),
+            source=template.source, gps_week=template.gps_week,
+        )
+
+
+def ned_to_enu(v_ned: Array) -> Array:
+    """Reorder (..., 3) vectors from north-east-down to east-north-up."""
+    return np.asarray(v_ned) @ R_ENU_NED.T
