@@ -1,0 +1,466 @@
+"""The factor graph and its solution: boresight(s) and trajectory corrections from patch pairs.
+
+Variables (graphcal.model): one 6-vector correction per trajectory node of each run, one roll/pitch/
+yaw vector per scanner (and a lever arm when asked). Factors:
+
+- the navigation error process at the nodes of each run, as an exact first-order Gauss-Markov chain
+  in the navigation's own accuracy: the first node has the smrmsg covariance, each next node is
+  tied to its predecessor with correlation exp(-dt / tau) -- so every node's marginal is the
+  navigation accuracy (weak GNSS, weak prior) and consecutive nodes move together;
+- a weak prior on each boresight around the nominal (and on each estimated lever arm);
+- one CustomFactor per patch correspondence (graphcal.factors) with a Huber or Cauchy kernel.
+
+The outer loop re-georeferences with the current estimate, re-extracts patches, re-associates,
+replaces the correspondence factors (iSAM2 removeFactorIndices, or a fresh batch
+Levenberg-Marquardt graph), and re-estimates the observations' variance component from the
+residuals (Foerstner's estimator with redundancy numbers from the dense information matrix), until
+the RMS changes by less than ``min_change``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from graphcal.config import ProjectConfig
+from graphcal.errors import SolverError
+from graphcal.factors import FactorKeys, PairData, make_custom_factor
+from graphcal.matching import Correspondences, match_patches
+from graphcal.model import Estimate, RunGeometry, georeference_run
+from graphcal.patches import Patches, extract_patches
+
+Array = NDArray[np.float64]
+
+
+@dataclass
+class ScannerSetup:
+    """One scanner in the adjustment: its nominal mounting and what is estimated."""
+
+    name: str
+    boresight_rpy: Array  # (3,) radians, the starting (nominal) value
+    lever_arm: Array  # (3,) metres
+    estimate_boresight: bool = True
+    estimate_lever_arm: bool = False
+
+
+@dataclass
+class NodePrior:
+    """Navigation accuracy at one run's nodes: (K, 6, 6) covariances of [theta, d], local ENU."""
+
+    covariance: Array
+
+
+@dataclass
+class Problem:
+    """Everything the adjustment needs; built by graphcal.pipeline from a project."""
+
+    runs: list[RunGeometry]
+    scanners: list[ScannerSetup]
+    node_priors: list[NodePrior]
+    config: ProjectConfig
+    estimate_trajectory: bool = True
+    run_pairs: NDArray[np.bool_] | None = None  # (R, R) which runs may be matched
+
+
+@dataclass
+class IterationRecord:
+    iteration: int
+    rms_m: float
+    n_correspondences: int
+    sigma0: float
+    boresight_rpy: Array
+    runtime_s: float
+
+
+@dataclass
+class Solution:
+    estimate: Estimate
+    boresight_cov: list[Array]  # (3, 3) per scanner, rad^2
+    boresight_cond_sigma: list[Array]  # (3,) sigma if every other unknown were known, rad
+    lever_cov: list[Array | None]
+    node_sigma: list[Array]  # (K, 6) per run
+    residuals_before: Array
+    residuals_after: Array
+    correspondences: Correspondences
+    patches: list[Patches]
+    variance_factor: float  # s^2 applied to the a-priori observation sigmas
+    sigma0: float  # a-posteriori std of unit weight of the last solve
+    observation_sigma: Array  # (M,) final observation sigmas, m
+    history: list[IterationRecord] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    iterations: int = 0
+
+
+def node_key(offset: int) -> int:
+    return gtsam.symbol("n", offset)
+
+
+def rpy_key(s: int) -> int:
+    return gtsam.symbol("b", s)
+
+
+def lever_key(s: int) -> int:
+    return gtsam.symbol("l", s)
+
+
+class Adjustment:
+    """Builds and solves the graph; one instance per calibration or strip adjustment."""
+
+    def __init__(self, problem: Problem, progress: Callable[[str, float], None] | None = None,
+                 on_iteration: Callable[[IterationRecord, Correspondences, list[Patches]], None]
+                 | None = None) -> None:
+        self.p = problem
+        self.cfg = problem.config
+        self.progress = progress or (lambda msg, frac: None)
+        self.on_iteration = on_iteration
+        self.node_offset = np.cumsum([0] + [len(r.node_times) for r in problem.runs])
+        self.timings: dict[str, float] = {"patches": 0.0, "matching": 0.0, "factors": 0.0,
+                                          "solve": 0.0, "covariance": 0.0}
+
+    # ----------------------------------------------------------------------------- variables
+    def initial_estimate(self) -> Estimate:
+        return Estimate(
+            np.array([s.boresight_rpy for s in self.p.scanners], np.float64),
+            np.array([s.lever_arm for s in self.p.scanners], np.float64),
+            [np.zeros((len(r.node_times), 6)) for r in self.p.runs],
+        )
+
+    def values_of(self, est: Estimate) -> gtsam.Values:
+        v = gtsam.Values()
+        if self.p.estimate_trajectory:
+            for i, nodes in enumerate(est.nodes):
+                for k, value in enumerate(nodes):
+                    v.insert(node_key(self.node_offset[i] + k), value)
+        for s, sc in enumerate(self.p.scanners):
+            if sc.estimate_boresight:
+                v.insert(rpy_key(s), est.boresight_rpy[s])
+            if sc.estimate_lever_arm:
+                v.insert(lever_key(s), est.lever_arm[s])
+        return v
+
+    def estimate_of(self, values: gtsam.Values, previous: Estimate) -> Estimate:
+        est = previous.copy()
+        if self.p.estimate_trajectory:
+            for i, nodes in enumerate(est.nodes):
+                for k in range(len(nodes)):
+                    nodes[k] = values.atVector(node_key(self.node_offset[i] + k))
+        for s, sc in enumerate(self.p.scanners):
+            if sc.estimate_boresight:
+                est.boresight_rpy[s] = values.atVector(rpy_key(s))
+            if sc.estimate_lever_arm:
+                est.lever_arm[s] = values.atVector(lever_key(s))
+        return est
+
+    def ordering(self) -> tuple[gtsam.Ordering, list[tuple[str, int, int, int]]]:
+        """A fixed ordering of all variables and (kind, index, column, dim) blocks."""
+        order = gtsam.Ordering()
+        blocks: list[tuple[str, int, int, int]] = []
+        col = 0
+        if self.p.estimate_trajectory:
+            for g in range(int(self.node_offset[-1])):
+                order.push_back(node_key(g))
+                blocks.append(("node", g, col, 6))
+                col += 6
+        for s, sc in enumerate(self.p.scanners):
+            if sc.estimate_boresight:
+                order.push_back(rpy_key(s))
+                blocks.append(("rpy", s, col, 3))
+                col += 3
+            if sc.estimate_lever_arm:
+                order.push_back(lever_key(s))
+                blocks.append(("lever", s, col, 3))
+                col += 3
+        return order, blocks
+
+    # ------------------------------------------------------------------------------- priors
+    def prior_factors(self) -> gtsam.NonlinearFactorGraph:
+        graph = gtsam.NonlinearFactorGraph()
+        solver = self.cfg.solver
+        if self.p.estimate_trajectory:
+            for i, (run, prior) in enumerate(zip(self.p.runs, self.p.node_priors)):
+                self._gauss_markov_chain(graph, i, run.node_times, prior.covariance,
+                                         solver.correlation_time_s)
+        for s, sc in enumerate(self.p.scanners):
+            if sc.estimate_boresight:
+                graph.add(gtsam.PriorFactorVector(
+                    rpy_key(s), sc.boresight_rpy,
+                    gtsam.noiseModel.Isotropic.Sigma(3, np.radians(solver.boresight_prior_sigma_deg))))
+            if sc.estimate_lever_arm:
+                graph.add(gtsam.PriorFactorVector(
+                    lever_key(s), sc.lever_arm,
+                    gtsam.noiseModel.Isotropic.Sigma(3, solver.lever_arm_prior_sigma_m)))
+        return graph
+
+    def _gauss_markov_chain(self, graph: gtsam.NonlinearFactorGraph, run: int, times: Array,
+                            cov: Array, tau: float) -> None:
+        """Exact first-order Gauss-Markov prior over one run's nodes.
+
+        With L_k L_k^T = Sigma_k, e_k = L_k^-1 v_k is a unit process: e_0 ~ N(0, I) and
+        e_{k+1} - rho_k e_k ~ N(0, (1 - rho_k^2) I), rho_k = exp(-(t_{k+1} - t_k) / tau).
+        """
+        L_inv = np.linalg.inv(np.linalg.cholesky(cov))  # (K, 6, 6)
+        first = node_key(self.node_offset[run])
+        graph.add(gtsam.PriorFactorVector(first, np.zeros(6),
+                                          gtsam.noiseModel.Gaussian.Covariance(cov[0])))
+        rho = np.exp(-np.diff(times) / tau)
+        for k in range(len(times) - 1):
+            A0, A1 = -rho[k] * L_inv[k], L_inv[k + 1].copy()
+            k0, k1 = node_key(self.node_offset[run] + k), node_key(self.node_offset[run] + k + 1)
+
+            def error(_, values, H, A0=A0, A1=A1, k0=k0, k1=k1):
+                if H is not None:
+                    H[0], H[1] = A0, A1
+                return A0 @ values.atVector(k0) + A1 @ values.atVector(k1)
+
+            sigma = float(np.sqrt(max(1.0 - rho[k] ** 2, 1e-12)))
+            graph.add(gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(6, sigma), [k0, k1],
+                                         error))
+
+    # ------------------------------------------------------------------------- observations
+    def associate(self, est: Estimate) -> tuple[list[Patches], Correspondences]:
+        t0 = time.perf_counter()
+        patches = [extract_patches(georeference_run(r, est), r.t, self.cfg.patches, i)
+                   for i, r in enumerate(self.p.runs)]
+        t1 = time.perf_counter()
+        corr = match_patches(patches, self.cfg.matching, allowed=self.p.run_pairs)
+        self.timings["patches"] += t1 - t0
+        self.timings["matching"] += time.perf_counter() - t1
+        return patches, corr
+
+    def pair_data(self, patches: list[Patches], corr: Correspondences) -> list[PairData]:
+        """Gather each correspondence's points (both patches) with their node brackets."""
+        out: list[PairData] = []
+        runs = self.p.runs
+        for c in range(len(corr)):
+            parts = []
+            for run_i, patch_i, sign in ((corr.run_a[c], corr.patch_a[c], -1.0),
+                                         (corr.run_b[c], corr.patch_b[c], 1.0)):
+                pt = patches[run_i]
+                idx = pt.sample[patch_i][pt.sample_mask[patch_i]]
+                run = runs[run_i]
+                parts.append((run, idx, sign / len(idx)))
+            scanners = sorted({run.scanner for run, _, _ in parts})
+            gnodes0 = np.concatenate([self.node_offset[run.index] + run.seg[idx]
+                                      for run, idx, _ in parts])
+            slots, inverse = np.unique(np.r_[gnodes0, gnodes0 + 1], return_inverse=True)
+            n = len(gnodes0)
+            out.append(PairData(
+                u=np.concatenate([run.u[idx] for run, idx, _ in parts]),
+                R_nav=np.concatenate([run.R_nav[idx] for run, idx, _ in parts]),
+                p_nav=np.concatenate([run.p_nav[idx] for run, idx, _ in parts]),
+                coef=np.concatenate([np.full(len(idx), w) for _, idx, w in parts]),
+                slot0=inverse[:n], slot1=inverse[n:],
+                alpha=np.concatenate([run.alpha[idx] for run, idx, _ in parts]),
+                scanner=np.concatenate([np.full(len(idx), scanners.index(run.scanner))
+                                        for run, idx, _ in parts]),
+                normal=corr.normal[c], n_nodes=len(slots), n_scanners=len(scanners),
+            ))
+            out[-1].global_nodes = slots  # type: ignore[attr-defined]
+            out[-1].scanners = scanners  # type: ignore[attr-defined]
+        return out
+
+    def factor_keys(self, data: PairData, est: Estimate) -> FactorKeys:
+        slots = data.global_nodes  # type: ignore[attr-defined]
+        scanners = data.scanners  # type: ignore[attr-defined]
+        if self.p.estimate_trajectory:
+            node_keys, node_values = [node_key(int(g)) for g in slots], np.zeros((len(slots), 6))
+        else:
+            node_keys = None
+            all_nodes = np.concatenate(est.nodes)
+            node_values = all_nodes[slots]
+        sc = self.p.scanners
+        return FactorKeys(
+            node_keys=node_keys, node_values=node_values,
+            rpy_keys=[rpy_key(s) if sc[s].estimate_boresight else None for s in scanners],
+            rpy_values=est.boresight_rpy[scanners].copy(),
+            lever_keys=[lever_key(s) if sc[s].estimate_lever_arm else None for s in scanners],
+            lever_values=est.lever_arm[scanners].copy(),
+        )
+
+    def base_sigmas(self, patches: list[Patches], corr: Correspondences) -> Array:
+        """A-priori sigma of each observation: patch-fit noise of both centroids and a floor."""
+        fit = np.zeros(len(corr))
+        for run_col, patch_col in ((corr.run_a, corr.patch_a), (corr.run_b, corr.patch_b)):
+            rms = np.concatenate([patches[r].rms for r in range(len(patches))])
+            count = np.concatenate([patches[r].count for r in range(len(patches))])
+            offset = np.cumsum([0] + [len(p) for p in patches])
+            g = offset[run_col] + patch_col
+            fit += rms[g] ** 2 / count[g]
+        return np.sqrt(fit + self.cfg.solver.observation_sigma_floor_m ** 2)
+
+    def noise(self, sigma: float) -> gtsam.noiseModel.Base:
+        base = gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+        kernel = self.cfg.solver.robust_kernel
+        if kernel == "none":
+            return base
+        k = self.cfg.solver.robust_k
+        m = (gtsam.noiseModel.mEstimator.Huber.Create(k) if kernel == "huber"
+             else gtsam.noiseModel.mEstimator.Cauchy.Create(k))
+        return gtsam.noiseModel.Robust.Create(m, base)
+
+    def observation_factors(self, data: list[PairData], sigmas: Array, est: Estimate
+                            ) -> gtsam.NonlinearFactorGraph:
+        graph = gtsam.NonlinearFactorGraph()
+        for d, s in zip(data, sigmas):
+            keys = self.factor_keys(d, est)
+            if not keys.ordered():
+                continue
+            graph.add(make_custom_factor(d, keys, self.noise(float(s))))
+        return graph
+
+    def residuals(self, data: list[PairData], est: Estimate) -> Array:
+        all_nodes = np.concatenate(est.nodes)
+        out = np.empty(len(data))
+        for i, d in enumerate(data):
+            slots, scanners = d.global_nodes, d.scanners  # type: ignore[attr-defined]
+            out[i] = d.evaluate(all_nodes[slots], est.boresight_rpy[scanners],
+                                est.lever_arm[scanners])[0]
+        return out
+
+    # --------------------------------------------------------------------------- covariance
+    def information(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                    order: gtsam.Ordering) -> Array:
+        lin = graph.linearize(values)
+        info, _ = lin.hessian(order)
+        return info
+
+    # -------------------------------------------------------------------------------- solve
+    def solve(self) -> Solution:
+        cfg = self.cfg.solver
+        est = self.initial_estimate()
+        if not any(s.estimate_boresight or s.estimate_lever_arm for s in self.p.scanners) \
+                and not self.p.estimate_trajectory:
+            raise SolverError("nothing to estimate: every boresight is held and the trajectory too")
+        priors = self.prior_factors()
+        order, blocks = self.ordering()
+        variance_factor = 1.0
+        isam: gtsam.ISAM2 | None = None
+        obs_indices: list[int] = []
+        history: list[IterationRecord] = []
+        residuals_before = np.zeros(0)
+        prev_rms = np.inf
+        sigma0 = 1.0
+        start = time.perf_counter()
+        for it in range(cfg.max_iterations):
+            t_it = time.perf_counter()
+            self.progress(f"iteration {it + 1}: patches and correspondences", it / cfg.max_iterations)
+            patches, corr = self.associate(est)
+            if len(corr) < 10:
+                raise SolverError(
+                    f"only {len(corr)} patch correspondences between the runs: the runs do not "
+                    "overlap on planar surfaces, or the thresholds in [patches]/[matching] are too "
+                    "strict (try a larger cell_size_m or max_rms_m)")
+            t0 = time.perf_counter()
+            data = self.pair_data(patches, corr)
+            base = self.base_sigmas(patches, corr)
+            sigmas = base * np.sqrt(variance_factor)
+            if it == 0:
+                residuals_before = self.residuals(data, est)
+            obs = self.observation_factors(data, sigmas, est)
+            self.timings["factors"] += time.perf_counter() - t0
+
+            t0 = time.perf_counter()
+            self.progress(f"iteration {it + 1}: solving {len(corr)} observations",
+                          (it + 0.5) / cfg.max_iterations)
+            if cfg.optimizer == "isam2":
+                if isam is None:
+                    params = gtsam.ISAM2Params()
+                    params.setRelinearizeThreshold(1e-12)
+                    params.relinearizeSkip = 1
+                    isam = gtsam.ISAM2(params)
+                    graph = gtsam.NonlinearFactorGraph()
+                    graph.push_back(priors)
+                    n_prior = graph.size()
+                    graph.push_back(obs)
+                    result = isam.update(graph, self.values_of(est))
+                    obs_indices = list(result.getNewFactorsIndices())[n_prior:]
+                else:
+                    result = isam.update(obs, gtsam.Values(), obs_indices)
+                    obs_indices = list(result.getNewFactorsIndices())
+                values = isam.calculateEstimate()
+                for _ in range(20):  # relinearise until the estimate stops moving
+                    isam.update()
+                    new_values = isam.calculateEstimate()
+                    step = self._max_change(values, new_values, order)
+                    values = new_values
+                    if step < 1e-11:
+                        break
+            else:
+                graph = gtsam.NonlinearFactorGraph()
+                graph.push_back(priors)
+                graph.push_back(obs)
+                params = gtsam.LevenbergMarquardtParams()
+                params.setRelativeErrorTol(1e-12)
+                params.setAbsoluteErrorTol(1e-14)
+                params.setMaxIterations(100)
+                values = gtsam.LevenbergMarquardtOptimizer(graph, self.values_of(est),
+                                                           params).optimize()
+            est = self.estimate_of(values, est)
+            self.timings["solve"] += time.perf_counter() - t0
+
+            # Variance component of the observations (Foerstner): s^2 <- s^2 v'Pv / r_obs.
+            t0 = time.perf_counter()
+            res = self.residuals(data, est)
+            full = gtsam.NonlinearFactorGraph()
+            full.push_back(priors)
+            full.push_back(obs)
+            info_full = self.information(full, values, order)
+            info_obs = self.information(obs, values, order)
+            cov = np.linalg.inv(info_full)
+            redundancy = len(res) - float(np.sum(info_obs * cov))
+            omega = float(np.sum((res / sigmas) ** 2))
+            sigma0 = float(np.sqrt(omega / max(redundancy, 1.0)))
+            if cfg.estimate_variance:
+                variance_factor *= sigma0 ** 2
+            self.timings["covariance"] += time.perf_counter() - t0
+
+            rms = float(np.sqrt(np.mean(res ** 2)))
+            record = IterationRecord(it + 1, rms, len(corr), sigma0, est.boresight_rpy.copy(),
+                                     time.perf_counter() - t_it)
+            history.append(record)
+            if self.on_iteration is not None:
+                self.on_iteration(record, corr, patches)
+            converged = abs(prev_rms - rms) < cfg.min_change_m and (
+                not cfg.estimate_variance or abs(sigma0 - 1.0) < 0.05)
+            prev_rms = rms
+            if converged:
+                break
+
+        bore_cov, bore_cond, lever_cov = [], [], []
+        for s, sc in enumerate(self.p.scanners):
+            blk = [b for b in blocks if b[0] == "rpy" and b[1] == s]
+            if blk:
+                c = blk[0][2]
+                bore_cov.append(cov[c:c + 3, c:c + 3])
+                bore_cond.append(1.0 / np.sqrt(np.diag(info_full)[c:c + 3]))
+            else:
+                bore_cov.append(np.zeros((3, 3)))
+                bore_cond.append(np.zeros(3))
+            blk = [b for b in blocks if b[0] == "lever" and b[1] == s]
+            lever_cov.append(cov[blk[0][2]:blk[0][2] + 3, blk[0][2]:blk[0][2] + 3] if blk else None)
+        node_sigma = []
+        diag = np.sqrt(np.diag(cov))
+        for i, run in enumerate(self.p.runs):
+            if self.p.estimate_trajectory:
+                c0 = int(self.node_offset[i]) * 6
+                node_sigma.append(diag[c0:c0 + 6 * len(run.node_times)].reshape(-1, 6))
+            else:
+                node_sigma.append(np.zeros((len(run.node_times), 6)))
+        self.timings["total"] = time.perf_counter() - start
+        return Solution(
+            estimate=est, boresight_cov=bore_cov, boresight_cond_sigma=bore_cond,
+            lever_cov=lever_cov, node_sigma=node_sigma, residuals_before=residuals_before,
+            residuals_after=res, correspondences=corr, patches=patches,
+            variance_factor=variance_factor, sigma0=sigma0, observation_sigma=sigmas,
+            history=history, timings=dict(self.timings), iterations=len(history),
+        )
+
+    @staticmethod
+    def _max_change(a: gtsam.Values, b: gtsam.Values, order: gtsam.Ordering) -> float:
+        return max(float(np.max(np.abs(a.atVector(order.at(i)) - b.atVector(order.at(i)))))
+                   for i in range(order.size()))

@@ -1,0 +1,111 @@
+"""Correspondences: pairs of plane patches of different runs that see the same piece of surface.
+
+Patches of all runs live on one voxel grid, so candidates are patches with the same cell key (a
+sorted join, vectorised). A pair is kept when the centroids are within the search radius, the
+normals agree within the angle tolerance, and the distance along the normal is within the maximum
+normal distance (the seed's 1 m / 5 deg / 1 m). Recomputed at every outer iteration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from graphcal.config import MatchingConfig
+from graphcal.patches import Patches
+
+Array = NDArray[np.float64]
+
+
+@dataclass
+class Correspondences:
+    """M patch pairs; ``a``/``b`` index into the concatenated patches of all runs.
+
+    run_a, run_b : (M,) run indices (run_a != run_b); patch_a, patch_b : (M,) index of the patch
+    within its run's :class:`Patches`; normal : (M, 3) the pair's mean unit normal (n_a + n_b)/2
+    with n_b oriented like n_a; residual : (M,) the seed's symmetric distance
+    ((P_b - P_a) . n_a + (P_b - P_a) . n_b) / 2 at the patches' current centroids, metres.
+    """
+
+    run_a: NDArray[np.int64]
+    patch_a: NDArray[np.int64]
+    run_b: NDArray[np.int64]
+    patch_b: NDArray[np.int64]
+    normal: Array
+    residual: Array
+
+    def __len__(self) -> int:
+        return len(self.run_a)
+
+
+def symmetric_distance(c_a: Array, n_a: Array, c_b: Array, n_b: Array) -> Array:
+    """The seed's observation ((P2 - P1).n1 + (P2 - P1).n2) / 2, with n_b oriented like n_a."""
+    sign = np.sign(np.sum(n_a * n_b, axis=1))
+    sign[sign == 0] = 1.0
+    d = c_b - c_a
+    return 0.5 * (np.sum(d * n_a, axis=1) + np.sum(d * n_b * sign[:, None], axis=1))
+
+
+def match_patches(patches: list[Patches], cfg: MatchingConfig, *,
+                  allowed: NDArray[np.bool_] | None = None,
+                  rng_seed: int = 0) -> Correspondences:
+    """All acceptable pairs of patches of different runs in the same cell, thinned evenly.
+
+    Parameters
+    ----------
+    patches : one :class:`Patches` per run (``patches[i].run == i``).
+    cfg : search radius, angle tolerance, maximum normal distance, most correspondences.
+    allowed : optional (R, R) boolean matrix of run pairs that may be matched (e.g. only pairs
+        that involve a scanner being calibrated against a reference).
+    """
+    run = np.concatenate([np.full(len(p), i, np.int64) for i, p in enumerate(patches)])
+    local = np.concatenate([np.arange(len(p), dtype=np.int64) for p in patches])
+    key = np.concatenate([p.key for p in patches])
+    centroid = np.concatenate([p.centroid for p in patches])
+    normal = np.concatenate([p.normal for p in patches])
+    order = np.lexsort((run, key))
+    key_s = key[order]
+
+    # Pair every patch with the ones after it in its cell: one pass per offset (at most the
+    # number of runs), each vectorised over all cells.
+    first, second = [], []
+    for offset in range(1, len(patches)):
+        same = key_s[offset:] == key_s[:-offset]
+        if not same.any():
+            break
+        i = np.flatnonzero(same)
+        first.append(order[i])
+        second.append(order[i + offset])
+    if not first:
+        return _empty()
+    ia, ib = np.concatenate(first), np.concatenate(second)
+
+    keep = run[ia] != run[ib]
+    if allowed is not None:
+        keep &= allowed[run[ia], run[ib]]
+    ia, ib = ia[keep], ib[keep]
+    n_a, n_b = normal[ia], normal[ib]
+    cos = np.abs(np.sum(n_a * n_b, axis=1))
+    d = centroid[ib] - centroid[ia]
+    residual = symmetric_distance(centroid[ia], n_a, centroid[ib], n_b)
+    keep = (
+        (cos >= np.cos(np.radians(cfg.angle_tolerance_deg)))
+        & (np.linalg.norm(d, axis=1) <= cfg.search_radius_m)
+        & (np.abs(residual) <= cfg.max_normal_distance_m)
+    )
+    ia, ib, residual = ia[keep], ib[keep], residual[keep]
+    if len(ia) > cfg.max_correspondences:
+        pick = np.sort(np.random.default_rng(rng_seed).choice(
+            len(ia), cfg.max_correspondences, replace=False))
+        ia, ib, residual = ia[pick], ib[pick], residual[pick]
+    sign = np.sign(np.sum(normal[ia] * normal[ib], axis=1))
+    sign[sign == 0] = 1.0
+    mean_normal = 0.5 * (normal[ia] + normal[ib] * sign[:, None])
+    return Correspondences(run[ia], local[ia], run[ib], local[ib], mean_normal, residual)
+
+
+def _empty() -> Correspondences:
+    z = np.zeros(0, np.int64)
+    return Correspondences(z, z.copy(), z.copy(), z.copy(), np.zeros((0, 3)), np.zeros(0))

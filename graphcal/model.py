@@ -1,0 +1,115 @@
+"""The estimation model: trajectory corrections, boresight, and georeferencing with them.
+
+A run's trajectory correction lives at nodes every ``node_interval`` seconds. Each node holds a
+6-vector ``[theta, d]``: a small rotation vector theta (local ENU, radians) applied on the left of
+the navigation attitude, and a translation d (local ENU, metres) added to the IMU position. At a
+shot time the correction is interpolated linearly between its two nodes, which for rotations is
+interpolation in the exponential coordinates around the navigation solution (the corrections are
+far below a degree, where this and slerp between corrected poses agree to 1e-12 rad):
+
+    x_local = p_nav(t) + d(t) + Exp(theta(t)) R_nav(t) (R_bore(rpy) C x_scanner + a)
+
+Why vectors and not Pose3 nodes: the priors are then exact Gaussians in the frame the navigation
+accuracy is stated in (NED position RMS, roll/pitch/heading RMS), between-factors are linear, and
+rotation about the IMU (not the local origin, kilometres away) keeps attitude and position
+decoupled.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from graphcal.rotations import rpy_to_matrix
+
+Array = NDArray[np.float64]
+
+
+def rotate_vectors(theta: Array, v: Array) -> Array:
+    """Exp(theta) v for rotation vectors theta (N, 3) and vectors v (N, 3), without matrices."""
+    angle = np.linalg.norm(theta, axis=1)[:, None]
+    small = angle < 1e-8
+    safe = np.where(small, 1.0, angle)
+    a = np.where(small, 1.0 - angle**2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - angle**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+    cross = np.cross(theta, v)
+    return v + a * cross + b * np.cross(theta, cross)
+
+
+def node_times_for(t_min: float, t_max: float, interval: float) -> Array:
+    """Evenly spaced node times covering [t_min, t_max], at most ``interval`` apart, at least 2."""
+    span = max(t_max - t_min, 1e-6)
+    k = max(int(np.ceil(span / interval)), 1)
+    return np.linspace(t_min, t_max, k + 1)
+
+
+@dataclass
+class RunGeometry:
+    """What one run contributes that does not change during the adjustment.
+
+    Attributes
+    ----------
+    name, index, scanner : the run's name, its position among the runs (the index of its nodes in
+    an :class:`Estimate`) and the index of its scanner.
+    t : (N,) shot times.  u : (N, 3) scanner points rotated by the nominal C (``C x_scanner``).
+    p_nav : (N, 3) navigation IMU position at each shot (local ENU).
+    R_nav : (N, 3, 3) navigation body-to-local rotation at each shot.
+    node_times : (K,) times of the correction nodes.  seg : (N,) index k of the node before each
+    shot.  alpha : (N,) fraction of the way from node k to node k + 1.
+    """
+
+    name: str
+    index: int
+    scanner: int
+    t: Array
+    u: Array
+    p_nav: Array
+    R_nav: Array
+    node_times: Array
+    seg: NDArray[np.int64] = field(init=False)
+    alpha: Array = field(init=False)
+
+    def __post_init__(self) -> None:
+        k = len(self.node_times)
+        self.seg = np.clip(np.searchsorted(self.node_times, self.t, side="right") - 1, 0, k - 2)
+        t0, t1 = self.node_times[self.seg], self.node_times[self.seg + 1]
+        self.alpha = np.clip((self.t - t0) / (t1 - t0), 0.0, 1.0)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+@dataclass
+class Estimate:
+    """The current values of every unknown.
+
+    boresight_rpy : (S, 3) radians per scanner; lever_arm : (S, 3) metres per scanner;
+    nodes : per run, (K, 6) node corrections [theta (rad), d (m)], local ENU.
+    """
+
+    boresight_rpy: Array
+    lever_arm: Array
+    nodes: list[Array]
+
+    def copy(self) -> Estimate:
+        return Estimate(self.boresight_rpy.copy(), self.lever_arm.copy(),
+                        [n.copy() for n in self.nodes])
+
+
+def interpolate_nodes(nodes: Array, seg: NDArray[np.int64], alpha: Array) -> tuple[Array, Array]:
+    """theta (N, 3) and d (N, 3) at shots between nodes seg and seg + 1."""
+    v = nodes[seg] * (1.0 - alpha)[:, None] + nodes[seg + 1] * alpha[:, None]
+    return v[:, :3], v[:, 3:]
+
+
+def georeference_run(geom: RunGeometry, est: Estimate, index: NDArray[np.int64] | None = None
+                     ) -> Array:
+    """Local ENU points (N, 3) of a run (or of the shots ``index``) under an estimate."""
+    sl = slice(None) if index is None else index
+    R_bore = rpy_to_matrix(*est.boresight_rpy[geom.scanner])
+    x_body = geom.u[sl] @ R_bore.T + est.lever_arm[geom.scanner]
+    y = np.einsum("nij,nj->ni", geom.R_nav[sl], x_body)
+    theta, d = interpolate_nodes(est.nodes[geom.index], geom.seg[sl], geom.alpha[sl])
+    return geom.p_nav[sl] + d + rotate_vectors(theta, y)

@@ -1,0 +1,169 @@
+"""Plane patches: voxel cells of one run's points, a PCA plane per cell, kept when flat enough.
+
+The seed (RiPROCESS) works on quadtree cells; a mobile drive's facades are vertical, so graphcal
+uses a 3D voxel grid shared by all runs (the same cell of two runs holds the same piece of surface,
+which is what makes matching a join on the cell key). Everything is vectorised: one sort of the
+points by cell, per-cell sums with ``np.add.reduceat``, a batched ``eigh`` of the covariances.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from graphcal.config import PatchConfig
+
+Array = NDArray[np.float64]
+
+_KEY_BITS = 21  # 2**21 cells per axis: 2,097 km at 1 m cells; keys pack into one int64
+_KEY_OFFSET = 1 << (_KEY_BITS - 1)
+
+
+def cell_keys(p_local: Array, cell_size: float) -> NDArray[np.int64]:
+    """One int64 key per point: its voxel cell (ix, iy, iz) packed into 63 bits."""
+    ijk = np.floor(p_local / cell_size).astype(np.int64) + _KEY_OFFSET
+    return (ijk[:, 0] << (2 * _KEY_BITS)) | (ijk[:, 1] << _KEY_BITS) | ijk[:, 2]
+
+
+@dataclass
+class Patches:
+    """The plane patches of one run (M patches), local ENU metres.
+
+    Attributes
+    ----------
+    run : index of the run the patches come from.
+    key : (M,) int64 voxel cell key.
+    centroid : (M, 3) centre of gravity of the patch points.
+    normal : (M, 3) unit normal (smallest eigenvector), sign fixed so it points towards the
+        scanner's side is NOT assumed; consumers orient pairs themselves.
+    rms : (M,) RMS distance of the points from the plane, m.
+    size : (M,) extent of the patch (2 x sqrt of the largest eigenvalue), m.
+    flatness : (M,) sqrt(lambda_min / lambda_mid).
+    count : (M,) points in the patch.
+    t_min, t_max : (M,) time span of the points, GPS s of week.
+    sample : (M, S) indices into the run's point arrays of the points carried into the factors.
+    sample_mask : (M, S) which entries of ``sample`` are real (patches with fewer than S points).
+    """
+
+    run: int
+    key: NDArray[np.int64]
+    centroid: Array
+    normal: Array
+    rms: Array
+    size: Array
+    flatness: Array
+    count: NDArray[np.int64]
+    t_min: Array
+    t_max: Array
+    sample: NDArray[np.int64]
+    sample_mask: NDArray[np.bool_]
+
+    def __len__(self) -> int:
+        return len(self.key)
+
+
+def extract_patches(p_local: Array, t: Array, cfg: PatchConfig, run: int = 0) -> Patches:
+    """Plane patches of one run's points.
+
+    Parameters
+    ----------
+    p_local : (N, 3) float64 points, local ENU metres (georeferenced with the current estimate).
+    t : (N,) shot times, GPS seconds of week.
+    cfg : thresholds (cell size, minimum points, RMS, flatness, extent ratio, sample size).
+    run : index of the run, stored in the result.
+    """
+    p_local = np.asarray(p_local, np.float64)
+    keys = cell_keys(p_local, cfg.cell_size_m)
+    order = np.argsort(keys, kind="stable")
+    keys_sorted = keys[order]
+    starts = np.flatnonzero(np.r_[True, keys_sorted[1:] != keys_sorted[:-1]])
+    counts = np.diff(np.r_[starts, len(keys_sorted)])
+    enough = counts >= cfg.min_points
+    starts, counts = starts[enough], counts[enough]
+    if len(starts) == 0:
+        return _empty(run, cfg.sample_points)
+
+    # Centre each cell's points on the cell's first point before summing, for precision.
+    cell_of_sorted = np.repeat(np.arange(len(starts)), counts)
+    idx_sorted = _members(order, starts, counts)
+    p = p_local[idx_sorted]
+    anchor = p[starts_in_members(counts)]
+    q = p - anchor[cell_of_sorted]
+    seg = starts_in_members(counts)
+    s1 = np.add.reduceat(q, seg, axis=0)
+    s2 = np.add.reduceat(q[:, :, None] * q[:, None, :], seg, axis=0)
+    n = counts[:, None].astype(np.float64)
+    mean = s1 / n
+    cov = s2 / n[:, :, None] - mean[:, :, None] * mean[:, None, :]
+    evals, evecs = np.linalg.eigh(cov)
+    evals = np.maximum(evals, 0.0)
+    l0, l1, l2 = evals[:, 0], evals[:, 1], evals[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        flatness = np.sqrt(l0 / l1)
+        extent_ratio = np.sqrt(l1 / l2)
+    rms = np.sqrt(l0)
+    # A surface close to a cell face parallel to it is cut in two: each half's centroid is pulled
+    # into its cell along the normal, a bias of the very quantity the adjustment observes.
+    centroid = anchor + mean
+    dominant = np.argmax(np.abs(evecs[:, :, 0]), axis=1)
+    along = np.take_along_axis(centroid, dominant[:, None], 1)[:, 0] / cfg.cell_size_m
+    face_distance = np.minimum(along - np.floor(along), np.ceil(along) - along) * cfg.cell_size_m
+    axis_aligned = np.abs(np.take_along_axis(evecs[:, :, 0], dominant[:, None], 1)[:, 0]) > 0.8
+    keep = (
+        (~axis_aligned | (face_distance >= cfg.face_margin_m))
+        & (rms <= cfg.max_rms_m)
+        & (flatness <= cfg.max_flatness)
+        & (extent_ratio >= cfg.min_extent_ratio)
+        & np.isfinite(flatness)
+    )
+    t_sorted = np.asarray(t, np.float64)[idx_sorted]
+    t_min = np.minimum.reduceat(t_sorted, seg)
+    t_max = np.maximum.reduceat(t_sorted, seg)
+
+    S = cfg.sample_points
+    j = np.arange(S)[None, :]
+    c = counts[:, None]
+    offset = np.where(c >= S, (j * c) // S, j)
+    mask = j < c
+    pos = seg[:, None] + np.minimum(offset, c - 1)
+    sample = idx_sorted[pos]
+
+    sel = np.flatnonzero(keep)
+    return Patches(
+        run=run,
+        key=keys_sorted[starts][sel],
+        centroid=centroid[sel],
+        normal=evecs[sel, :, 0],
+        rms=rms[sel],
+        size=2.0 * np.sqrt(l2[sel]),
+        flatness=flatness[sel],
+        count=counts[sel].astype(np.int64),
+        t_min=t_min[sel],
+        t_max=t_max[sel],
+        sample=sample[sel],
+        sample_mask=np.broadcast_to(mask, sample.shape)[sel].copy(),
+    )
+
+
+def starts_in_members(counts: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Start offset of each cell within the concatenated members of the kept cells."""
+    return np.r_[0, np.cumsum(counts)[:-1]].astype(np.int64)
+
+
+def _members(order: NDArray[np.int64], starts: NDArray[np.int64],
+             counts: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Point indices of the kept cells, cell after cell (vectorised ragged gather)."""
+    total = int(counts.sum())
+    cell_start_in_members = starts_in_members(counts)
+    within = np.arange(total) - np.repeat(cell_start_in_members, counts)
+    return order[np.repeat(starts, counts) + within]
+
+
+def _empty(run: int, S: int) -> Patches:
+    z = np.zeros((0, 3))
+    e = np.zeros(0)
+    return Patches(run, np.zeros(0, np.int64), z, z.copy(), e, e.copy(), e.copy(),
+                   np.zeros(0, np.int64), e.copy(), e.copy(), np.zeros((0, S), np.int64),
+                   np.zeros((0, S), bool))

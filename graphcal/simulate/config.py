@@ -1,0 +1,207 @@
+"""The simulation config: one pydantic model per part of the simulated survey, all with defaults.
+
+An empty TOML file is a valid simulation config (the defaults are the demo). Unknown keys and bad
+values are a :class:`~graphcal.errors.ConfigError` that names the key.
+
+Street frame (used throughout graphcal.simulate): u along the street towards ``street_azimuth_deg``
+(clockwise from true north), v to the left of +u, z up; its origin is the site origin at the
+centre of the street. "forward" runs drive towards +u, "reverse" runs towards -u; the "left" side
+of the street is +v (the left of a forward run).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from graphcal.errors import ConfigError
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+Range = list[float]
+
+
+def _check_range(value: Range, name: str) -> None:
+    if len(value) != 2 or value[0] > value[1]:
+        raise ValueError(f"{name} must be [min, max] with min <= max")
+
+
+class SiteConfig(_Section):
+    lat_deg: float = Field(48.6633, ge=-84, le=84, description="Latitude of the site origin (street centre), deg")
+    lon_deg: float = Field(15.6567, ge=-180, le=180, description="Longitude of the site origin, deg")
+    height_m: float = Field(355.0, description="Ellipsoidal height of the road at the site origin, m")
+    street_azimuth_deg: float = Field(78.0, description="Azimuth of the street axis +u, deg clockwise from true north")
+    crs: str | None = Field(None, description="CRS of the exported points; default: the WGS84 UTM zone of the site")
+
+
+class WorldConfig(_Section):
+    street_length_m: float = Field(180.0, gt=10, description="Length of the built-up street, m")
+    building_sides: Literal["left", "right", "both"] = Field("left", description="Street side(s) with buildings (left = +v, the left of a forward run)")
+    setback_m: Range = Field([9.0, 14.0], description="Distance street axis -> facade, [min, max] m")
+    building_width_m: Range = Field([10.0, 24.0], description="Facade width along the street, [min, max] m")
+    building_depth_m: Range = Field([8.0, 14.0], description="Building depth across the street, [min, max] m")
+    building_gap_m: Range = Field([1.0, 8.0], description="Gap between neighbouring buildings, [min, max] m")
+    eave_height_m: Range = Field([6.0, 14.0], description="Wall height above the ground, [min, max] m")
+    roof_pitch_deg: Range = Field([25.0, 45.0], description="Pitch of gable roofs, [min, max] deg")
+    roof_types: list[Literal["flat", "gable_parallel", "gable_perpendicular"]] = Field(
+        ["flat", "gable_parallel", "gable_perpendicular"], min_length=1,
+        description="Roof types drawn at random: flat, gable with the ridge along or across the street")
+    turned_fraction: float = Field(0.35, ge=0, le=1, description="Fraction of buildings turned in plan")
+    max_turn_deg: float = Field(15.0, ge=0, le=45, description="Largest turn of a building in plan, deg")
+    cross_slope: float = Field(0.02, ge=-0.2, le=0.2, description="Ground slope across the street (dz/dv)")
+    grade: float = Field(0.01, ge=-0.2, le=0.2, description="Ground slope along the street (dz/du)")
+    trees_per_100m: float = Field(6.0, ge=0, description="Trees per 100 m and side with buildings")
+    cars_per_100m: float = Field(5.0, ge=0, description="Parked cars per 100 m and side with buildings")
+    poles_per_100m: float = Field(4.0, ge=0, description="Poles per 100 m and side with buildings")
+    sidewalk_offset_m: float = Field(6.0, gt=0, description="Distance street axis -> trees and poles, m")
+    parking_offset_m: float = Field(4.3, gt=0, description="Distance street axis -> parked car centres, m")
+
+    @model_validator(mode="after")
+    def _ranges(self) -> WorldConfig:
+        for name in ("setback_m", "building_width_m", "building_depth_m", "building_gap_m",
+                     "eave_height_m", "roof_pitch_deg"):
+            _check_range(getattr(self, name), name)
+        if self.setback_m[0] < self.sidewalk_offset_m + 1.0:
+            raise ValueError("setback_m must start at least 1 m beyond sidewalk_offset_m")
+        return self
+
+
+class DriveConfig(_Section):
+    speed_mps: float = Field(10.0, gt=0, le=40, description="Speed along the street during the runs, m/s")
+    turn_speed_mps: float = Field(4.0, gt=0, le=20, description="Speed in the U-turns, m/s")
+    lane_offset_m: float = Field(1.75, ge=0, description="Distance street axis -> lane centre (right-hand traffic), m")
+    uturn_radius_m: float = Field(7.0, gt=2, description="Radius of the U-turns beyond the street ends, m")
+    lead_m: float = Field(25.0, ge=5, description="Straight drive before and after the built-up street, m")
+    imu_height_m: float = Field(2.0, gt=0, description="Height of the IMU above the road, m")
+    rate_hz: float = Field(200.0, gt=0, description="Trajectory sample rate, Hz")
+    start_time_s: float = Field(388800.0, ge=0, lt=604800, description="Trajectory start, GPS seconds of the week")
+    gps_week: int = Field(2300, ge=0, description="GPS week of the survey")
+    suspension_deg: list[float] = Field([0.15, 0.10], min_length=2, max_length=2, description="Amplitude of the suspension's roll and pitch motion, deg")
+    wander_angle_deg: float = Field(0.0, description="Wander angle at the site origin, deg; non-zero follows a wander-azimuth mechanisation")
+
+
+class WeakGnssSegment(_Section):
+    run: int = Field(..., ge=1, description="Run (1-based) the weak segment lies in")
+    start_fraction: float = Field(0.3, ge=0, le=1, description="Start of the segment as a fraction of the run's time span")
+    end_fraction: float = Field(0.7, ge=0, le=1, description="End of the segment as a fraction of the run's time span")
+    ramp_s: float = Field(4.0, ge=0, description="Time over which the sigma ramps up and back down (inside the segment), s")
+    position_sigma_m: list[float] = Field([0.2, 0.2, 0.3], min_length=3, max_length=3, description="North/east/down position sigma on the plateau, m")
+    attitude_sigma_deg: list[float] = Field([0.01, 0.01, 0.03], min_length=3, max_length=3, description="Roll/pitch/heading sigma on the plateau, deg")
+
+    @model_validator(mode="after")
+    def _window(self) -> WeakGnssSegment:
+        if self.end_fraction <= self.start_fraction:
+            raise ValueError("end_fraction must be larger than start_fraction")
+        return self
+
+
+class NavigationConfig(_Section):
+    position_sigma_m: list[float] = Field([0.02, 0.02, 0.03], min_length=3, max_length=3, description="North/east/down position error sigma (good GNSS), m")
+    attitude_sigma_deg: list[float] = Field([0.005, 0.005, 0.015], min_length=3, max_length=3, description="Roll/pitch/heading error sigma (good GNSS), deg")
+    correlation_time_s: float = Field(15.0, gt=0, description="Correlation time of the first-order Gauss-Markov errors, s")
+    smrmsg_rate_hz: float = Field(1.0, gt=0, description="Rate of the smrmsg accuracy records, Hz")
+    weak_gnss: list[WeakGnssSegment] = Field([], description="Weak-GNSS (urban canyon) segments")
+
+
+class ScannerSimConfig(_Section):
+    name: str = Field("VZ-400", min_length=1, description="Scanner name in the project file")
+    lever_arm_m: list[float] = Field([0.209, -0.008, -0.204], min_length=3, max_length=3, description="IMU origin to scanner origin, body frame, m (true and nominal)")
+    rotation: list[list[float]] = Field([[1, 0, 0], [0, -1, 0], [0, 0, -1]], description="Nominal rotation C scanner -> body")
+    true_boresight_rpy_deg: list[float] = Field([0.05, -0.03, 0.12], min_length=3, max_length=3, description="True boresight roll, pitch, yaw, deg")
+    nominal_boresight_rpy_deg: list[float] = Field([0.0, 0.0, 0.0], min_length=3, max_length=3, description="Boresight the exported points are georeferenced with, deg")
+    line_rate_hz: float = Field(100.0, gt=0, description="Scan lines per second")
+    angular_step_deg: float = Field(0.4, gt=0, le=10, description="Line angle between consecutive shots, deg")
+    pulse_rate_hz: float = Field(300_000.0, gt=0, description="Laser pulse repetition rate; shots of a line are 1/pulse_rate apart")
+    line_angle_min_deg: float = Field(-40.0, ge=-90, le=90, description="Lowest line angle (elevation above the SOCS x-y plane), deg")
+    line_angle_max_deg: float = Field(60.0, ge=-90, le=90, description="Highest line angle, deg")
+    range_noise_m: float = Field(0.005, ge=0, description="Gaussian range noise along the beam (1 sigma), m")
+    min_range_m: float = Field(1.5, ge=0, description="Shortest range measured, m")
+    max_range_m: float = Field(250.0, gt=0, description="Longest range measured, m")
+
+    @model_validator(mode="after")
+    def _scan(self) -> ScannerSimConfig:
+        if self.line_angle_max_deg <= self.line_angle_min_deg:
+            raise ValueError("line_angle_max_deg must be larger than line_angle_min_deg")
+        shots = int((self.line_angle_max_deg - self.line_angle_min_deg) / self.angular_step_deg) + 1
+        if shots / self.pulse_rate_hz > 1.0 / self.line_rate_hz:
+            raise ValueError(f"a line of {shots} shots at pulse_rate_hz does not fit into one "
+                             "line period; raise pulse_rate_hz or angular_step_deg, or lower "
+                             "line_rate_hz")
+        return self
+
+
+class RunConfig(_Section):
+    direction: Literal["forward", "reverse"] = Field(..., description="forward: towards street_azimuth_deg; reverse: the opposite way")
+    frame_angle_deg: float = Field(..., ge=0, lt=360, description="Frame angle of the 2D line scan: 90 looks left, 270 right, 60 left-forward")
+
+
+def _default_runs() -> list[RunConfig]:
+    return [RunConfig(direction=d, frame_angle_deg=a) for d, a in
+            (("forward", 90), ("reverse", 270), ("forward", 60), ("reverse", 240),
+             ("forward", 120), ("reverse", 300))]
+
+
+class OutputSimConfig(_Section):
+    laz: bool = Field(False, description="Write LAZ instead of LAS")
+    scanner_frame: bool = Field(False, description="Also write each run in the scanner frame (run_<k>_socs.las)")
+    intensity: bool = Field(True, description="Write an intensity from reflectance, incidence and range")
+    scale_m: float = Field(0.001, gt=0, le=0.01, description="LAS coordinate scale, m")
+
+
+class SimulationConfig(_Section):
+    """Root of the simulation config (the sections of a simulation TOML file)."""
+
+    seed: int = Field(1, ge=0, description="Seed of the world, the navigation errors and the range noise")
+    site: SiteConfig = Field(default_factory=SiteConfig, description="Where the street is")
+    world: WorldConfig = Field(default_factory=WorldConfig, description="Buildings, ground and clutter")
+    drive: DriveConfig = Field(default_factory=DriveConfig, description="The true trajectory")
+    navigation: NavigationConfig = Field(default_factory=NavigationConfig, description="Errors of the navigation solution")
+    scanner: ScannerSimConfig = Field(default_factory=ScannerSimConfig, description="The VZ-400 in 2D line mode")
+    runs: list[RunConfig] = Field(default_factory=_default_runs, min_length=1, description="Runs in driving order")
+    output: OutputSimConfig = Field(default_factory=OutputSimConfig, description="Output files")
+
+    @model_validator(mode="after")
+    def _weak_runs(self) -> SimulationConfig:
+        for seg in self.navigation.weak_gnss:
+            if seg.run > len(self.runs):
+                raise ValueError(f"navigation.weak_gnss: run {seg.run} does not exist "
+                                 f"({len(self.runs)} runs)")
+        return self
+
+
+def _format_error(source: str, exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    key = ".".join(str(x) for x in err["loc"]) or "(root)"
+    if err["type"] == "extra_forbidden":
+        return f"{source}: unknown key '{key}'; remove it or check its spelling"
+    if err["type"] == "missing":
+        return f"{source}: missing key '{key}'"
+    return f"{source}: key '{key}': {err['msg']}"
+
+
+def parse_simulation_config(data: dict, *, source: str = "simulation config") -> SimulationConfig:
+    """Validate a simulation config dictionary, raising ConfigError naming the key."""
+    try:
+        return SimulationConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_error(source, exc)) from None
+
+
+def load_simulation_config(path: str | Path) -> SimulationConfig:
+    """Read and validate a simulation TOML file (every key has a default: an empty file works)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: simulation config not found")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text (UTF-8) TOML file") from None
+    return parse_simulation_config(data, source=str(path))
