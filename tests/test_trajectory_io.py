@@ -12,7 +12,7 @@ from graphcal.errors import ConfigError, GeoreferenceError, InputError
 from graphcal.geodesy import LocalFrame, R_ecef_ned
 from graphcal.io.csv_trajectory import read_csv_trajectory, read_trajectory
 from graphcal.io.sbet import read_sbet, read_smrmsg, write_sbet, write_smrmsg
-from graphcal.rotations import rpy_to_matrix
+from graphcal.rotations import matrix_to_quaternion, rpy_to_matrix
 from graphcal.trajectory import TrajectoryAccuracy
 
 REAL = Path("/work/shared/data/real")
@@ -184,10 +184,8 @@ def test_csv_geodetic_rph_in_degrees_with_wander(tmp_path: Path) -> None:
 
 def test_csv_quaternion_ned_matches_angles(tmp_path: Path) -> None:
     rpy = np.radians([3.0, -2.0, 120.0])
-    from graphcal.rotations import matrix_to_quaternion
-
     q = matrix_to_quaternion(rpy_to_matrix(*rpy))
-    rows = [f"{i},52.0,21.0,100.0,{q[0]!r},{q[1]!r},{q[2]!r},{q[3]!r}" for i in range(3)]
+    rows = [f"{i},52.0,21.0,100.0," + ",".join(repr(float(c)) for c in q) for i in range(3)]
     path = _write_csv(tmp_path / "q.csv", "time,lat,lon,height,qw,qx,qy,qz", rows)
     cfg = CsvTrajectoryConfig(attitude="quaternion_ned", attitude_columns=["qw", "qx", "qy", "qz"])
     traj = read_csv_trajectory(path, cfg)
@@ -214,7 +212,7 @@ def test_csv_non_increasing_time_names_the_record(tmp_path: Path) -> None:
     rows = list(GOOD_ROWS)
     rows[3] = rows[3].replace("100.03", "100.01", 1)
     path = _write_csv(tmp_path / "back.csv", "time,lat,lon,height,roll,pitch,heading", rows)
-    with pytest.raises(InputError, match=r"back\.csv.*record 3 \(line 5\)"):
+    with pytest.raises(InputError, match=r"back\.csv.*record 3 \(line 5"):
         read_csv_trajectory(path, CsvTrajectoryConfig())
 
 

@@ -1,0 +1,126 @@
+"""The direct georeferencing equation: round trips, agreement with the ECEF form, boresight
+convention, coverage checks and interpolation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from graphcal.errors import GeoreferenceError
+from graphcal.geodesy import R_ecef_ned, LocalFrame, geodetic_to_ecef
+from graphcal.georeference import Mounting, georeference, ungeoreference
+from graphcal.rotations import rot_z, rpy_to_matrix, so3_exp
+from graphcal.trajectory import LocalTrajectory, Trajectory
+
+LAT0, LON0, H0 = np.radians(48.1), np.radians(11.5), 520.0
+C_VZ = np.diag([1.0, -1.0, -1.0])
+
+
+def drive_1km(rate_hz: float = 100.0, duration_s: float = 100.0) -> tuple[Trajectory, LocalFrame]:
+    """A 1 km drive north-east at 10 m/s with swaying attitude, geodetic as an SBET holds it."""
+    t = 300_000.0 + np.arange(0.0, duration_s + 1e-9, 1.0 / rate_hz)
+    s = t - t[0]
+    frame = LocalFrame(LAT0, LON0, H0)
+    p_local = np.column_stack([7.07 * s + 0.5 * np.sin(0.2 * s), 7.07 * s,
+                               0.02 * s + 0.1 * np.sin(0.5 * s)])
+    lat, lon, h = frame.local_to_geodetic(p_local)
+    traj = Trajectory(
+        time=t, lat=lat, lon=lon, height=h,
+        roll=np.radians(2.0 * np.sin(0.7 * s)), pitch=np.radians(1.0 + np.cos(0.3 * s)),
+        heading=np.radians(45.0 + 3.0 * np.sin(0.1 * s)), source="synthetic",
+    )
+    return traj, frame
+
+
+@pytest.fixture(scope="module")
+def scene():
+    traj, frame = drive_1km()
+    mounting = Mounting.from_degrees([0.21, -0.01, -0.35], C_VZ, [0.12, -0.08, 0.31])
+    return traj, frame, traj.in_frame(frame), mounting
+
+
+def _scanner_points(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-50.0, 50.0, (n, 3))
+
+
+def test_round_trip_is_exact(scene) -> None:
+    _, _, local, mounting = scene
+    rng = np.random.default_rng(1)
+    t = rng.uniform(local.time[0], local.time[-1], 20_000)
+    x_s = _scanner_points(len(t))
+    p_local = georeference(x_s, t, local, mounting)
+    back = ungeoreference(p_local, t, local, mounting)
+    assert np.abs(back - x_s).max() < 1e-4
+    assert np.linalg.norm(p_local[:, :2], axis=1).max() > 900.0  # the drive is really 1 km long
+
+
+def test_local_equation_equals_the_ecef_equation(scene) -> None:
+    """x_e = p_e + R_ne R_bn (R_bs x_s + a), evaluated independently at the trajectory epochs."""
+    traj, frame, local, mounting = scene
+    idx = np.arange(0, len(traj), 7)
+    t = traj.time[idx]
+    x_s = _scanner_points(len(idx), seed=2)
+
+    R_bs = rpy_to_matrix(*np.radians([0.12, -0.08, 0.31])) @ C_VZ
+    x_b = x_s @ R_bs.T + np.array([0.21, -0.01, -0.35])
+    R_bn = rpy_to_matrix(traj.roll[idx], traj.pitch[idx], traj.heading[idx])
+    R_ne = R_ecef_ned(traj.lat[idx], traj.lon[idx])
+    p_e = geodetic_to_ecef(traj.lat[idx], traj.lon[idx], traj.height[idx])
+    x_e = p_e + np.einsum("nij,njk,nk->ni", R_ne, R_bn, x_b)
+
+    got = frame.local_to_ecef(georeference(x_s, t, local, mounting))
+    assert np.abs(got - x_e).max() < 1e-4
+
+
+def test_pure_yaw_boresight_turns_about_body_z() -> None:
+    x_s = np.array([[10.0, 0.0, 0.0], [3.0, 4.0, -2.0]])
+    yawed = Mounting.from_degrees([0, 0, 0], np.eye(3), [0.0, 0.0, 90.0])
+    np.testing.assert_allclose(yawed.scanner_to_body(x_s), [[0.0, 10.0, 0.0], [-4.0, 3.0, -2.0]],
+                               atol=1e-12)
+    small = Mounting.from_degrees([0, 0, 0], C_VZ, [0.0, 0.0, 0.5])
+    nominal = Mounting.from_degrees([0, 0, 0], C_VZ, [0.0, 0.0, 0.0])
+    x_b0, x_b = nominal.scanner_to_body(x_s), small.scanner_to_body(x_s)
+    np.testing.assert_allclose(x_b, x_b0 @ rot_z(np.radians(0.5)).T, atol=1e-12)
+    np.testing.assert_allclose(x_b[:, 2], x_b0[:, 2], atol=1e-12)  # z untouched
+
+
+def test_pure_yaw_boresight_through_georeferencing() -> None:
+    """Level vehicle heading north: body y is east, so a 90 deg yaw puts a forward point east."""
+    t = np.array([0.0, 1.0, 2.0])
+    p = np.zeros((3, 3))
+    R_local_ned = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    local = LocalTrajectory(t, p, np.repeat(R_local_ned[None], 3, axis=0))
+    mounting = Mounting.from_degrees([0, 0, 0], np.eye(3), [0.0, 0.0, 90.0])
+    out = georeference(np.array([[10.0, 0.0, 0.0]]), np.array([1.0]), local, mounting)
+    np.testing.assert_allclose(out, [[10.0, 0.0, 0.0]], atol=1e-12)  # 10 m east
+
+
+@pytest.mark.parametrize("where", ["before", "after", "gap"])
+def test_shots_outside_the_trajectory_are_refused(scene, where: str) -> None:
+    traj, frame, local, mounting = scene
+    x_s = _scanner_points(3)
+    if where == "gap":
+        keep = np.ones(len(traj), bool)
+        keep[4000:4100] = False  # a 1 s dropout in a 100 Hz trajectory
+        local = traj.select(keep).in_frame(frame)
+        t = np.array([traj.time[10], traj.time[4050], traj.time[5000]])
+    else:
+        edge = local.time[0] - 0.01 if where == "before" else local.time[-1] + 0.01
+        t = np.array([local.time[10], local.time[20], edge])
+    with pytest.raises(GeoreferenceError, match="gap" if where == "gap" else "outside"):
+        georeference(x_s, t, local, mounting, source="run_1.las")
+    with pytest.raises(GeoreferenceError, match="run_1.las"):
+        ungeoreference(x_s, t, local, mounting, source="run_1.las")
+
+
+def test_slerp_at_the_midpoint() -> None:
+    R0 = rpy_to_matrix(0.3, -0.2, 1.1)
+    omega = np.array([0.2, -0.1, 0.4])
+    R1 = R0 @ so3_exp(omega)
+    local = LocalTrajectory(np.array([10.0, 11.0]), np.array([[0.0, 0.0, 0.0], [2.0, -4.0, 6.0]]),
+                            np.stack([R0, R1]))
+    p, R = local.interpolate(np.array([10.5, 10.25]))
+    np.testing.assert_allclose(p, [[1.0, -2.0, 3.0], [0.5, -1.0, 1.5]], atol=1e-12)
+    np.testing.assert_allclose(R[0], R0 @ so3_exp(omega / 2), atol=1e-12)
+    np.testing.assert_allclose(R[1], R0 @ so3_exp(omega / 4), atol=1e-12)
