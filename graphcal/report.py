@@ -263,7 +263,7 @@ def _num(value: Any, fmt: str, missing: str = "-") -> str:
 
 
 def format_duration(seconds: float | None) -> str:
-    """A duration the way the seed's protocol writes it: "8 secs, 79 msec" (with minutes when long)."""
+    """A duration as the seed's protocol writes it: "8 secs, 79 msec" (minutes first when long)."""
     if seconds is None or not math.isfinite(seconds) or seconds < 0:
         return "-"
     total_ms = int(round(seconds * 1000.0))
@@ -395,10 +395,11 @@ def protocol_from_json(data: Mapping[str, Any]) -> str:
         lines += _table(("Name", "Roll", "Pitch", "Yaw"), summary, "lrrr")
 
     for name, s in scanners.items():
-        state = "estimated" if s.get("estimated", True) else "held (not estimated)"
+        state = "estimated" if s.get("estimated", True) else "held, not estimated"
         lines += ["", f"Scanner {name} ({state})"]
         lines += _table(
-            ("Angle", "Value [deg]", "1-sigma [deg]", "Nominal [deg]", "Prior [deg]", "Observability"),
+            ("Angle", "Value [deg]", "1-sigma [deg]", "Nominal [deg]", "Prior [deg]",
+             "Observability"),  # fmt: skip
             _scanner_rows(s),
             "lrrrrl",
         )
@@ -427,7 +428,8 @@ def protocol_from_json(data: Mapping[str, Any]) -> str:
 
     timings = data.get("timings_s") or {}
     if timings:
-        lines += ["", "Timings [s]", *_kv([(str(k), _num(_f(v), "{:.2f}")) for k, v in timings.items()])]
+        rows = [(str(k), _num(_f(v), "{:.2f}")) for k, v in timings.items()]
+        lines += ["", "Timings [s]", *_kv(rows)]
 
     corrections = data.get("corrections") or []
     if corrections:
@@ -455,6 +457,7 @@ def protocol_text(result: CalibrationResult) -> str:
 
 def render_protocol(result: CalibrationResult | Mapping[str, Any], console: Any) -> None:
     """Print the protocol to a rich Console with tables (the terminal twin of protocol.txt)."""
+    from rich.markup import escape
     from rich.table import Table
 
     data = result_json(result) if isinstance(result, CalibrationResult) else result
@@ -465,7 +468,7 @@ def render_protocol(result: CalibrationResult | Mapping[str, Any], console: Any)
         table.add_column(style="bold")
         table.add_column()
         for label, value in rows:
-            table.add_row(label, value)
+            table.add_row(escape(label), escape(value))
         return table
 
     console.print(kv_table("Adjustment protocol", _header_rows(data)))
@@ -475,22 +478,23 @@ def render_protocol(result: CalibrationResult | Mapping[str, Any], console: Any)
     console.print(kv_table("Calculation results", _results_rows(data)))
     for name, s in (data.get("scanners") or {}).items():
         state = "estimated" if s.get("estimated", True) else "held"
-        table = Table(title=f"Scanner {name} ({state})", title_justify="left")
+        table = Table(title=escape(f"Scanner {name} ({state})"), title_justify="left")
         for column in ("Angle", "Value [deg]", "1-sigma [deg]", "Nominal [deg]", "Prior [deg]"):
-            table.add_column(column, justify="left" if column == "Angle" else "right")
+            table.add_column(escape(column), justify="left" if column == "Angle" else "right")
         table.add_column("Observability")
         for row in _scanner_rows(s):
             color = colors.get(row[-1], "white")
-            table.add_row(*row[:-1], f"[{color}]{row[-1]}[/{color}]")
+            table.add_row(*row[:-1], f"[{color}]{escape(row[-1])}[/{color}]")
         console.print(table)
-        console.print(f"  Lever arm [m]: {_vector(s.get('lever_arm_m'), '{:+.4f}')}", highlight=False)
+        lever = _vector(s.get("lever_arm_m"), "{:+.4f}")
+        console.print(escape(f"  Lever arm [m]: {lever}"), highlight=False)
         obs = s.get("observability") or {}
         for angle in ANGLES:
             note = (obs.get(angle) or {}).get("note")
             if note:
-                console.print(f"  [dim]{angle}: {note}[/dim]", highlight=False)
+                console.print(f"  [dim]{escape(f'{angle}: {note}')}[/dim]", highlight=False)
     for warning in data.get("warnings") or []:
-        console.print(f"[yellow]warning:[/yellow] {warning}", highlight=False)
+        console.print(f"[yellow]warning:[/yellow] {escape(str(warning))}", highlight=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -498,7 +502,9 @@ def render_protocol(result: CalibrationResult | Mapping[str, Any], console: Any)
 # --------------------------------------------------------------------------------------------
 
 
-def _bin_edges_m(before: NDArray[np.float64], after: NDArray[np.float64], bins: int) -> NDArray[np.float64]:
+def _bin_edges_m(
+    before: NDArray[np.float64], after: NDArray[np.float64], bins: int
+) -> NDArray[np.float64]:
     both = np.abs(np.concatenate([before, after]))
     half = float(np.quantile(both, 0.99)) if both.size else 0.0
     return np.linspace(-(half or 0.01), half or 0.01, bins + 1)
@@ -566,7 +572,10 @@ def plot_residuals(result: CalibrationResult, path: str | os.PathLike[str], bins
             polar.scatter(azimuth[keep], inclination[keep], s=6, alpha=0.6, color="#0072B2")
     polar.set_rlim(0.0, 90.0)
     polar.set_rticks([30.0, 60.0, 90.0])
-    polar.set_title(f"Orientation of the observations (n={azimuth.size}); radius: inclination [deg]")
+    polar.set_title(
+        f"Orientation of the observations (n={azimuth.size})\n"
+        "radius: inclination of the normal [deg]"
+    )
 
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")

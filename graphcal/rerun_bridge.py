@@ -413,7 +413,7 @@ def log_correspondences(
     residuals_m: ArrayLike,
     scale_m: float = DEFAULT_RESIDUAL_SCALE_M,
 ) -> None:
-    """Log correspondences as segments between the two centroids, coloured by \\|residual\\|, static.
+    """Log correspondences as centroid-to-centroid segments coloured by \\|residual\\|, static.
 
     The colour scale is fixed ([0, scale_m] on viridis) so before and after compare; each segment
     also carries its residual as the per-instance value ``residual_m``.
@@ -596,8 +596,10 @@ class Recorder:
         *,
         path: Path | None = None,
         tmp_path: Path | None = None,
+        target: str = "",
     ) -> None:
         self._rec = rec
+        self._target = target or (str(path) if path is not None else "the rerun viewer")
         self.path = path
         self._tmp_path = tmp_path
         self._axes_logged = False
@@ -610,7 +612,9 @@ class Recorder:
         return cls(None)
 
     @classmethod
-    def to_file(cls, path: str | os.PathLike[str], application_id: str = APPLICATION_ID) -> Recorder:
+    def to_file(
+        cls, path: str | os.PathLike[str], application_id: str = APPLICATION_ID
+    ) -> Recorder:
         """Record to an .rrd file: written to a temporary name beside it, renamed on close()."""
         path = Path(path)
         try:
@@ -619,7 +623,9 @@ class Recorder:
                 prefix=f".{path.name}.", suffix=".part", dir=path.parent
             )
         except OSError as exc:
-            raise OutputError(f"{path}: cannot create the rerun recording ({exc.strerror})") from None
+            raise OutputError(
+                f"{path}: cannot create the rerun recording ({exc.strerror})"
+            ) from None
         os.close(fd)
         tmp = Path(tmp_name)
         rec = _new_stream(application_id)
@@ -633,7 +639,7 @@ class Recorder:
         """Spawn a rerun viewer (``--rerun-spawn``) and stream to it."""
         rec = _new_stream(application_id)
         rec.spawn(port=port, connect=True, memory_limit=memory_limit)
-        return cls(rec)
+        return cls(rec, target=f"the spawned rerun viewer (port {port})")
 
     @classmethod
     def connect(cls, url: str | None = None, application_id: str = APPLICATION_ID) -> Recorder:
@@ -651,7 +657,7 @@ class Recorder:
             )
         rec = _new_stream(application_id)
         rec.connect_grpc(url)
-        return cls(rec)
+        return cls(rec, target=f"the rerun viewer at {url}")
 
     # lifecycle --------------------------------------------------------------------------------
 
@@ -665,17 +671,33 @@ class Recorder:
         """The underlying recording stream (None when disabled)."""
         return self._rec
 
-    def close(self) -> None:
-        """Finalise the recording; a file recording is renamed onto its path. Idempotent."""
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Finalise the recording; a file recording is renamed onto its path. Idempotent.
+
+        Raises
+        ------
+        OutputError
+            The data could not be delivered (a viewer that is unreachable, a full disk); a file
+            recording then leaves no .rrd behind.
+        """
         rec, self._rec = self._rec, None
         if rec is None:
             return
+        failure: str | None = None
         try:
-            rec.flush()
-            rec.disconnect()
+            try:
+                rec.flush(timeout_sec=timeout_s)
+            except RuntimeError as exc:
+                failure = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            rec.disconnect()  # finalises a file sink (footer) and closes connections
         except BaseException:
             self._discard()
             raise
+        if failure is not None:
+            self._discard()
+            raise OutputError(
+                f"rerun: could not deliver the recording to {self._target} ({failure})"
+            )
         if self._tmp_path is not None and self.path is not None:
             os.replace(self._tmp_path, self.path)
             self._tmp_path = None
