@@ -156,7 +156,8 @@ def test_write_like_keeps_evlrs_and_extra_dims_of_las14(tmp_path: Path, drive: d
     las.add_extra_dim(laspy.ExtraBytesParams(name="range_m", type=np.float32))
     las.range_m = np.linspace(1, 50, len(las.points)).astype(np.float32)
     las.classification = np.full(len(las.points), 2, np.uint8)
-    las.header.evlrs = laspy.vlrs.vlrlist.VLRList([laspy.VLR("graphcal", 42, "test evlr", b"payload" * 10)])
+    evlr = laspy.VLR("graphcal", 42, "test evlr", b"payload" * 10)
+    las.header.evlrs = laspy.vlrs.vlrlist.VLRList([evlr])
     template = tmp_path / "template.laz"
     las.write(template)
     before = _sha256(template)

@@ -1,4 +1,4 @@
-"""Trajectory readers: SBET/smrmsg (leeward sample, round trips, corrupt files) and CSV (leo_vlp16)."""
+"""Trajectory readers: SBET/smrmsg (leeward, round trips, corrupt files) and CSV (leo_vlp16)."""
 
 from __future__ import annotations
 

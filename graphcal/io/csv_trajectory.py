@@ -1,14 +1,14 @@
-"""CSV trajectories (one epoch a line, a header line naming the columns), and the trajectory dispatch.
+"""CSV trajectories (a header line naming the columns, one epoch a line) and the format dispatch.
 
 What the columns mean is set by :class:`~graphcal.config.CsvTrajectoryConfig`:
 
 - time: ``time_column * time_scale + time_offset_s`` must give GPS seconds of week.
 - positions: ``geodetic`` (lat, lon in ``angle_unit``, ellipsoidal height in m) or ``ecef``
-  (x, y, z in m). ``local`` is refused: a CSV reader has no project origin to anchor it.
+  (x, y, z in m). ``local`` is refused: the reader has no project origin to anchor it.
 - attitude: ``rph_ned`` (roll, pitch, heading of body -> NED, ``R_ned_body = Rz(h) Ry(p) Rx(r)``;
   with ``wander_column`` the heading is the platform heading and true heading = heading - wander),
-  ``rpy_ecef`` (``R_ecef_body = Rz(yaw) Ry(pitch) Rx(roll)``, angles of the body-to-ECEF rotation, not
-  local-level angles), ``quaternion_ned`` / ``quaternion_ecef`` (w, x, y, z of body -> NED / ECEF).
+  ``rpy_ecef`` (``R_ecef_body = Rz(yaw) Ry(pitch) Rx(roll)``, angles of the body-to-ECEF
+  rotation, not local-level angles), ``quaternion_ned`` / ``quaternion_ecef`` (w, x, y, z of body -> NED / ECEF).
 
 Everything becomes a :class:`~graphcal.trajectory.Trajectory` (geodetic radians, ellipsoidal
 height, roll/pitch/true heading of body -> NED at each epoch's own position). Velocities,

@@ -74,7 +74,8 @@ class PointCloud:
 
 def _open_reader(path: Path) -> laspy.LasReader:
     if not path.is_file():
-        raise InputError(f"{path}: point file not found; check the scanner's runs in the project file")
+        raise InputError(f"{path}: point file not found; check the scanner's runs in the "
+                         "project file")
     try:
         return laspy.open(path)
     except (laspy.LaspyException, OSError, ValueError, EOFError) as exc:
@@ -235,7 +236,8 @@ def _offsets_for(xyz: Array, scales: Array, *, out: Path) -> Array:
     offsets = np.floor(lo / step) * step
     if np.any((hi - offsets) / scales > _INT32.max):
         offsets = np.round((lo + hi) / 2.0 / scales) * scales  # centred: the widest span possible
-        if np.any((hi - offsets) / scales > _INT32.max) or np.any((lo - offsets) / scales < _INT32.min):
+        span = np.maximum(hi - offsets, offsets - lo) / scales
+        if np.any(span > _INT32.max):
             raise OutputError(f"{out}: coordinates span {hi - lo} m, too wide for the scale "
                               f"{scales} in a LAS file; use a coarser scale")
     return offsets
