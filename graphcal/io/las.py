@@ -82,6 +82,12 @@ def _open_reader(path: Path) -> laspy.LasReader:
         raise InputError(f"{path}: not a readable LAS/LAZ file ({exc})") from None
 
 
+def _crs_label(crs: CRS) -> str:
+    """A short name for messages: 'EPSG:32633', else the CRS's own name."""
+    epsg = crs.to_epsg()
+    return f"EPSG:{epsg}" if epsg is not None else crs.name
+
+
 def _same_crs(a: CRS, b: CRS) -> bool:
     if a.equals(b, ignore_axis_order=True):
         return True
@@ -104,8 +110,8 @@ def resolve_crs(header: laspy.LasHeader, path: Path, crs: str | CRS | None) -> P
         raise InputError(f"{path} has no CRS record; set [frame] crs in the project file")
     if file_crs is not None and project_crs is not None and not _same_crs(file_crs, project_crs):
         raise InputError(
-            f"{path}: the file's CRS record says {file_crs.to_string()!r} but [frame] crs says "
-            f"{project_crs.to_string()!r}; remove [frame] crs or fix the file"
+            f"{path}: the file's CRS record says {_crs_label(file_crs)!r} but [frame] crs says "
+            f"{_crs_label(project_crs)!r}; remove [frame] crs or fix the file"
         )
     return PointCrs(file_crs if file_crs is not None else project_crs)
 
