@@ -29,7 +29,13 @@ from numpy.typing import NDArray
 
 from graphcal.config import ProjectConfig
 from graphcal.errors import SolverError
-from graphcal.factors import FactorKeys, PairData, make_custom_factor
+from graphcal.factors import (
+    FactorKeys,
+    PairFactorData,
+    PairSums,
+    make_custom_factor,
+    pair_sums,
+)
 from graphcal.matching import Correspondences, match_patches
 from graphcal.model import Estimate, RunGeometry, georeference_run
 from graphcal.patches import Patches, extract_patches
@@ -232,48 +238,37 @@ class Adjustment:
         self.timings["matching"] += time.perf_counter() - t1
         return patches, corr
 
-    def pair_data(self, patches: list[Patches], corr: Correspondences) -> list[PairData]:
-        """Gather each correspondence's points (both patches) with their node brackets."""
-        out: list[PairData] = []
-        runs = self.p.runs
-        for c in range(len(corr)):
-            parts = []
-            for run_i, patch_i, sign in ((corr.run_a[c], corr.patch_a[c], -1.0),
-                                         (corr.run_b[c], corr.patch_b[c], 1.0)):
-                pt = patches[run_i]
-                idx = pt.sample[patch_i][pt.sample_mask[patch_i]]
-                run = runs[run_i]
-                parts.append((run, idx, sign / len(idx)))
-            scanners = sorted({run.scanner for run, _, _ in parts})
-            gnodes0 = np.concatenate([self.node_offset[run.index] + run.seg[idx]
-                                      for run, idx, _ in parts])
-            slots, inverse = np.unique(np.r_[gnodes0, gnodes0 + 1], return_inverse=True)
-            n = len(gnodes0)
-            out.append(PairData(
-                u=np.concatenate([run.u[idx] for run, idx, _ in parts]),
-                R_nav=np.concatenate([run.R_nav[idx] for run, idx, _ in parts]),
-                p_nav=np.concatenate([run.p_nav[idx] for run, idx, _ in parts]),
-                coef=np.concatenate([np.full(len(idx), w) for _, idx, w in parts]),
-                slot0=inverse[:n], slot1=inverse[n:],
-                alpha=np.concatenate([run.alpha[idx] for run, idx, _ in parts]),
-                scanner=np.concatenate([np.full(len(idx), scanners.index(run.scanner))
-                                        for run, idx, _ in parts]),
-                normal=corr.normal[c], n_nodes=len(slots), n_scanners=len(scanners),
-            ))
-            out[-1].global_nodes = slots  # type: ignore[attr-defined]
-            out[-1].scanners = scanners  # type: ignore[attr-defined]
-        return out
+    def pair_sums(self, patches: list[Patches], corr: Correspondences) -> PairSums:
+        """Gather every correspondence's points (both patches) and form the factor sums."""
+        R = len(self.p.runs)
+        index, coef, factor = [[] for _ in range(R)], [[] for _ in range(R)], [[] for _ in range(R)]
+        ids = np.arange(len(corr))
+        for run_col, patch_col, sign in ((corr.run_a, corr.patch_a, -1.0),
+                                         (corr.run_b, corr.patch_b, 1.0)):
+            for r in range(R):
+                sel = run_col == r
+                if not sel.any():
+                    continue
+                pt = patches[r]
+                rows = patch_col[sel]
+                mask = pt.sample_mask[rows]
+                n = mask.sum(axis=1)
+                index[r].append(pt.sample[rows][mask])
+                coef[r].append(np.repeat(sign / n, n))
+                factor[r].append(np.repeat(ids[sel], n))
+        def join(parts: list[list[np.ndarray]], dtype: type) -> list[np.ndarray]:
+            return [np.concatenate(p) if p else np.zeros(0, dtype) for p in parts]
 
-    def factor_keys(self, data: PairData, est: Estimate) -> FactorKeys:
-        slots = data.global_nodes  # type: ignore[attr-defined]
-        scanners = data.scanners  # type: ignore[attr-defined]
+        return pair_sums(self.p.runs, self.node_offset, join(index, np.int64),
+                         join(coef, np.float64), join(factor, np.int64), corr.normal)
+
+    def factor_keys(self, data: PairFactorData, est: Estimate) -> FactorKeys:
         if self.p.estimate_trajectory:
-            node_keys, node_values = [node_key(int(g)) for g in slots], np.zeros((len(slots), 6))
+            node_keys, node_values = [node_key(int(g)) for g in data.nodes], None
         else:
-            node_keys = None
-            all_nodes = np.concatenate(est.nodes)
-            node_values = all_nodes[slots]
+            node_keys, node_values = None, np.concatenate(est.nodes)[data.nodes]
         sc = self.p.scanners
+        scanners = [int(s) for s in data.scanners]
         return FactorKeys(
             node_keys=node_keys, node_values=node_values,
             rpy_keys=[rpy_key(s) if sc[s].estimate_boresight else None for s in scanners],
@@ -303,24 +298,18 @@ class Adjustment:
              else gtsam.noiseModel.mEstimator.Cauchy.Create(k))
         return gtsam.noiseModel.Robust.Create(m, base)
 
-    def observation_factors(self, data: list[PairData], sigmas: Array, est: Estimate
+    def observation_factors(self, sums: PairSums, sigmas: Array, est: Estimate
                             ) -> gtsam.NonlinearFactorGraph:
         graph = gtsam.NonlinearFactorGraph()
-        for d, s in zip(data, sigmas):
-            keys = self.factor_keys(d, est)
-            if not keys.ordered():
-                continue
-            graph.add(make_custom_factor(d, keys, self.noise(float(s))))
+        for c, sigma in enumerate(sigmas):
+            data = sums.factor(c)
+            keys = self.factor_keys(data, est)
+            if keys.ordered():
+                graph.add(make_custom_factor(data, keys, self.noise(float(sigma))))
         return graph
 
-    def residuals(self, data: list[PairData], est: Estimate) -> Array:
-        all_nodes = np.concatenate(est.nodes)
-        out = np.empty(len(data))
-        for i, d in enumerate(data):
-            slots, scanners = d.global_nodes, d.scanners  # type: ignore[attr-defined]
-            out[i] = d.evaluate(all_nodes[slots], est.boresight_rpy[scanners],
-                                est.lever_arm[scanners])[0]
-        return out
+    def residuals(self, sums: PairSums, est: Estimate) -> Array:
+        return sums.residuals(np.concatenate(est.nodes), est.boresight_rpy, est.lever_arm)
 
     # --------------------------------------------------------------------------- covariance
     def information(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
@@ -345,6 +334,7 @@ class Adjustment:
         residuals_before = np.zeros(0)
         prev_rms = np.inf
         sigma0 = 1.0
+        info_priors = self.information(priors, self.values_of(est), order)
         start = time.perf_counter()
         for it in range(cfg.max_iterations):
             t_it = time.perf_counter()
@@ -356,7 +346,7 @@ class Adjustment:
                     "overlap on planar surfaces, or the thresholds in [patches]/[matching] are too "
                     "strict (try a larger cell_size_m or max_rms_m)")
             t0 = time.perf_counter()
-            data = self.pair_data(patches, corr)
+            data = self.pair_sums(patches, corr)
             base = self.base_sigmas(patches, corr)
             sigmas = base * np.sqrt(variance_factor)
             if it == 0:
@@ -383,12 +373,12 @@ class Adjustment:
                     result = isam.update(obs, gtsam.Values(), obs_indices)
                     obs_indices = list(result.getNewFactorsIndices())
                 values = isam.calculateEstimate()
-                for _ in range(20):  # relinearise until the estimate stops moving
+                for _ in range(5):  # relinearise until the estimate stops moving
                     isam.update()
                     new_values = isam.calculateEstimate()
                     step = self._max_change(values, new_values, order)
                     values = new_values
-                    if step < 1e-11:
+                    if step < 1e-10:
                         break
             else:
                 graph = gtsam.NonlinearFactorGraph()
@@ -410,7 +400,7 @@ class Adjustment:
             full.push_back(priors)
             full.push_back(obs)
             info_full = self.information(full, values, order)
-            info_obs = self.information(obs, values, order)
+            info_obs = info_full - info_priors  # the priors are linear: their information is fixed
             cov = np.linalg.inv(info_full)
             redundancy = len(res) - float(np.sum(info_obs * cov))
             omega = float(np.sum((res / sigmas) ** 2))

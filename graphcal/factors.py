@@ -4,10 +4,22 @@ For a pair of patches A (run a) and B (run b) with mean normal m, the residual i
 
     r = m . (mean_{i in B} x_i - mean_{j in A} x_j)
 
-where every x is a patch point georeferenced rigorously at its own shot time with the current
-boresight and the trajectory correction interpolated between its two nodes (graphcal.model).
-With m fixed between re-associations this equals the seed's ((P2 - P1).n1 + (P2 - P1).n2) / 2.
-Analytic Jacobians: tests/test_factors.py compares them with numerical derivatives.
+where every x is a patch point georeferenced at its own shot time with the current boresight and
+the trajectory correction interpolated between its two nodes (graphcal.model). With m fixed between
+re-associations this is the seed's ((P2 - P1).n1 + (P2 - P1).n2) / 2.
+
+The corrections are small rotations (below 1e-3 rad even under weak GNSS), so the factor uses
+Exp(theta) = I + [theta]x: the dropped term is below |theta|^2 x range / 2 = 0.015 mm at 30 m.
+Then the residual is a sum over points of terms linear in the node values, and every per-point
+sum can be formed once per association, vectorised over all correspondences:
+
+    r = P0 + m . Y0 + m . sum_j W_j d_j + sum_j theta_j . (Y_j x m)
+    Y0 = sum_s T_s : R_s + b_s a_s,   Y_j = sum_s T_js : R_s + b_js a_s
+
+with R_s = R_bore(rpy_s) C-free (u = C x_scanner), a_s the lever arm, and T, b sums of
+c_i w_ij R_nav_i (x) u_i and c_i w_ij R_nav_i over the points i (coefficient c_i = -1/n_A or
++1/n_B, node weight w_ij). Each point still has its own pose: this is exact for the small-angle
+model, not a rigid-patch shortcut. Analytic Jacobians; tests compare them with numerical ones.
 """
 
 from __future__ import annotations
@@ -18,70 +30,170 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from graphcal.model import rotate_vectors
-from graphcal.rotations import rpy_jacobians, rpy_to_matrix, so3_left_jacobian
+from graphcal.model import RunGeometry
+from graphcal.rotations import rpy_jacobians, rpy_to_matrix
 
 Array = NDArray[np.float64]
 
 
 @dataclass
-class PairData:
-    """Everything one correspondence factor needs, for P points of both patches.
+class PairSums:
+    """The per-point sums of M correspondences (J node slots, S scanner slots at most).
 
-    u : (P, 3) C x_scanner.  R_nav, p_nav : (P, 3, 3), (P, 3) navigation pose at each shot.
-    coef : (P,) -1/n_A for A's points, +1/n_B for B's.  slot0, slot1 : (P,) which of the factor's
-    nodes bracket each shot, alpha : (P,) fraction towards slot1.  scanner : (P,) slot of the
-    point's scanner among the factor's scanners.  normal : (3,) mean normal m.
+    p0 : (M,) m . sum_i c_i p_nav_i.  normal : (M, 3).  W : (M, J).  T0 : (M, S, 3, 3, 3),
+    b0 : (M, S, 3, 3).  Tj : (M, J, S, 3, 3, 3), bj : (M, J, S, 3, 3).
+    nodes : (M, J) global node index or -1.  scanners : (M, S) scanner index or -1.
     """
 
-    u: Array
-    R_nav: Array
-    p_nav: Array
-    coef: Array
-    slot0: NDArray[np.int64]
-    slot1: NDArray[np.int64]
-    alpha: Array
-    scanner: NDArray[np.int64]
+    p0: Array
     normal: Array
-    n_nodes: int
-    n_scanners: int
+    W: Array
+    T0: Array
+    b0: Array
+    Tj: Array
+    bj: Array
+    nodes: NDArray[np.int64]
+    scanners: NDArray[np.int64]
+
+    def __len__(self) -> int:
+        return len(self.p0)
+
+    def residuals(self, all_nodes: Array, rpy: Array, lever: Array) -> Array:
+        """(M,) residuals, vectorised; all_nodes (G, 6), rpy and lever (n_scanners, 3)."""
+        valid_s = self.scanners >= 0
+        s = np.where(valid_s, self.scanners, 0)
+        R = rpy_to_matrix(rpy[:, 0], rpy[:, 1], rpy[:, 2])[s] * valid_s[..., None, None]
+        a = lever[s] * valid_s[..., None]
+        Y0 = np.einsum("msakl,mskl->ma", self.T0, R) + np.einsum("msak,msk->ma", self.b0, a)
+        Yj = np.einsum("mjsakl,mskl->mja", self.Tj, R) + np.einsum("mjsak,msk->mja", self.bj, a)
+        valid_j = self.nodes >= 0
+        V = all_nodes[np.where(valid_j, self.nodes, 0)] * valid_j[..., None]
+        theta, d = V[..., :3], V[..., 3:]
+        m = self.normal
+        return (self.p0 + np.einsum("ma,ma->m", m, Y0)
+                + np.einsum("ma,mj,mja->m", m, self.W, d)
+                + np.einsum("mja,mja->m", theta, np.cross(Yj, m[:, None, :])))
+
+    def factor(self, c: int) -> PairFactorData:
+        """The data of correspondence c, trimmed to its real node and scanner slots."""
+        J = int((self.nodes[c] >= 0).sum())
+        S = int((self.scanners[c] >= 0).sum())
+        return PairFactorData(float(self.p0[c]), self.normal[c], self.W[c, :J],
+                              self.T0[c, :S], self.b0[c, :S], self.Tj[c, :J, :S],
+                              self.bj[c, :J, :S], self.nodes[c, :J], self.scanners[c, :S])
+
+
+@dataclass
+class PairFactorData:
+    """One correspondence's sums (see :class:`PairSums`), J nodes and S scanners."""
+
+    p0: float
+    normal: Array
+    W: Array
+    T0: Array
+    b0: Array
+    Tj: Array
+    bj: Array
+    nodes: NDArray[np.int64]
+    scanners: NDArray[np.int64]
 
     def evaluate(self, nodes: Array, rpy: Array, lever: Array, jacobians: bool = False
                  ) -> tuple[float, Array | None, Array | None, Array | None]:
-        """Residual (m) and optionally its Jacobians w.r.t. nodes (J, 6), rpy (L, 3), lever (L, 3).
+        """Residual (m) and optionally Jacobians w.r.t. nodes (J, 6), rpy (S, 3), lever (S, 3).
 
-        nodes : (J, 6) the factor's node values [theta, d]; rpy, lever : (L, 3) per scanner slot.
+        nodes : (J, 6) values [theta, d] of this factor's nodes; rpy, lever : (S, 3).
         """
-        a = self.alpha[:, None]
-        v = nodes[self.slot0] * (1.0 - a) + nodes[self.slot1] * a
-        theta, d = v[:, :3], v[:, 3:]
-        R_bore = rpy_to_matrix(rpy[:, 0], rpy[:, 1], rpy[:, 2])  # (L, 3, 3)
-        x_body = np.einsum("nij,nj->ni", R_bore[self.scanner], self.u) + lever[self.scanner]
-        y = np.einsum("nij,nj->ni", self.R_nav, x_body)
-        z = rotate_vectors(theta, y)
-        x = self.p_nav + d + z
-        r = float(self.normal @ (self.coef @ x))
+        m = self.normal
+        R = rpy_to_matrix(rpy[:, 0], rpy[:, 1], rpy[:, 2])
+        Y0 = np.einsum("sakl,skl->a", self.T0, R) + np.einsum("sak,sk->a", self.b0, lever)
+        Yj = np.einsum("jsakl,skl->ja", self.Tj, R) + np.einsum("jsak,sk->ja", self.bj, lever)
+        theta, d = nodes[:, :3], nodes[:, 3:]
+        Ym = np.cross(Yj, m)
+        r = float(self.p0 + m @ Y0 + m @ (self.W @ d) + np.sum(theta * Ym))
         if not jacobians:
             return r, None, None, None
-
-        g = self.coef[:, None] * self.normal[None, :]  # dr/dx_i, (P, 3)
-        d_theta = np.einsum("ni,nij->nj", np.cross(z, g), so3_left_jacobian(theta))
-        per_point = np.concatenate([d_theta, g], axis=1)  # dr/dv_i, (P, 6)
-        J_nodes = np.zeros((self.n_nodes, 6))
-        np.add.at(J_nodes, self.slot0, per_point * (1.0 - a))
-        np.add.at(J_nodes, self.slot1, per_point * a)
-
-        # Pull g back into the body frame: dr/dx_body_i = R_nav_i^T Exp(theta_i)^T g_i.
-        w = np.einsum("nji,nj->ni", self.R_nav, rotate_vectors(-theta, g))
-        J_lever = np.zeros((self.n_scanners, 3))
-        np.add.at(J_lever, self.scanner, w)
-        J_rpy = np.zeros((self.n_scanners, 3))
-        outer = np.zeros((self.n_scanners, 3, 3))
-        np.add.at(outer, self.scanner, w[:, :, None] * self.u[:, None, :])
-        for s in range(self.n_scanners):
-            dR = rpy_jacobians(rpy[s])
-            J_rpy[s] = [np.sum(outer[s] * dRk) for dRk in dR]
+        J_nodes = np.concatenate([Ym, self.W[:, None] * m[None, :]], axis=1)
+        m_theta = np.cross(m, theta)  # (J, 3)
+        J_lever = np.einsum("sak,a->sk", self.b0, m) + np.einsum("jsak,ja->sk", self.bj, m_theta)
+        J_rpy = np.empty((len(rpy), 3))
+        for s in range(len(rpy)):
+            for k, dR in enumerate(rpy_jacobians(rpy[s])):
+                dY0 = np.einsum("akl,kl->a", self.T0[s], dR)
+                dYj = np.einsum("jakl,kl->ja", self.Tj[:, s], dR)
+                J_rpy[s, k] = m @ dY0 + np.sum(m_theta * dYj)
         return r, J_nodes, J_rpy, J_lever
+
+
+def pair_sums(runs: list[RunGeometry], node_offset: NDArray[np.int64],
+              point_index: list[NDArray[np.int64]],
+              point_coef: list[Array], point_factor: list[NDArray[np.int64]],
+              normal: Array) -> PairSums:
+    """Form the sums of all correspondences at once.
+
+    The points of every correspondence come as flat arrays, one block per run: for run r,
+    ``point_index[r]`` are shot indices, ``point_coef[r]`` their coefficients (-1/n_A or +1/n_B)
+    and ``point_factor[r]`` the correspondence each belongs to. ``normal`` (M, 3).
+    """
+    M = len(normal)
+    fac = np.concatenate(point_factor)
+    coef = np.concatenate(point_coef)
+    run_of = np.concatenate([np.full(len(i), r, np.int64) for r, i in enumerate(point_index)])
+    idx = np.concatenate(point_index)
+    seg = np.concatenate([runs[r].seg[i] for r, i in enumerate(point_index)])
+    alpha = np.concatenate([runs[r].alpha[i] for r, i in enumerate(point_index)])
+    scanner = np.concatenate([np.full(len(i), runs[r].scanner, np.int64)
+                              for r, i in enumerate(point_index)])
+    R_nav = np.concatenate([runs[r].R_nav[i] for r, i in enumerate(point_index)])
+    p_nav = np.concatenate([runs[r].p_nav[i] for r, i in enumerate(point_index)])
+    u = np.concatenate([runs[r].u[i] for r, i in enumerate(point_index)])
+    del idx
+
+    g0 = node_offset[run_of] + seg
+    # Node slots: rank of each (factor, node) among the factor's distinct nodes.
+    nodes_fp = np.concatenate([g0, g0 + 1])
+    fac2 = np.concatenate([fac, fac])
+    w2 = np.concatenate([1.0 - alpha, alpha])
+    pair_key = fac2.astype(np.int64) * (int(node_offset[-1]) + 1) + nodes_fp
+    uniq, inverse = np.unique(pair_key, return_inverse=True)
+    u_fac = uniq // (int(node_offset[-1]) + 1)
+    first = np.r_[0, np.flatnonzero(np.diff(u_fac)) + 1]
+    rank = np.arange(len(uniq)) - np.repeat(first, np.diff(np.r_[first, len(uniq)]))
+    J = int(rank.max()) + 1
+    slot2 = rank[inverse]
+    nodes = np.full((M, J), -1, np.int64)
+    nodes[u_fac, rank] = uniq % (int(node_offset[-1]) + 1)
+
+    sc_key = fac * 1024 + scanner
+    s_uniq, s_inv = np.unique(sc_key, return_inverse=True)
+    s_fac = s_uniq // 1024
+    s_first = np.r_[0, np.flatnonzero(np.diff(s_fac)) + 1]
+    s_rank = np.arange(len(s_uniq)) - np.repeat(s_first, np.diff(np.r_[s_first, len(s_uniq)]))
+    S = int(s_rank.max()) + 1
+    s_slot = s_rank[s_inv]
+    scanners = np.full((M, S), -1, np.int64)
+    scanners[s_fac, s_rank] = s_uniq % 1024
+
+    p0 = np.zeros((M, 3))
+    np.add.at(p0, fac, coef[:, None] * p_nav)
+    p0 = np.einsum("ma,ma->m", p0, normal)
+
+    Ru = R_nav[:, :, :, None] * u[:, None, None, :]  # (P, 3, 3, 3): R_nav[:, a, k] u[l]
+    T0 = np.zeros((M, S, 3, 3, 3))
+    b0 = np.zeros((M, S, 3, 3))
+    np.add.at(T0, (fac, s_slot), coef[:, None, None, None] * Ru)
+    np.add.at(b0, (fac, s_slot), coef[:, None, None] * R_nav)
+
+    W = np.zeros((M, J))
+    np.add.at(W, (fac2, slot2), np.concatenate([coef, coef]) * w2)
+    Tj = np.zeros((M, J, S, 3, 3, 3))
+    bj = np.zeros((M, J, S, 3, 3))
+    cw = np.concatenate([coef, coef]) * w2
+    s2 = np.concatenate([s_slot, s_slot])
+    Ru2 = np.concatenate([Ru, Ru])
+    Rn2 = np.concatenate([R_nav, R_nav])
+    np.add.at(Tj, (fac2, slot2, s2), cw[:, None, None, None] * Ru2)
+    np.add.at(bj, (fac2, slot2, s2), cw[:, None, None] * Rn2)
+    return PairSums(p0, normal, W, T0, b0, Tj, bj, nodes, scanners)
 
 
 @dataclass
@@ -91,9 +203,9 @@ class FactorKeys:
     node_keys: list[int] | None  # None: trajectory held as given
     node_values: Array  # (J, 6) constants when node_keys is None
     rpy_keys: list[int | None]  # per scanner slot; None: boresight held
-    rpy_values: Array  # (L, 3)
+    rpy_values: Array  # (S, 3)
     lever_keys: list[int | None]
-    lever_values: Array  # (L, 3)
+    lever_values: Array  # (S, 3)
 
     def ordered(self) -> list[int]:
         keys = list(self.node_keys or [])
@@ -102,22 +214,26 @@ class FactorKeys:
         return keys
 
 
-def make_custom_factor(data: PairData, keys: FactorKeys, noise: gtsam.noiseModel.Base
+def make_custom_factor(data: PairFactorData, keys: FactorKeys, noise: gtsam.noiseModel.Base
                        ) -> gtsam.CustomFactor:
     """A gtsam.CustomFactor for one correspondence, Jacobians in the order of ``keys.ordered()``."""
     ordered = keys.ordered()
+    rpy_var = [(s, k) for s, k in enumerate(keys.rpy_keys) if k is not None]
+    lever_var = [(s, k) for s, k in enumerate(keys.lever_keys) if k is not None]
 
     def error(_: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None
               ) -> np.ndarray:
         nodes = (keys.node_values if keys.node_keys is None
                  else np.stack([values.atVector(k) for k in keys.node_keys]))
-        rpy = keys.rpy_values.copy()
-        for s, k in enumerate(keys.rpy_keys):
-            if k is not None:
+        rpy = keys.rpy_values
+        if rpy_var:
+            rpy = rpy.copy()
+            for s, k in rpy_var:
                 rpy[s] = values.atVector(k)
-        lever = keys.lever_values.copy()
-        for s, k in enumerate(keys.lever_keys):
-            if k is not None:
+        lever = keys.lever_values
+        if lever_var:
+            lever = lever.copy()
+            for s, k in lever_var:
                 lever[s] = values.atVector(k)
         r, J_nodes, J_rpy, J_lever = data.evaluate(nodes, rpy, lever, jacobians=H is not None)
         if H is not None:
@@ -126,14 +242,12 @@ def make_custom_factor(data: PairData, keys: FactorKeys, noise: gtsam.noiseModel
                 for j in range(len(keys.node_keys)):
                     H[i] = J_nodes[j][None, :]
                     i += 1
-            for s, k in enumerate(keys.rpy_keys):
-                if k is not None:
-                    H[i] = J_rpy[s][None, :]
-                    i += 1
-            for s, k in enumerate(keys.lever_keys):
-                if k is not None:
-                    H[i] = J_lever[s][None, :]
-                    i += 1
+            for s, _k in rpy_var:
+                H[i] = J_rpy[s][None, :]
+                i += 1
+            for s, _k in lever_var:
+                H[i] = J_lever[s][None, :]
+                i += 1
         return np.array([r])
 
     return gtsam.CustomFactor(noise, ordered, error)

@@ -21,7 +21,7 @@ from graphcal.trajectory import LocalTrajectory
 
 Array = NDArray[np.float64]
 
-CHUNK = 1_000_000
+CHUNK = 65_536  # small chunks: large temporaries cost more in allocation than they save
 
 
 @dataclass(frozen=True)
