@@ -26,12 +26,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
 from graphcal.model import RunGeometry
-from graphcal.rotations import rpy_jacobians, rpy_to_matrix
+from graphcal.rotations import rpy_jacobians, rpy_to_matrix  # noqa: F401  (tests compare)
 
 Array = NDArray[np.float64]
 
@@ -97,6 +99,11 @@ class PairFactorData:
     nodes: NDArray[np.int64]
     scanners: NDArray[np.int64]
 
+    def __post_init__(self) -> None:
+        J, S = self.Tj.shape[0], self.Tj.shape[1]
+        self._T0 = np.ascontiguousarray(self.T0.reshape(S, 3, 9))
+        self._Tj = np.ascontiguousarray(self.Tj.reshape(J, S, 3, 9))
+
     def evaluate(self, nodes: Array, rpy: Array, lever: Array, jacobians: bool = False
                  ) -> tuple[float, Array | None, Array | None, Array | None]:
         """Residual (m) and optionally Jacobians w.r.t. nodes (J, 6), rpy (S, 3), lever (S, 3).
@@ -104,24 +111,80 @@ class PairFactorData:
         nodes : (J, 6) values [theta, d] of this factor's nodes; rpy, lever : (S, 3).
         """
         m = self.normal
-        R = rpy_to_matrix(rpy[:, 0], rpy[:, 1], rpy[:, 2])
-        Y0 = np.einsum("sakl,skl->a", self.T0, R) + np.einsum("sak,sk->a", self.b0, lever)
-        Yj = np.einsum("jsakl,skl->ja", self.Tj, R) + np.einsum("jsak,sk->ja", self.bj, lever)
         theta, d = nodes[:, :3], nodes[:, 3:]
-        Ym = np.cross(Yj, m)
+        S = len(rpy)
+        Y0 = np.zeros(3)
+        Yj = np.zeros((len(nodes), 3))
+        R_flat = []
+        for s in range(S):
+            R = _rpy_matrix(rpy[s]).ravel()
+            R_flat.append(R)
+            Y0 += self._T0[s] @ R + self.b0[s] @ lever[s]
+            Yj += self._Tj[:, s] @ R + self.bj[:, s] @ lever[s]
+        Ym = _cross(Yj, m)
         r = float(self.p0 + m @ Y0 + m @ (self.W @ d) + np.sum(theta * Ym))
         if not jacobians:
             return r, None, None, None
         J_nodes = np.concatenate([Ym, self.W[:, None] * m[None, :]], axis=1)
-        m_theta = np.cross(m, theta)  # (J, 3)
-        J_lever = np.einsum("sak,a->sk", self.b0, m) + np.einsum("jsak,ja->sk", self.bj, m_theta)
-        J_rpy = np.empty((len(rpy), 3))
-        for s in range(len(rpy)):
-            for k, dR in enumerate(rpy_jacobians(rpy[s])):
-                dY0 = np.einsum("akl,kl->a", self.T0[s], dR)
-                dYj = np.einsum("jakl,kl->ja", self.Tj[:, s], dR)
-                J_rpy[s, k] = m @ dY0 + np.sum(m_theta * dYj)
+        m_theta = -_cross(theta, m)  # m x theta, (J, 3)
+        J_lever = np.empty((S, 3))
+        J_rpy = np.empty((S, 3))
+        for s in range(S):
+            J_lever[s] = m @ self.b0[s] + np.einsum("jak,ja->k", self.bj[:, s], m_theta)
+            dR = _rpy_matrix_derivatives(rpy[s]).reshape(3, 9).T  # (9, 3)
+            J_rpy[s] = m @ (self._T0[s] @ dR) + np.einsum("jak,ja->k", self._Tj[:, s] @ dR,
+                                                           m_theta)
         return r, J_nodes, J_rpy, J_lever
+
+
+def _cross(a: Array, b: Array) -> Array:
+    """a x b for (J, 3) rows a and one (3,) vector b (np.cross costs more at this size)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[2] - a[:, 2] * b[1]
+    out[:, 1] = a[:, 2] * b[0] - a[:, 0] * b[2]
+    out[:, 2] = a[:, 0] * b[1] - a[:, 1] * b[0]
+    return out
+
+
+def _rpy_matrix(rpy: Array) -> Array:
+    """Rz(y) Ry(p) Rx(r) for one triple (scalar maths: this runs inside every factor call)."""
+    cr, sr = math.cos(rpy[0]), math.sin(rpy[0])
+    cp, sp = math.cos(rpy[1]), math.sin(rpy[1])
+    cy, sy = math.cos(rpy[2]), math.sin(rpy[2])
+    return np.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])
+
+
+def _rpy_matrix_derivatives(rpy: Array) -> Array:
+    """(3, 3, 3): d R / d roll, d R / d pitch, d R / d yaw of Rz(y) Ry(p) Rx(r)."""
+    cr, sr = math.cos(rpy[0]), math.sin(rpy[0])
+    cp, sp = math.cos(rpy[1]), math.sin(rpy[1])
+    cy, sy = math.cos(rpy[2]), math.sin(rpy[2])
+    d_roll = [[0.0, cy * sp * cr + sy * sr, -cy * sp * sr + sy * cr],
+              [0.0, sy * sp * cr - cy * sr, -sy * sp * sr - cy * cr],
+              [0.0, cp * cr, -cp * sr]]
+    d_pitch = [[-cy * sp, cy * cp * sr, cy * cp * cr],
+               [-sy * sp, sy * cp * sr, sy * cp * cr],
+               [-cp, -sp * sr, -sp * cr]]
+    d_yaw = [[-sy * cp, -sy * sp * sr - cy * cr, -sy * sp * cr + cy * sr],
+             [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+             [0.0, 0.0, 0.0]]
+    return np.array([d_roll, d_pitch, d_yaw])
+
+
+def _scatter_sum(index: NDArray[np.int64], values: Array, size: int) -> Array:
+    """out[k] = sum of values[i] with index[i] == k, for (P, ...) values; sort + reduceat."""
+    out = np.zeros((size,) + values.shape[1:])
+    if len(index) == 0:
+        return out
+    order = np.argsort(index, kind="stable")
+    idx = index[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(idx)) + 1]
+    out[idx[starts]] = np.add.reduceat(values[order], starts, axis=0)
+    return out
 
 
 def pair_sums(runs: list[RunGeometry], node_offset: NDArray[np.int64],
@@ -173,26 +236,20 @@ def pair_sums(runs: list[RunGeometry], node_offset: NDArray[np.int64],
     scanners = np.full((M, S), -1, np.int64)
     scanners[s_fac, s_rank] = s_uniq % 1024
 
-    p0 = np.zeros((M, 3))
-    np.add.at(p0, fac, coef[:, None] * p_nav)
-    p0 = np.einsum("ma,ma->m", p0, normal)
+    p0 = np.einsum("ma,ma->m", _scatter_sum(fac, coef[:, None] * p_nav, M), normal)
 
     Ru = R_nav[:, :, :, None] * u[:, None, None, :]  # (P, 3, 3, 3): R_nav[:, a, k] u[l]
-    T0 = np.zeros((M, S, 3, 3, 3))
-    b0 = np.zeros((M, S, 3, 3))
-    np.add.at(T0, (fac, s_slot), coef[:, None, None, None] * Ru)
-    np.add.at(b0, (fac, s_slot), coef[:, None, None] * R_nav)
+    fs = fac * S + s_slot
+    T0 = _scatter_sum(fs, coef[:, None, None, None] * Ru, M * S).reshape(M, S, 3, 3, 3)
+    b0 = _scatter_sum(fs, coef[:, None, None] * R_nav, M * S).reshape(M, S, 3, 3)
 
-    W = np.zeros((M, J))
-    np.add.at(W, (fac2, slot2), np.concatenate([coef, coef]) * w2)
-    Tj = np.zeros((M, J, S, 3, 3, 3))
-    bj = np.zeros((M, J, S, 3, 3))
     cw = np.concatenate([coef, coef]) * w2
-    s2 = np.concatenate([s_slot, s_slot])
-    Ru2 = np.concatenate([Ru, Ru])
-    Rn2 = np.concatenate([R_nav, R_nav])
-    np.add.at(Tj, (fac2, slot2, s2), cw[:, None, None, None] * Ru2)
-    np.add.at(bj, (fac2, slot2, s2), cw[:, None, None] * Rn2)
+    W = _scatter_sum(fac2 * J + slot2, cw, M * J).reshape(M, J)
+    fjs = (fac2 * J + slot2) * S + np.concatenate([s_slot, s_slot])
+    Tj = _scatter_sum(fjs, cw[:, None, None, None] * np.concatenate([Ru, Ru]),
+                      M * J * S).reshape(M, J, S, 3, 3, 3)
+    bj = _scatter_sum(fjs, cw[:, None, None] * np.concatenate([R_nav, R_nav]),
+                      M * J * S).reshape(M, J, S, 3, 3)
     return PairSums(p0, normal, W, T0, b0, Tj, bj, nodes, scanners)
 
 
