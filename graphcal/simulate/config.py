@@ -43,15 +43,15 @@ class SiteConfig(_Section):
 class WorldConfig(_Section):
     street_length_m: float = Field(180.0, gt=10, description="Length of the built-up street, m")
     building_sides: Literal["left", "right", "both"] = Field("left", description="Street side(s) with buildings (left = +v, the left of a forward run)")
-    setback_m: Range = Field([9.0, 14.0], description="Distance street axis -> facade, [min, max] m")
+    setback_m: Range = Field([9.0, 16.0], description="Distance street axis -> facade, [min, max] m")
     building_width_m: Range = Field([10.0, 24.0], description="Facade width along the street, [min, max] m")
     building_depth_m: Range = Field([8.0, 14.0], description="Building depth across the street, [min, max] m")
     building_gap_m: Range = Field([1.0, 8.0], description="Gap between neighbouring buildings, [min, max] m")
-    eave_height_m: Range = Field([6.0, 14.0], description="Wall height above the ground, [min, max] m")
-    roof_pitch_deg: Range = Field([25.0, 45.0], description="Pitch of gable roofs, [min, max] deg")
+    eave_height_m: Range = Field([4.0, 10.0], description="Wall height above the ground, [min, max] m")
+    roof_pitch_deg: Range = Field([30.0, 50.0], description="Pitch of gable roofs, [min, max] deg")
     roof_types: list[Literal["flat", "gable_parallel", "gable_perpendicular"]] = Field(
-        ["flat", "gable_parallel", "gable_perpendicular"], min_length=1,
-        description="Roof types drawn at random: flat, gable with the ridge along or across the street")
+        ["flat", "gable_parallel", "gable_parallel", "gable_perpendicular"], min_length=1,
+        description="Roof types drawn at random (repeat one to weight it): flat, gable with the ridge along or across the street")
     turned_fraction: float = Field(0.35, ge=0, le=1, description="Fraction of buildings turned in plan")
     max_turn_deg: float = Field(15.0, ge=0, le=45, description="Largest turn of a building in plan, deg")
     cross_slope: float = Field(0.02, ge=-0.2, le=0.2, description="Ground slope across the street (dz/dv)")
@@ -116,7 +116,7 @@ class ScannerSimConfig(_Section):
     true_boresight_rpy_deg: list[float] = Field([0.05, -0.03, 0.12], min_length=3, max_length=3, description="True boresight roll, pitch, yaw, deg")
     nominal_boresight_rpy_deg: list[float] = Field([0.0, 0.0, 0.0], min_length=3, max_length=3, description="Boresight the exported points are georeferenced with, deg")
     line_rate_hz: float = Field(100.0, gt=0, description="Scan lines per second")
-    angular_step_deg: float = Field(0.4, gt=0, le=10, description="Line angle between consecutive shots, deg")
+    angular_step_deg: float = Field(0.3, gt=0, le=10, description="Line angle between consecutive shots, deg")
     pulse_rate_hz: float = Field(300_000.0, gt=0, description="Laser pulse repetition rate; shots of a line are 1/pulse_rate apart")
     line_angle_min_deg: float = Field(-40.0, ge=-90, le=90, description="Lowest line angle (elevation above the SOCS x-y plane), deg")
     line_angle_max_deg: float = Field(60.0, ge=-90, le=90, description="Highest line angle, deg")

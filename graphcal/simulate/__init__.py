@@ -1,0 +1,11 @@
+"""Synthetic mobile-laser-scanning surveys with known truth (RIEGL VZ-400 + POS LV 420 style).
+
+``simulate(config, out_dir)`` writes what a real export holds (SBET, smrmsg, one LAS/LAZ per run,
+a project file) plus the truth (truth.json, truth.npz). See :mod:`graphcal.simulate.run`.
+"""
+
+from graphcal.simulate.config import SimulationConfig, load_simulation_config, parse_simulation_config
+from graphcal.simulate.run import SimulationOutput, simulate
+
+__all__ = ["SimulationConfig", "SimulationOutput", "load_simulation_config",
+           "parse_simulation_config", "simulate"]

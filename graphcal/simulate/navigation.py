@@ -1,0 +1,314 @@
+"""The platform: the true drive along the street, and the errors of its navigation solution.
+
+True trajectory
+    Back-and-forth passes along the street axis on the right-hand lane, joined by U-turns beyond
+    the street ends (an S-curve out, a semicircle of ``uturn_radius_m``). Speed is
+    ``speed_mps`` over the built-up street and eases smoothly (raised cosine) down to
+    ``turn_speed_mps`` in the turns. The body follows the road plane (roll and pitch from the
+    cross-slope and grade) plus a small suspension sway; heading is along the path. The IMU is
+    ``imu_height_m`` above the road along its normal. Each run is the time window of one pass while
+    the vehicle is over the built-up street, |u| <= street_length / 2.
+
+Navigation errors (an Applanix POS LV 420-like post-processed solution)
+    Six independent first-order Gauss-Markov processes (north, east, down position; roll, pitch,
+    heading), each ``x(t) = sigma(t) * g(t)`` where ``g`` is a unit-variance GM1 process with the
+    correlation time ``tau``, discretised exactly (``g[k+1] = phi g[k] + sqrt(1 - phi^2) w[k]``,
+    ``phi = exp(-dt / tau)``, ``g[0] ~ N(0, 1)``), so that the error's standard deviation at each
+    epoch is exactly ``sigma(t)``: the RMS the smrmsg file reports. ``sigma(t)`` is the nominal
+    sigma, raised smoothly (raised-cosine ramps) to the weak-GNSS plateau inside weak segments,
+    sampled at the smrmsg records and linearly interpolated between them (so that interpolating
+    the smrmsg file gives the process sigma exactly; ramps shorter than a few smrmsg intervals
+    are therefore smoothed).
+    Navigation = truth + error: positions offset along the local north/east/down axes at the true
+    position, attitude angles (roll, pitch, heading) offset directly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from graphcal.geodesy import LocalFrame
+from graphcal.io.sbet import velocity_ned_to_wander
+from graphcal.rotations import matrix_to_rpy, rpy_to_matrix, so3_log
+from graphcal.simulate.config import DriveConfig, NavigationConfig, RunConfig, WorldConfig
+from graphcal.simulate.world import R_local_street
+from graphcal.trajectory import LocalTrajectory, Trajectory, TrajectoryAccuracy
+
+Array = NDArray[np.float64]
+
+_PATH_STEP_M = 0.05
+
+
+@dataclass
+class Drive:
+    """The true drive.
+
+    Attributes
+    ----------
+    time : (N,) GPS seconds of week, uniform at the drive's rate.
+    p_local : (N, 3) true IMU positions, local ENU metres.
+    R_local_body : (N, 3, 3) true body-to-local rotations.
+    v_local : (N, 3) true velocity, local ENU m/s.
+    u : (N,) position along the street axis, metres (street frame).
+    run_windows : (R, 2) start and end time of each run, GPS seconds of week.
+    run_heading_deg : (R,) driving azimuth of each run, deg clockwise from north.
+    """
+
+    time: Array
+    p_local: Array
+    R_local_body: Array
+    v_local: Array
+    u: Array
+    run_windows: Array
+    run_heading_deg: Array
+
+    def local_trajectory(self) -> LocalTrajectory:
+        return LocalTrajectory(self.time, self.p_local, self.R_local_body, source="truth")
+
+
+def _passes(runs: list[RunConfig]) -> tuple[list[int], list[int]]:
+    """Directions (+1 forward, -1 reverse) of all passes, and the pass index of each run.
+
+    Passes alternate; a run in the same direction as the previous pass gets a transit pass
+    (driven without scanning) in between.
+    """
+    directions: list[int] = []
+    run_pass: list[int] = []
+    for run in runs:
+        d = 1 if run.direction == "forward" else -1
+        if directions and directions[-1] == d:
+            directions.append(-d)
+        directions.append(d)
+        run_pass.append(len(directions) - 1)
+    return directions, run_pass
+
+
+def _path(directions: list[int], half_length: float, cfg: DriveConfig
+          ) -> tuple[Array, NDArray[np.int64], NDArray[np.bool_]]:
+    """Dense street-frame path (M, 2), pass index per sample, and whether it is on a run stretch."""
+    lane, R = cfg.lane_offset_m, cfg.uturn_radius_m
+    U = half_length + cfg.lead_m
+    v_swing = lane - 2 * R                     # start of the semicircle (forward canonical)
+    s_len = max(15.0, 3.0 * abs(v_swing + lane))
+    pieces: list[Array] = []
+    pass_id: list[NDArray[np.int64]] = []
+    on_run: list[NDArray[np.bool_]] = []
+    for k, d in enumerate(directions):
+        u0 = -U if k == 0 else -(U + s_len)
+        n = int(np.ceil((U - u0) / _PATH_STEP_M)) + 1
+        u = np.linspace(u0, U, n)
+        seg = np.stack([u, np.full(n, -lane)], -1)   # canonical forward pass
+        parts = [seg]
+        run_part = [np.abs(u) <= half_length]
+        if k < len(directions) - 1:
+            n_s = int(np.ceil(s_len / _PATH_STEP_M)) + 1
+            x = np.linspace(0.0, s_len, n_s)[1:]
+            v = -lane + (v_swing + lane) * (1 - np.cos(np.pi * x / s_len)) / 2
+            parts.append(np.stack([U + x, v], -1))
+            n_c = int(np.ceil(np.pi * R / _PATH_STEP_M)) + 1
+            a = np.linspace(-np.pi / 2, np.pi / 2, n_c)[1:-1]
+            parts.append(np.stack([U + s_len + R * np.cos(a), v_swing + R + R * np.sin(a)], -1))
+            run_part += [np.zeros(n_s - 1, bool), np.zeros(n_c - 2, bool)]
+        piece = np.concatenate(parts) * d              # mirror (u, v) -> (-u, -v) for reverse
+        pieces.append(piece)
+        pass_id.append(np.full(len(piece), k))
+        on_run.append(np.concatenate(run_part))
+    return np.concatenate(pieces), np.concatenate(pass_id), np.concatenate(on_run)
+
+
+def _smooth_step(x: Array) -> Array:
+    """Raised cosine: 0 for x <= 0, 1 for x >= 1."""
+    return (1.0 - np.cos(np.pi * np.clip(x, 0.0, 1.0))) / 2.0
+
+
+def simulate_drive(drive: DriveConfig, world: WorldConfig, street_azimuth_deg: float,
+                   runs: list[RunConfig], rng: np.random.Generator) -> Drive:
+    """The true trajectory at ``drive.rate_hz`` (see the module docstring)."""
+    half = world.street_length_m / 2
+    directions, run_pass = _passes(runs)
+    uv, pass_id, on_run = _path(directions, half, drive)
+    step = np.linalg.norm(np.diff(uv, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(step)])
+
+    # speed: cruise on the run stretches, easing to the turn speed within lead_m of them
+    s_run = s[on_run]
+    idx = np.clip(np.searchsorted(s_run, s), 1, len(s_run) - 1)
+    dist = np.minimum(np.abs(s - s_run[idx - 1]), np.abs(s - s_run[idx]))
+    dist[on_run] = 0.0
+    w = 1.0 - _smooth_step(dist / (0.9 * drive.lead_m))
+    speed = drive.turn_speed_mps + (drive.speed_mps - drive.turn_speed_mps) * w
+    t_path = np.concatenate([[0.0], np.cumsum(step * 2.0 / (speed[1:] + speed[:-1]))])
+
+    dt = 1.0 / drive.rate_hz
+    t_rel = np.arange(0.0, t_path[-1], dt)
+    s_k = np.interp(t_rel, t_path, s)
+    u = np.interp(s_k, s, uv[:, 0])
+    v = np.interp(s_k, s, uv[:, 1])
+    tangent = np.gradient(uv, s, axis=0)
+    tu, tv = np.interp(s_k, s, tangent[:, 0]), np.interp(s_k, s, tangent[:, 1])
+
+    grade, cross = world.grade, world.cross_slope
+    n_road = np.array([-grade, -cross, 1.0]) / np.sqrt(1 + grade**2 + cross**2)
+    p_street = np.stack([u, v, grade * u + cross * v], -1) + drive.imu_height_m * n_road
+    x_b = np.stack([tu, tv, grade * tu + cross * tv], -1)
+    x_b /= np.linalg.norm(x_b, axis=1, keepdims=True)
+    z_b = np.broadcast_to(-n_road, x_b.shape)
+    y_b = np.cross(z_b, x_b)
+    R_street_road = np.stack([x_b, y_b, z_b], axis=-1)
+
+    # suspension sway: two sinusoids per axis with random phases and periods
+    amp = np.radians(drive.suspension_deg)
+    periods = rng.uniform([1.1, 2.3, 0.9, 1.9], [1.6, 3.4, 1.4, 2.8])
+    phases = rng.uniform(0, 2 * np.pi, 4)
+    sway = np.sin(2 * np.pi * t_rel[:, None] / periods + phases)
+    d_roll = amp[0] * (0.7 * sway[:, 0] + 0.3 * sway[:, 1])
+    d_pitch = amp[1] * (0.7 * sway[:, 2] + 0.3 * sway[:, 3])
+    R_street_body = R_street_road @ rpy_to_matrix(d_roll, d_pitch, 0.0)
+
+    R_ls = R_local_street(street_azimuth_deg)
+    p_local = p_street @ R_ls.T
+    R_local_body = R_ls @ R_street_body
+    time = drive.start_time_s + t_rel
+    v_local = np.gradient(p_local, time, axis=0)
+
+    pass_k = np.interp(s_k, s, pass_id.astype(float))
+    run_k = np.interp(s_k, s, on_run.astype(float)) > 0.5
+    windows, headings = [], []
+    for p in run_pass:
+        sel = np.flatnonzero(run_k & (np.round(pass_k) == p))
+        windows.append((time[sel[0]], time[sel[-1]]))
+        heading = street_azimuth_deg + (0.0 if directions[p] > 0 else 180.0)
+        headings.append(np.mod(heading, 360.0))
+    return Drive(time, p_local, R_local_body, v_local, u, np.asarray(windows),
+                 np.asarray(headings))
+
+
+def gauss_markov(n: int, dt: float, tau: float, dims: int, rng: np.random.Generator,
+                 block: int = 1024) -> Array:
+    """Unit-variance first-order Gauss-Markov processes, (n, dims), exact discretisation.
+
+    Vectorised in blocks: within a block the recursion is a scaled cumulative sum, with factors
+    ``phi**-k`` that stay well inside float64 range.
+    """
+    phi = np.exp(-dt / tau)
+    q = np.sqrt(1.0 - phi * phi)
+    g = np.empty((n, dims))
+    state = rng.standard_normal(dims)
+    noise = rng.standard_normal((n, dims)) * q
+    log_phi = -dt / tau
+    for start in range(0, n, block):
+        m = min(block, n - start)
+        k = np.arange(m)
+        # g[start + k] = phi^(k+1) state + sum_{j<=k} phi^(k-j) noise[start+j], with g[0] = state
+        if start == 0:
+            grow = np.exp(log_phi * k)[:, None]
+            g_block = grow * (state + np.cumsum(
+                np.vstack([np.zeros((1, dims)), noise[1:m]]) / grow, axis=0))
+        else:
+            grow = np.exp(log_phi * (k + 1))[:, None]
+            g_block = grow * (state + np.cumsum(noise[start:start + m] / grow, axis=0))
+        g[start:start + m] = g_block
+        state = g_block[-1]
+    return g
+
+
+def sigma_profile(time: Array, cfg: NavigationConfig, run_windows: Array) -> Array:
+    """Per-epoch sigma (N, 6): north, east, down (m), roll, pitch, heading (rad)."""
+    nominal = np.concatenate([cfg.position_sigma_m, np.radians(cfg.attitude_sigma_deg)])
+    sigma = np.broadcast_to(nominal, (len(time), 6)).copy()
+    for seg in cfg.weak_gnss:
+        t0, t1 = weak_window(seg.run, seg.start_fraction, seg.end_fraction, run_windows)
+        ramp = max(min(seg.ramp_s, (t1 - t0) / 2), 1e-9)
+        w = np.minimum(_smooth_step((time - t0) / ramp), _smooth_step((t1 - time) / ramp))
+        weak = np.concatenate([seg.position_sigma_m, np.radians(seg.attitude_sigma_deg)])
+        sigma = np.maximum(sigma, nominal + (weak - nominal) * w[:, None])
+    return sigma
+
+
+def weak_window(run: int, start_fraction: float, end_fraction: float,
+                run_windows: Array) -> tuple[float, float]:
+    """Absolute time window (GPS s of week) of a weak-GNSS segment of a (1-based) run."""
+    a, b = run_windows[run - 1]
+    return float(a + start_fraction * (b - a)), float(a + end_fraction * (b - a))
+
+
+@dataclass
+class Navigation:
+    """The navigation solution and what was injected.
+
+    Attributes
+    ----------
+    trajectory : the navigation solution (what the SBET holds), geodetic / NED angles.
+    accuracy : its smrmsg accuracy (the sigma of the error process at each record time).
+    truth : the true trajectory in the same geodetic / NED-angle form (wander zero).
+    error : (N, 6) injected error at each epoch: north, east, down (m), roll, pitch, heading (rad).
+    sigma : (N, 6) sigma of the error process at each epoch, same units.
+    position_error_local : (N, 3) navigation minus true IMU position, local ENU metres.
+    attitude_error_local : (N, 3) rotation vector of R_nav R_true^T, local ENU axes, radians.
+    """
+
+    trajectory: Trajectory
+    accuracy: TrajectoryAccuracy
+    truth: Trajectory
+    error: Array
+    sigma: Array
+    position_error_local: Array
+    attitude_error_local: Array
+
+
+def simulate_navigation(drive: Drive, frame: LocalFrame, cfg: NavigationConfig, rate_hz: float,
+                        gps_week: int, wander_angle_deg: float,
+                        rng: np.random.Generator) -> Navigation:
+    """Truth + Gauss-Markov errors; the smrmsg RMS is the error process's sigma."""
+    time = drive.time
+    n = len(time)
+    lat, lon, h = frame.local_to_geodetic(drive.p_local)
+    R_local_ned = frame.R_local_ned(lat, lon)
+    R_ned_body = np.swapaxes(R_local_ned, -1, -2) @ drive.R_local_body
+    rph = matrix_to_rpy(R_ned_body)
+
+    # sigma at the smrmsg records, linearly interpolated in between: a reader that interpolates
+    # the smrmsg file (TrajectoryAccuracy.at) gets exactly the sigma of the injected process.
+    t_acc = np.arange(time[0], time[-1], 1.0 / cfg.smrmsg_rate_hz)
+    t_acc = np.append(t_acc, time[-1]) if time[-1] - t_acc[-1] > 1e-6 else t_acc
+    sigma_acc = sigma_profile(t_acc, cfg, drive.run_windows)
+    sigma = np.stack([np.interp(time, t_acc, sigma_acc[:, k]) for k in range(6)], -1)
+    error = sigma * gauss_markov(n, 1.0 / rate_hz, cfg.correlation_time_s, 6, rng)
+
+    p_local_nav = drive.p_local + np.einsum("nij,nj->ni", R_local_ned, error[:, :3])
+    lat_n, lon_n, h_n = frame.local_to_geodetic(p_local_nav)
+    rph_nav = rph + error[:, 3:]
+    rph_nav[:, 2] = np.angle(np.exp(1j * rph_nav[:, 2]))
+    R_local_body_nav = frame.R_local_ned(lat_n, lon_n) @ rpy_to_matrix(*rph_nav.T)
+    att_err_local = so3_log(R_local_body_nav @ np.swapaxes(drive.R_local_body, -1, -2))
+
+    if wander_angle_deg != 0.0:  # wander-azimuth mechanisation: d(alpha) = -sin(lat) d(lon)
+        wander = np.radians(wander_angle_deg) - np.sin(lat_n) * (lon_n - frame.lon_rad)
+    else:
+        wander = np.zeros(n)
+    v_ned = np.einsum("nji,nj->ni", R_local_ned, drive.v_local)
+    # body acceleration (kinematic, gravity not included) and angular rate by finite differences
+    a_local = np.gradient(drive.v_local, time, axis=0)
+    acceleration = np.einsum("nji,nj->ni", drive.R_local_body, a_local)
+    dR = np.swapaxes(drive.R_local_body[:-1], -1, -2) @ drive.R_local_body[1:]
+    omega = so3_log(dR) / np.diff(time)[:, None]
+    angular_rate = np.vstack([omega, omega[-1:]])
+
+    nav = Trajectory(time=time.copy(), lat=lat_n, lon=lon_n, height=h_n, roll=rph_nav[:, 0],
+                     pitch=rph_nav[:, 1], heading=rph_nav[:, 2], wander=wander,
+                     velocity=velocity_ned_to_wander(v_ned, wander), acceleration=acceleration,
+                     angular_rate=angular_rate, source="navigation", gps_week=gps_week)
+    truth = Trajectory(time=time.copy(), lat=lat, lon=lon, height=h, roll=rph[:, 0],
+                       pitch=rph[:, 1], heading=rph[:, 2], velocity=v_ned, source="truth",
+                       gps_week=gps_week)
+
+    # velocity RMS: of the 1-second difference quotient of the position error process
+    tau = cfg.correlation_time_s
+    velocity_rms = sigma_acc[:, :3] * np.sqrt(2.0 * (1.0 - np.exp(-1.0 / tau)))
+    accuracy = TrajectoryAccuracy(t_acc, sigma_acc[:, :3], velocity_rms, sigma_acc[:, 3:],
+                                  source="smrmsg")
+    return Navigation(nav, accuracy, truth, error, sigma, p_local_nav - drive.p_local,
+                      att_err_local)

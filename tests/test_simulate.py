@@ -1,0 +1,250 @@
+"""graphcal.simulate: the synthetic survey holds what it promises, against its own truth."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from graphcal.config import load_project
+from graphcal.errors import ConfigError
+from graphcal.geodesy import LocalFrame
+from graphcal.georeference import Mounting, georeference, ungeoreference
+from graphcal.io.las import read_points
+from graphcal.io.sbet import read_sbet, read_smrmsg
+from graphcal.simulate import load_simulation_config, parse_simulation_config, simulate
+from graphcal.simulate.navigation import gauss_markov
+from graphcal.simulate.run import _describe_view, make_world
+from graphcal.simulate.scanner import point_spacing
+from graphcal.simulate.world import Surface, R_local_street
+from graphcal.trajectory import Trajectory
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def small_config(seed: int = 11, **overrides) -> dict:
+    """A short street, coarse line scans: a six-run survey in about a second."""
+    cfg = {
+        "seed": seed,
+        "world": {"street_length_m": 40.0},
+        "drive": {"lead_m": 10.0, "wander_angle_deg": 12.5},
+        "scanner": {"line_rate_hz": 50.0, "angular_step_deg": 1.0},
+        "navigation": {"smrmsg_rate_hz": 5.0, "weak_gnss": [{"run": 2, "start_fraction": 0.2, "end_fraction": 0.8,
+                                      "ramp_s": 0.8}]},
+        "output": {"scanner_frame": True},
+    }
+    for key, value in overrides.items():
+        cfg.setdefault(key, {}).update(value)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def survey(tmp_path_factory):
+    out_dir = tmp_path_factory.mktemp("survey")
+    return simulate(parse_simulation_config(small_config()), out_dir)
+
+
+def _truth(out_dir: Path):
+    truth = json.loads((out_dir / "truth.json").read_text())
+    npz = np.load(out_dir / truth["trajectory"]["file"])
+    lf = truth["local_frame"]
+    frame = LocalFrame(np.radians(lf["lat_deg"]), np.radians(lf["lon_deg"]), lf["height_m"])
+    true_traj = Trajectory(npz["time"], npz["true_lat_rad"], npz["true_lon_rad"],
+                           npz["true_height_m"], npz["true_roll_rad"], npz["true_pitch_rad"],
+                           npz["true_heading_rad"], source="truth")
+    return truth, npz, frame, true_traj
+
+
+def test_true_trajectory_and_mounting_put_the_points_on_their_planes(survey):
+    truth, npz, frame, true_traj = _truth(survey.out_dir)
+    project = load_project(survey.project)
+    sc = project.config.scanner[0]
+    nav_local = read_sbet(project.resolve(project.config.trajectory.path)).in_frame(frame)
+    true_local = true_traj.in_frame(frame)
+    m_nominal = Mounting.from_degrees(sc.lever_arm_m, sc.rotation, sc.boresight_rpy_deg)
+    m_true = Mounting.from_degrees(sc.lever_arm_m, sc.rotation,
+                                   truth["scanner"]["true_boresight_rpy_deg"])
+    world = make_world(parse_simulation_config(truth["simulation_config"]))
+    for run in sc.runs:
+        cloud = read_points(project.resolve(run))
+        p_exported = frame.ecef_to_local(cloud.crs.to_ecef(*cloud.xyz.T))
+        x_scanner = ungeoreference(p_exported, cloud.gps_time, nav_local, m_nominal)
+        p_true = georeference(x_scanner, cloud.gps_time, true_local, m_true)
+        d_true, plane = world.plane_distance(p_true)
+        d_exported, _ = world.plane_distance(p_exported)
+        planar = plane >= 0
+        kinds = world.plane_kind[plane[planar]]
+        assert planar.mean() > 0.6
+        assert {int(Surface.GROUND), int(Surface.FACADE)} <= set(kinds.tolist())
+        rms_true = np.sqrt(np.nanmean(d_true**2))
+        rms_exported = np.sqrt(np.nanmean(d_exported**2))
+        assert 0.001 < rms_true < 0.0055, run          # 5 mm range noise, times cos(incidence)
+        assert rms_exported > 2.5 * rms_true, run     # the navigation errors and boresight show
+
+
+def test_scanner_frame_copies_are_the_measured_socs_points(survey):
+    truth, npz, frame, _ = _truth(survey.out_dir)
+    project = load_project(survey.out_dir / "project_socs.toml")
+    assert project.config.scanner[0].points_frame == "scanner"
+    world_project = load_project(survey.project)
+    sc = world_project.config.scanner[0]
+    nav_local = read_sbet(survey.sbet).in_frame(frame)
+    m_nominal = Mounting.from_degrees(sc.lever_arm_m, sc.rotation, sc.boresight_rpy_deg)
+    cloud = read_points(world_project.resolve(sc.runs[0]))
+    socs = read_points(project.resolve(project.config.scanner[0].runs[0]))
+    x_scanner = ungeoreference(frame.ecef_to_local(cloud.crs.to_ecef(*cloud.xyz.T)),
+                               cloud.gps_time, nav_local, m_nominal)
+    np.testing.assert_array_equal(socs.gps_time, cloud.gps_time)
+    assert np.abs(socs.xyz - x_scanner).max() < 0.0015   # two mm quantisations
+
+
+def test_same_seed_same_bytes_other_seed_other_files(survey, tmp_path):
+    again = simulate(parse_simulation_config(small_config()), tmp_path / "again")
+    files = sorted(p.name for p in survey.out_dir.iterdir())
+    assert files == sorted(p.name for p in again.out_dir.iterdir())
+    for name in files:
+        assert (survey.out_dir / name).read_bytes() == (again.out_dir / name).read_bytes(), name
+    other = simulate(parse_simulation_config(small_config(seed=12)), tmp_path / "other")
+    for name in ("sbet.out", "run_1.las", "truth.npz"):
+        assert (survey.out_dir / name).read_bytes() != (other.out_dir / name).read_bytes(), name
+
+
+def test_paper_config_gives_the_seeds_point_spacing(tmp_path):
+    cfg = load_simulation_config(CONFIGS / "paper_vz400.toml")
+    s = cfg.scanner
+    assert s.true_boresight_rpy_deg == [-0.032, 0.209, -0.868]
+    assert [r.frame_angle_deg for r in cfg.runs] == [90, 270, 60, 240, 120, 300]
+    along, across = point_spacing(cfg.drive.speed_mps, s.line_rate_hz, s.angular_step_deg, 30.0)
+    assert 0.045 < along < 0.055 and 0.04 < across < 0.055
+    assert abs(cfg.drive.speed_mps * 3.6 - 20.0) < 0.5
+
+    # measure it: one run of the paper config on a short stretch, density on the facades
+    data = cfg.model_dump()
+    data["world"]["street_length_m"] = 40.0
+    data["world"]["building_width_m"] = [14.0, 16.0]
+    data["world"]["building_gap_m"] = [2.0, 3.0]
+    data["world"]["turned_fraction"] = 0.0
+    data["runs"] = data["runs"][:1]
+    data["output"]["laz"] = False
+    short = parse_simulation_config(data)
+    out = simulate(short, tmp_path)
+    truth, npz, frame, _ = _truth(out.out_dir)
+    world = make_world(short)
+    cloud = read_points(out.runs[0])
+    p = frame.ecef_to_local(cloud.crs.to_ecef(*cloud.xyz.T))
+    _, plane = world.plane_distance(p)
+    facade = plane >= 0
+    facade[facade] = world.plane_kind[plane[facade]] == Surface.FACADE
+    uvz = p[facade] @ R_local_street(truth["street_azimuth_deg"])
+    assert 26.0 < np.median(uvz[:, 1]) < 34.0                # about 30 m to the facades
+    low = uvz[np.abs(uvz[:, 2] - 2.2) < 1.5]                 # near scanner height
+    cells = np.unique(np.floor(low[:, [0, 2]] / 0.5), axis=0, return_counts=True)[1]
+    spacing = 1.0 / np.sqrt(np.median(cells[cells > 0.5 * cells.max()]) / 0.25)
+    assert 0.04 < spacing < 0.06, spacing
+
+
+def test_error_process_has_the_smrmsg_sigma_and_correlation_time():
+    rng = np.random.default_rng(5)
+    tau, dt = 15.0, 0.005
+    g = gauss_markov(int(4000 / dt), dt, tau, 2, rng)
+    assert np.allclose(np.sqrt((g**2).mean(axis=0)), 1.0, atol=0.08)
+    lag = int(tau / dt)
+    rho = (g[lag:] * g[:-lag]).mean(axis=0)
+    assert np.allclose(rho, np.exp(-1.0), atol=0.12)
+    step = np.diff(g, axis=0).std(axis=0)
+    assert np.allclose(step, np.sqrt(2 * dt / tau), rtol=0.05)   # continuous, no jumps
+
+
+def test_truth_and_smrmsg_agree_with_the_injected_errors(survey):
+    truth, npz, frame, true_traj = _truth(survey.out_dir)
+    acc = read_smrmsg(survey.smrmsg)
+    nav = read_sbet(survey.sbet)
+    np.testing.assert_array_equal(nav.time, npz["time"])
+    # the SBET is truth + the stored errors
+    p_nav = frame.geodetic_to_local(nav.lat, nav.lon, nav.height)
+    np.testing.assert_allclose(p_nav - npz["true_p_local"], npz["position_error_local_m"],
+                               atol=1e-6)
+    d_att = np.stack([nav.roll - true_traj.roll, nav.pitch - true_traj.pitch,
+                      np.angle(np.exp(1j * (nav.heading - true_traj.heading)))], -1)
+    np.testing.assert_allclose(d_att, npz["attitude_error_rad"], atol=1e-9)
+    assert np.any(nav.wander != 0.0)
+    # the smrmsg RMS is the sigma of the process at each time
+    pos_rms, att_rms = acc.at(npz["time"])
+    np.testing.assert_allclose(pos_rms, npz["position_sigma_m"], rtol=1e-9)
+    np.testing.assert_allclose(att_rms, npz["attitude_sigma_rad"], rtol=1e-9)
+    z = np.concatenate([npz["position_error_ned_m"] / npz["position_sigma_m"],
+                        npz["attitude_error_rad"] / npz["attitude_sigma_rad"]], axis=1)
+    assert 0.5 < np.sqrt((z**2).mean()) < 1.5
+    # the weak segment: larger smrmsg RMS (and larger errors) inside, nominal elsewhere
+    (weak,) = truth["navigation"]["weak_gnss"]
+    run2 = truth["runs"][1]
+    assert run2["start_time_s"] < weak["start_time_s"] < weak["end_time_s"] < run2["end_time_s"]
+    mid = 0.5 * (weak["start_time_s"] + weak["end_time_s"])
+    inside = np.abs(acc.time - mid) < 0.2 * (weak["end_time_s"] - weak["start_time_s"])
+    outside = (acc.time < weak["start_time_s"]) | (acc.time > weak["end_time_s"])
+    assert inside.sum() >= 2
+    assert np.all(acc.position_rms[inside] > 5 * acc.position_rms[outside].max(axis=0))
+    assert np.allclose(acc.position_rms[outside], [0.02, 0.02, 0.03], atol=1e-12)
+    assert np.allclose(np.degrees(acc.attitude_rms[outside]), [0.005, 0.005, 0.015], atol=1e-12)
+    in_error = np.abs(npz["time"] - mid) < 0.2 * (weak["end_time_s"] - weak["start_time_s"])
+    assert np.abs(npz["position_error_ned_m"][in_error]).max() > 0.05
+
+
+def test_project_file_loads_and_points_at_existing_files(survey):
+    truth = json.loads(survey.truth_json.read_text())
+    project = load_project(survey.project)
+    cfg = project.config
+    assert cfg.frame.crs == truth["crs"] == "EPSG:32633"
+    assert project.resolve(cfg.trajectory.path).is_file()
+    assert project.resolve(cfg.trajectory.accuracy).is_file()
+    (sc,) = cfg.scanner
+    assert sc.name == "VZ-400" and sc.points_frame == "world"
+    assert sc.boresight_rpy_deg == [0.0, 0.0, 0.0]
+    assert sc.lever_arm_m == [0.209, -0.008, -0.204]
+    assert len(sc.runs) == 6 and all(project.resolve(r).is_file() for r in sc.runs)
+    assert [r["points"] for r in truth["runs"]] == survey.points_per_run
+    for run in truth["runs"]:
+        cloud = read_points(project.resolve(run["file"]))
+        assert run["start_time_s"] <= cloud.gps_time.min() < cloud.gps_time.max() <= run["end_time_s"]
+        assert np.all(cloud.point_source_id == run["point_source_id"])
+
+
+def test_every_run_of_the_protocol_sees_the_same_side(survey):
+    cfg = load_simulation_config(CONFIGS / "demo.toml")
+    views = [_describe_view(r.direction, r.frame_angle_deg) for r in cfg.runs]
+    assert [v[0] for v in views] == ["left", "right", "left-forward", "right-backward",
+                                     "left-backward", "right-forward"]
+    assert {v[1] for v in views} == {"left"}
+    truth, _, frame, _ = _truth(survey.out_dir)
+    R = R_local_street(truth["street_azimuth_deg"])
+    for run in truth["runs"]:
+        cloud = read_points(survey.out_dir / run["file"])
+        v = (frame.ecef_to_local(cloud.crs.to_ecef(*cloud.xyz.T)) @ R)[:, 1]
+        assert np.mean(v > 0) > 0.9, run["name"]          # the left (+v) side of the street
+
+
+def test_configs_load_and_bad_keys_are_named(tmp_path):
+    empty = tmp_path / "empty.toml"
+    empty.write_text("")
+    assert len(load_simulation_config(empty).runs) == 6
+    for name in ("demo", "paper_vz400", "weak_gnss", "degenerate"):
+        load_simulation_config(CONFIGS / f"{name}.toml")
+    assert {r.direction for r in load_simulation_config(CONFIGS / "degenerate.toml").runs} == {"forward"}
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[scanner]\nline_rat_hz = 3\n")
+    with pytest.raises(ConfigError, match="scanner.line_rat_hz"):
+        load_simulation_config(bad)
+    bad.write_text("[[navigation.weak_gnss]]\nrun = 9\n")
+    with pytest.raises(ConfigError, match="run 9"):
+        load_simulation_config(bad)
+
+
+def test_demo_config_size_and_time(tmp_path):
+    start = time.perf_counter()
+    out = simulate(load_simulation_config(CONFIGS / "demo.toml"), tmp_path)
+    elapsed = time.perf_counter() - start
+    assert 2_000_000 < out.n_points < 3_000_000
+    assert elapsed < 30.0
