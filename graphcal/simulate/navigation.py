@@ -20,7 +20,9 @@ Navigation errors (an Applanix POS LV 420-like post-processed solution)
     the smrmsg file gives the process sigma exactly; ramps shorter than a few smrmsg intervals
     are therefore smoothed).
     Navigation = truth + error: positions offset along the local north/east/down axes at the true
-    position, attitude angles (roll, pitch, heading) offset directly.
+    position, attitude angles (roll, pitch, heading) offset directly. The SBET velocity is the
+    true velocity (a first-order Gauss-Markov position error has no derivative); the smrmsg
+    velocity RMS is that of the 1-second difference quotient of the position error.
 """
 
 from __future__ import annotations
