@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
+import json
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from enum import Enum
+from pathlib import Path
 from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
 from graphcal import __version__
-from graphcal.errors import GraphcalError
+from graphcal.errors import ConfigError, GraphcalError, OutputError
 
 app = typer.Typer(
     name="graphcal",
@@ -19,6 +25,50 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 err_console = Console(stderr=True)
+REPO_CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+
+
+class Mode(str, Enum):
+    joint = "joint"
+    boresight_only = "boresight-only"
+    strip = "strip"
+
+
+class Optimizer(str, Enum):
+    isam2 = "isam2"
+    lm = "lm"
+
+
+class _Ui:
+    """Terminal output for one command: --quiet silences all but errors, --verbose adds detail."""
+
+    def __init__(self, quiet: bool, verbose: bool) -> None:
+        self.quiet, self.verbose = quiet, verbose
+        self.console = Console(quiet=quiet, highlight=False)
+
+    def say(self, text: str) -> None:
+        self.console.print(text)
+
+    def detail(self, text: str) -> None:
+        if self.verbose:
+            self.console.print(f"[dim]{text}[/dim]")
+
+    @contextmanager
+    def progress(self, title: str) -> Iterator:
+        if self.quiet:
+            yield lambda msg, frac: None
+            return
+        with Progress(SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(),
+                      TimeElapsedColumn(), console=self.console, transient=not self.verbose) as p:
+            task = p.add_task(title, total=1.0)
+
+            def update(msg: str, frac: float) -> None:
+                p.update(task, description=f"{title}: {msg}", completed=min(max(frac, 0.0), 1.0))
+                if self.verbose:
+                    p.console.print(f"[dim]{msg}[/dim]")
+
+            yield update
+            p.update(task, completed=1.0)
 
 
 def _version(value: bool) -> None:
@@ -34,6 +84,208 @@ def _root(
     ),
 ) -> None:
     """graphcal: boresight and trajectory from plane patches, with no test field."""
+
+
+def prepare_out_dir(out: Path, force: bool, inputs: list[Path], into_input: bool = False) -> Path:
+    """Refuse an output folder that holds files (without --force) or is an input folder."""
+    out = out.resolve()
+    if not into_input:
+        for folder in {p.resolve().parent for p in inputs}:
+            if out == folder:
+                raise OutputError(f"{out}: is the input folder; choose another --out (or pass "
+                                  "--into-input to write beside the inputs)")
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"{out}: exists and is not a folder; choose another --out")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise OutputError(f"{out}: exists and is not empty; pass --force to overwrite its outputs")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _recorder(out: Path, enabled: bool, spawn: bool, connect: Optional[str]):
+    from graphcal.rerun_bridge import Recorder
+
+    if spawn:
+        return Recorder.spawn()
+    if connect:
+        return Recorder.connect(connect)
+    return Recorder.to_file(out / "graphcal.rrd") if enabled else Recorder.disabled()
+
+
+def _project_inputs(project) -> list[Path]:
+    cfg = project.config
+    paths = [project.path, project.resolve(cfg.trajectory.path)]
+    for sc in cfg.scanner:
+        paths += [project.resolve(r) for r in sc.runs]
+    return paths
+
+
+def run_calibration(project_path: Path, out: Path, mode: str, ui: _Ui, *, force: bool,
+                    optimizer: Optional[str] = None, rerun: bool = True, spawn: bool = False,
+                    connect: Optional[str] = None, calibration: Optional[Path] = None,
+                    export_points: bool = False, into_input: bool = False):
+    """Shared by calibrate, adjust and demo: solve, then write every output."""
+    from graphcal.config import load_project
+    from graphcal.pipeline import calibrate, write_corrected_points, write_corrected_sbet
+    from graphcal.report import load_result_json, write_result
+    from graphcal.io.atomic import write_text_atomic
+
+    overrides = {"solver": {"optimizer": optimizer}} if optimizer else None
+    project = load_project(project_path, overrides)
+    boresight = lever = None
+    if calibration is not None:
+        data = load_result_json(calibration)
+        boresight = {n: s["boresight_rpy_deg"] for n, s in data["scanners"].items()}
+        lever = {n: s["lever_arm_m"] for n, s in data["scanners"].items() if "lever_arm_m" in s}
+        unknown = set(boresight) - {s.name for s in project.config.scanner}
+        if unknown:
+            raise ConfigError(f"{calibration}: scanner(s) {sorted(unknown)} are not in "
+                              f"{project_path}; use the calibration of this system")
+    out = prepare_out_dir(out, force, _project_inputs(project), into_input)
+    recorder = _recorder(out, rerun and project.config.output.rerun, spawn, connect)
+    with recorder:
+        with ui.progress(f"graphcal {mode}") as progress:
+            calib = calibrate(project, mode, recorder=recorder, progress=progress,
+                              boresight_deg=boresight, lever_arm=lever)
+            progress("writing outputs", 0.95)
+            paths = write_result(calib.result, out)
+            write_text_atomic(out / "config_effective.json",
+                              json.dumps(json.loads(project.config.model_dump_json()), indent=2))
+            sbet = write_corrected_sbet(calib, out)
+            las = write_corrected_points(calib, out, project.config.output.las_format) \
+                if export_points else []
+    written = [paths["result"], paths["protocol"], paths["residuals"], sbet, *las]
+    if recorder.path is not None:
+        written.append(recorder.path)
+    return calib, written
+
+
+def _print_protocol(ui: _Ui, calib) -> None:
+    from graphcal.report import render_protocol
+
+    if not ui.quiet:
+        render_protocol(calib.result, ui.console)
+
+
+def _print_written(ui: _Ui, out: Path, written: list[Path]) -> None:
+    ui.say(f"[green]written to {out}[/green]: " + ", ".join(p.name for p in written))
+    if any(p.suffix == ".rrd" for p in written):
+        ui.say(f"open the recording with: rerun {out / 'graphcal.rrd'}")
+
+
+_QUIET = typer.Option(False, "--quiet", "-q", help="Print nothing but errors.")
+_VERBOSE = typer.Option(False, "--verbose", "-v", help="Print each step and its timing.")
+_FORCE = typer.Option(False, "--force", help="Overwrite the outputs in an existing --out folder.")
+_SPAWN = typer.Option(False, "--rerun-spawn", help="Stream the recording to a new rerun viewer.")
+_CONNECT = typer.Option(None, "--rerun-connect", metavar="URL",
+                        help="Stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.")
+_NO_RERUN = typer.Option(True, "--rerun/--no-rerun", help="Write DIR/graphcal.rrd.")
+
+
+@app.command("calibrate")
+def calibrate_cmd(
+    project: Path = typer.Argument(..., help="Project file (TOML, see README)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
+    mode: Mode = typer.Option(Mode.joint, "--mode", help="joint | boresight-only | strip."),
+    optimizer: Optional[Optimizer] = typer.Option(None, "--optimizer", help="isam2 | lm."),
+    export_points: bool = typer.Option(False, "--export-points",
+                                       help="Also write the corrected LAS/LAZ of every run."),
+    force: bool = _FORCE, rerun: bool = _NO_RERUN, rerun_spawn: bool = _SPAWN,
+    rerun_connect: Optional[str] = _CONNECT,
+    into_input: bool = typer.Option(False, "--into-input", help="Allow --out to be the input folder."),
+    quiet: bool = _QUIET, verbose: bool = _VERBOSE,
+) -> None:
+    """Estimate the boresight (and trajectory corrections) from plane patches."""
+    ui = _Ui(quiet, verbose)
+    calib, written = run_calibration(
+        project, out, mode.value, ui, force=force, optimizer=optimizer.value if optimizer else None,
+        rerun=rerun, spawn=rerun_spawn, connect=rerun_connect, export_points=export_points,
+        into_input=into_input)
+    _print_protocol(ui, calib)
+    _print_written(ui, out, written)
+
+
+@app.command("adjust")
+def adjust_cmd(
+    project: Path = typer.Argument(..., help="Project file (TOML)."),
+    calibration: Path = typer.Option(..., "--calibration", "-c",
+                                     help="calibration.json of an earlier `graphcal calibrate`."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
+    optimizer: Optional[Optimizer] = typer.Option(None, "--optimizer", help="isam2 | lm."),
+    force: bool = _FORCE, rerun: bool = _NO_RERUN, rerun_spawn: bool = _SPAWN,
+    rerun_connect: Optional[str] = _CONNECT,
+    into_input: bool = typer.Option(False, "--into-input", help="Allow --out to be the input folder."),
+    quiet: bool = _QUIET, verbose: bool = _VERBOSE,
+) -> None:
+    """Strip adjustment with a fixed calibration: corrected LAS/LAZ per run and a corrected SBET."""
+    ui = _Ui(quiet, verbose)
+    calib, written = run_calibration(
+        project, out, "strip", ui, force=force, optimizer=optimizer.value if optimizer else None,
+        rerun=rerun, spawn=rerun_spawn, connect=rerun_connect, calibration=calibration,
+        export_points=True, into_input=into_input)
+    _print_protocol(ui, calib)
+    _print_written(ui, out, written)
+
+
+@app.command("simulate")
+def simulate_cmd(
+    config: Path = typer.Argument(REPO_CONFIGS / "demo.toml", help="Simulation config (TOML)."),
+    out_dir: Path = typer.Argument(Path("sim_out"), help="Output folder."),
+    force: bool = _FORCE, quiet: bool = _QUIET, verbose: bool = _VERBOSE,
+) -> None:
+    """Simulate an urban drive with known truth, written like a real export."""
+    from graphcal.simulate.config import load_simulation_config
+    from graphcal.simulate.run import simulate
+
+    ui = _Ui(quiet, verbose)
+    cfg = load_simulation_config(config)
+    out = prepare_out_dir(out_dir, force, [])
+    with ui.progress("graphcal simulate") as progress:
+        progress(f"simulating {config.name}", 0.1)
+        result = simulate(cfg, out)
+    ui.say(f"[green]simulated {sum(result.points_per_run):,} points in "
+           f"{len(result.runs)} runs[/green] -> {result.project}")
+
+
+@app.command("report")
+def report_cmd(
+    result_dir: Path = typer.Argument(..., help="Folder with calibration.json (or the file)."),
+) -> None:
+    """Print a stored adjustment protocol again."""
+    from graphcal.report import load_result_json, protocol_from_json
+
+    typer.echo(protocol_from_json(load_result_json(result_dir)))
+
+
+@app.command("demo")
+def demo_cmd(
+    out: Path = typer.Option(Path("demo_out"), "--out", "-o", help="Output folder."),
+    config: Path = typer.Option(REPO_CONFIGS / "demo.toml", "--config", help="Simulation config."),
+    force: bool = _FORCE, rerun: bool = _NO_RERUN, quiet: bool = _QUIET, verbose: bool = _VERBOSE,
+) -> None:
+    """Simulate configs/demo.toml, calibrate it, and compare with the truth."""
+    from graphcal.evaluation import compare_to_truth
+    from graphcal.simulate.config import load_simulation_config
+    from graphcal.simulate.run import simulate
+
+    ui = _Ui(quiet, verbose)
+    out = prepare_out_dir(out, force, [])
+    data_dir = out / "data"
+    with ui.progress("graphcal demo") as progress:
+        progress(f"simulating {config.name}", 0.0)
+        sim = simulate(load_simulation_config(config), data_dir)
+    ui.say(f"simulated {sum(sim.points_per_run):,} points in {len(sim.runs)} runs -> {data_dir}")
+    calib, written = run_calibration(sim.project, out / "calibration", "joint", ui, force=True,
+                                     rerun=rerun)
+    _print_protocol(ui, calib)
+    cmp = compare_to_truth(calib, sim.truth_json)
+    for name, err in cmp.boresight_error_deg.items():
+        ratio = cmp.sigma_ratio[name]
+        ui.say(f"[bold]error against truth[/bold] {name}: roll {err[0]:+.4f}, pitch {err[1]:+.4f}, "
+               f"yaw {err[2]:+.4f} deg ({ratio[0]:.1f}, {ratio[1]:.1f}, {ratio[2]:.1f} sigma)")
+    ui.say(f"trajectory RMS position error: navigation {cmp.trajectory_rms_before_m * 100:.2f} cm"
+           f" -> corrected {cmp.trajectory_rms_after_m * 100:.2f} cm")
+    _print_written(ui, out / "calibration", written)
 
 
 @app.command("config")
@@ -57,7 +309,7 @@ def main() -> None:
     try:
         app()
     except GraphcalError as exc:
-        err_console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
+        err_console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True, markup=True)
         sys.exit(1)
     except KeyboardInterrupt:
         err_console.print("[red]interrupted:[/red] no partial output was left behind")
