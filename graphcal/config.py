@@ -97,7 +97,7 @@ class SolverConfig(_Section):
     max_iterations: int = Field(12, ge=1, description="Most outer iterations (re-associations)")
     min_change_m: float = Field(0.0001, gt=0, description="Stop when the RMS changes by less than this, m")
     node_interval_s: float = Field(2.0, gt=0, description="Spacing of trajectory correction nodes, s (below the navigation errors' shortest period)")
-    correlation_time_s: float = Field(20.0, gt=0, description="Correlation time of the navigation errors (Gauss-Markov), sets the between-factor sigmas")
+    correlation_time_s: float = Field(15.0, gt=0, description="Correlation time of the navigation errors (Gauss-Markov), sets the between-factor sigmas")
     default_position_sigma_m: list[float] = Field([0.02, 0.02, 0.03], min_length=3, max_length=3, description="North/east/down position sigma without smrmsg, m")
     default_attitude_sigma_deg: list[float] = Field([0.005, 0.005, 0.015], min_length=3, max_length=3, description="Roll/pitch/heading sigma without smrmsg, deg")
     boresight_prior_sigma_deg: float = Field(1.0, gt=0, description="Weak prior of the boresight around the nominal, deg")

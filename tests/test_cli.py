@@ -1,0 +1,164 @@
+"""The graphcal command through its real entry point: every command, every promise to a user."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+
+SMALL_SIM = """
+seed = 5
+[world]
+street_length_m = 70.0
+[drive]
+speed_mps = 8.0
+[scanner]
+line_rate_hz = 50.0
+angular_step_deg = 0.6
+true_boresight_rpy_deg = [0.04, -0.03, 0.1]
+"""
+
+
+def graphcal(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "graphcal.cli", *map(str, args)],
+                          capture_output=True, text=True, cwd=cwd, timeout=600)
+
+
+def digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("cli")
+    (root / "small.toml").write_text(SMALL_SIM)
+    out = graphcal("simulate", root / "small.toml", root / "data", "--quiet")
+    assert out.returncode == 0, out.stderr
+    return root / "data"
+
+
+@pytest.fixture(scope="module")
+def calibrated(drive, tmp_path_factory) -> Path:
+    hashes = {p.name: digest(p) for p in drive.iterdir()}
+    out = tmp_path_factory.mktemp("calib") / "out"
+    res = graphcal("calibrate", drive / "project.toml", "--out", out)
+    assert res.returncode == 0, res.stderr
+    assert {p.name: digest(p) for p in drive.iterdir()} == hashes, "inputs were modified"
+    return out
+
+
+def test_version():
+    out = graphcal("--version")
+    assert out.returncode == 0 and out.stdout.startswith("graphcal ")
+
+
+def test_config_lists_every_stage():
+    out = graphcal("config")
+    assert out.returncode == 0
+    for key in ("trajectory.path", "solver.node_interval_s", "matching.search_radius_m",
+                "patches.cell_size_m"):
+        assert key in out.stdout
+
+
+def test_calibrate_writes_the_result_file_of_the_conventions(calibrated):
+    data = json.loads((calibrated / "calibration.json").read_text())
+    assert data["mode"] == "joint"
+    sc = data["scanners"]["VZ-400"]
+    assert len(sc["boresight_rpy_deg"]) == 3 and len(sc["boresight_sigma_deg"]) == 3
+    assert len(sc["lever_arm_m"]) == 3
+    assert data["observations"] > 100
+    assert data["residual_std_m"]["after"] < data["residual_std_m"]["before"]
+    assert data["iterations"] >= 1 and data["runtime_s"] > 0
+    for name in ("protocol.txt", "residuals.png", "sbet_adjusted.out", "graphcal.rrd",
+                 "config_effective.json"):
+        assert (calibrated / name).stat().st_size > 0
+    assert not list(calibrated.glob("*.part")) and not list(calibrated.glob(".*.part"))
+
+
+def test_calibration_is_close_to_the_truth(drive, calibrated):
+    truth = json.loads((drive / "truth.json").read_text())
+    data = json.loads((calibrated / "calibration.json").read_text())
+    err = np.subtract(data["scanners"]["VZ-400"]["boresight_rpy_deg"],
+                      truth["scanner"]["true_boresight_rpy_deg"])
+    sigma = np.asarray(data["scanners"]["VZ-400"]["boresight_sigma_deg"])
+    # a short street: few observations, so the promise is the reported uncertainty
+    assert np.all(np.abs(err) < 3 * sigma), (err, sigma)
+    assert np.all(np.abs(err[:2]) < 0.02) and abs(err[2]) < 0.1, err
+
+
+def test_report_prints_the_stored_protocol(calibrated):
+    out = graphcal("report", calibrated)
+    assert out.returncode == 0
+    assert out.stdout.strip() == (calibrated / "protocol.txt").read_text().strip()
+    assert "Number of observations" in out.stdout
+
+
+def test_existing_output_needs_force(drive, calibrated):
+    out = graphcal("calibrate", drive / "project.toml", "--out", calibrated)
+    assert out.returncode == 1
+    assert "--force" in out.stderr and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) <= 2
+
+
+def test_never_writes_into_the_input_folder(drive):
+    out = graphcal("calibrate", drive / "project.toml", "--out", drive)
+    assert out.returncode == 1 and "input folder" in out.stderr
+
+
+def test_adjust_writes_corrected_points_keeping_every_attribute(drive, calibrated, tmp_path):
+    hashes = {p.name: digest(p) for p in drive.iterdir()}
+    out = tmp_path / "adjusted"
+    res = graphcal("adjust", drive / "project.toml", "--calibration",
+                   calibrated / "calibration.json", "--out", out, "--no-rerun", "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert {p.name: digest(p) for p in drive.iterdir()} == hashes
+    data = json.loads((out / "calibration.json").read_text())
+    assert data["mode"] == "strip"
+    calib = json.loads((calibrated / "calibration.json").read_text())
+    assert data["scanners"]["VZ-400"]["boresight_rpy_deg"] == \
+        calib["scanners"]["VZ-400"]["boresight_rpy_deg"]
+    src = laspy.read(drive / "run_1.las")
+    adj = laspy.read(out / "run_1_adjusted.las")
+    assert len(adj.points) == len(src.points)
+    for dim in src.point_format.dimension_names:
+        if dim not in ("X", "Y", "Z"):
+            assert np.array_equal(src[dim], adj[dim]), dim
+    shift = np.hypot(adj.x - src.x, adj.y - src.y)
+    assert 0 < np.median(shift) < 0.5
+    assert (out / "sbet_adjusted.out").stat().st_size == (drive / "sbet.out").stat().st_size
+
+
+def test_truncated_sbet_is_one_line_exit_1(drive, tmp_path):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for p in drive.iterdir():
+        (bad / p.name).write_bytes(p.read_bytes())
+    sbet = bad / "sbet.out"
+    sbet.write_bytes(sbet.read_bytes()[:-13])
+    out = graphcal("calibrate", bad / "project.toml", "--out", tmp_path / "o")
+    assert out.returncode == 1
+    assert "sbet.out" in out.stderr and "truncated" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_unknown_key_in_project_is_named(drive, tmp_path):
+    project = tmp_path / "project.toml"
+    text = (drive / "project.toml").read_text().replace("[trajectory]", "[trajectory]\nbogus = 1")
+    text = text.replace('path = "', f'path = "{drive}/').replace('accuracy = "', f'accuracy = "{drive}/')
+    text = text.replace('runs = ["', f'runs = ["{drive}/').replace('", "', f'", "{drive}/')
+    project.write_text(text)
+    out = graphcal("calibrate", project, "--out", tmp_path / "o")
+    assert out.returncode == 1 and "trajectory.bogus" in out.stderr
+
+
+def test_recording_passes_rerun_verify(calibrated):
+    rerun = Path(sys.executable).parent / "rerun"
+    out = subprocess.run([str(rerun), "rrd", "verify", str(calibrated / "graphcal.rrd")],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
