@@ -1,0 +1,167 @@
+"""The adjustment (graphcal.adjustment) on synthetic drives with known truth (tests/scene.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from graphcal.adjustment import Adjustment, NodePrior, Problem, ScannerSetup
+from graphcal.config import parse_config
+from graphcal.errors import SolverError
+from graphcal.pipeline import observability
+
+from scene import LEVER, make_drive
+
+MAX_CORR = 1500  # observations per iteration: keeps each solve at a few seconds
+
+
+def _config(**solver):
+    return parse_config({"trajectory": {"path": "x"},
+                         "scanner": [{"name": "s", "lever_arm_m": list(LEVER), "runs": ["a"]}],
+                         "matching": {"max_correspondences": MAX_CORR},
+                         "solver": {"correlation_time_s": 15.0, **solver}})
+
+
+def _priors(runs):
+    c = np.diag(np.r_[np.radians([0.004, 0.004, 0.01]) ** 2, [0.01 ** 2] * 3])
+    return [NodePrior(np.repeat(c[None], len(r.node_times), 0)) for r in runs]
+
+
+def _solve(runs, rpy=np.zeros(3), estimate_trajectory=True, estimate_boresight=True, **solver):
+    prob = Problem(runs, [ScannerSetup("s", np.asarray(rpy, float).copy(), LEVER.copy(),
+                                       estimate_boresight=estimate_boresight)],
+                   _priors(runs), _config(**solver), estimate_trajectory=estimate_trajectory)
+    return Adjustment(prob).solve()
+
+
+def _pos_errors(drive, sol):
+    """Per run (K, 3) position error at the nodes before (nav) and after the corrections.
+
+    make_drive: p_true = p_nav + e, and the model's corrected position is p_nav + d, so the
+    remaining error is e - d.
+    """
+    before, after = [], []
+    for i, r in enumerate(drive.runs):
+        e = np.stack([np.interp(r.node_times, drive.error_times[i], drive.nav_error[i][:, k])
+                      for k in range(3, 6)], -1)
+        before.append(e)
+        after.append(e - sol.estimate.nodes[i][:, 3:])
+    return before, after
+
+
+def _rms(parts):
+    return float(np.sqrt(np.mean(np.concatenate(parts) ** 2)))
+
+
+def _sigma_deg(sol):
+    return np.degrees(np.sqrt(np.diag(sol.boresight_cov[0])))
+
+
+@pytest.fixture(scope="module")
+def drive():
+    return make_drive()  # six runs, both directions, frame angles 90/270/60/240/120/300
+
+
+@pytest.fixture(scope="module")
+def joint(drive):
+    return _solve(drive.runs)
+
+
+@pytest.fixture(scope="module")
+def joint_lm(drive):
+    return _solve(drive.runs, optimizer="lm")
+
+
+def test_joint_recovers_the_boresight(drive, joint):
+    err = np.degrees(joint.estimate.boresight_rpy[0] - drive.true_rpy)
+    sigma = _sigma_deg(joint)
+    print(f"joint error {err} deg, sigma {sigma} deg, {err / sigma} sigma, "
+          f"{joint.iterations} iterations, {joint.timings['total']:.1f} s")
+    assert abs(err[0]) < 0.005 and abs(err[1]) < 0.005
+    assert abs(err[2]) < 0.02
+    assert np.all(np.abs(err) < 3 * sigma)
+    # the nominal (zero) was far from the truth: the solver moved it
+    assert np.all(np.abs(np.degrees(drive.true_rpy)) > 5 * np.abs(err))
+    assert joint.residuals_after.std() < 0.2 * joint.residuals_before.std()
+
+
+def test_joint_trajectory_corrections_improve_positions(drive, joint):
+    before, after = _pos_errors(drive, joint)
+    rb, ra = _rms(before), _rms(after)
+    per_run = [(_rms([b]), _rms([a])) for b, a in zip(before, after)]
+    print(f"position rms before {rb * 1e3:.2f} mm, after {ra * 1e3:.2f} mm; per run "
+          + ", ".join(f"{b * 1e3:.1f}->{a * 1e3:.1f}" for b, a in per_run))
+    assert ra < 0.75 * rb
+    for b, a in per_run:  # never worse, run by run
+        assert a <= b
+
+
+def test_isam2_and_lm_agree(joint, joint_lm):
+    diff = np.degrees(joint.estimate.boresight_rpy[0] - joint_lm.estimate.boresight_rpy[0])
+    print(f"isam2 - lm {diff} deg")
+    assert np.all(np.abs(diff) < 0.0005)
+    nodes = np.concatenate(joint.estimate.nodes) - np.concatenate(joint_lm.estimate.nodes)
+    assert np.abs(nodes[:, 3:]).max() < 1e-3
+
+
+def test_boresight_only_sigma_is_far_too_small(drive):
+    """The design's warning: with the trajectory held, the formal sigma ignores the nav errors.
+
+    Both modes with the same fixed a-priori observation weights (no variance estimation), so
+    their formal sigmas are comparable.
+    """
+    bo = _solve(drive.runs, estimate_trajectory=False, estimate_variance=False)
+    jt = _solve(drive.runs, estimate_variance=False)
+    s_bo, s_jt = _sigma_deg(bo), _sigma_deg(jt)
+    err_bo = np.degrees(bo.estimate.boresight_rpy[0] - drive.true_rpy)
+    err_jt = np.degrees(jt.estimate.boresight_rpy[0] - drive.true_rpy)
+    print(f"boresight-only error {err_bo} sigma {s_bo}; joint error {err_jt} sigma {s_jt} (deg)")
+    assert np.all(bo.node_sigma[0] == 0)
+    assert np.all(s_bo < s_jt)
+    assert s_bo[2] < s_jt[2] / 5  # yaw: the angle that trades with the trajectory
+    # its real error exceeds its own formal sigma many times over, and the joint's error
+    assert np.max(np.abs(err_bo) / s_bo) > 4
+    assert np.abs(err_bo[:2]).max() > 3 * np.abs(err_jt[:2]).max()
+    # residuals: the nav errors stay in them
+    assert bo.residuals_after.std() > 5 * jt.residuals_after.std()
+
+
+def test_one_driving_direction_flags_roll(joint):
+    one_way = make_drive(directions=[1, 1, 1], frame_angles=(90, 60, 120), step_deg=1.0)
+    sol = _solve(one_way.runs)
+    prior = _config().solver.boresight_prior_sigma_deg
+    sigma, sigma_normal = _sigma_deg(sol), _sigma_deg(joint)
+    verdict = {o.angle: o.verdict for o in observability(
+        sigma, np.degrees(sol.boresight_cond_sigma[0]), prior, "joint")}
+    normal = {o.angle: o.verdict for o in observability(
+        sigma_normal, np.degrees(joint.boresight_cond_sigma[0]), prior, "joint")}
+    print(f"one direction: sigma {sigma} deg, verdicts {verdict}; six runs: sigma {sigma_normal}, "
+          f"verdicts {normal}")
+    assert "not determined" not in normal.values()
+    assert sigma[0] > 10 * sigma_normal[0]
+    assert verdict["roll"] != "determined"
+
+
+def test_strip_mode_holds_the_boresight(drive):
+    sol = _solve(drive.runs, rpy=drive.true_rpy, estimate_boresight=False)
+    assert np.array_equal(sol.estimate.boresight_rpy[0], drive.true_rpy)
+    assert np.all(sol.boresight_cov[0] == 0)
+    assert all(np.array_equal(h.boresight_rpy[0], drive.true_rpy) for h in sol.history)
+    before, after = _pos_errors(drive, sol)
+    rb, ra = _rms(before), _rms(after)
+    print(f"strip: position rms before {rb * 1e3:.2f} mm, after {ra * 1e3:.2f} mm")
+    assert ra < 0.75 * rb
+
+
+def test_no_correspondences_is_a_solver_error():
+    d = make_drive(frame_angles=(90, 270), step_deg=1.0, line_rate=20.0)
+    far = dataclasses.replace(d.runs[1], p_nav=d.runs[1].p_nav + [0.0, 500.0, 0.0])
+    with pytest.raises(SolverError, match="correspondences"):
+        _solve([d.runs[0], far])
+    # the same runs in place do overlap: it is the separation that failed
+    prob = Problem(d.runs, [ScannerSetup("s", np.zeros(3), LEVER.copy())], _priors(d.runs),
+                   _config())
+    adj = Adjustment(prob)
+    assert len(adj.associate(adj.initial_estimate())[1]) >= 10
