@@ -1,7 +1,7 @@
 """Correspondences: pairs of plane patches of different runs that see the same piece of surface.
 
-Patches of all runs live on one voxel grid, so candidates are patches with the same cell key (a
-sorted join, vectorised). A pair is kept when the centroids are within the search radius, the
+Patches of all runs live on one voxel grid, so candidates are patches in the same cell or in the
+cells beside it along the patch normal (a sorted join, vectorised). A pair is kept when the centroids are within the search radius, the
 normals agree within the angle tolerance, and the distance along the normal is within the maximum
 normal distance (the seed's 1 m / 5 deg / 1 m). Recomputed at every outer iteration.
 """
@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graphcal.config import MatchingConfig
-from graphcal.patches import Patches
+from graphcal.patches import _KEY_BITS, Patches
 
 Array = NDArray[np.float64]
 
@@ -65,22 +65,32 @@ def match_patches(patches: list[Patches], cfg: MatchingConfig, *,
     key = np.concatenate([p.key for p in patches])
     centroid = np.concatenate([p.centroid for p in patches])
     normal = np.concatenate([p.normal for p in patches])
-    order = np.lexsort((run, key))
-    key_s = key[order]
-
-    # Pair every patch with the ones after it in its cell: one pass per offset (at most the
-    # number of runs), each vectorised over all cells.
-    first, second = [], []
-    for offset in range(1, len(patches)):
-        same = key_s[offset:] == key_s[:-offset]
-        if not same.any():
-            break
-        i = np.flatnonzero(same)
-        first.append(order[i])
-        second.append(order[i + offset])
-    if not first:
+    if len(key) == 0:
         return _empty()
+
+    # Probe each patch's own cell and the two cells beside it along its normal's dominant axis:
+    # a run displaced by decimetres (weak GNSS) puts the same surface in the next cell.
+    order = np.argsort(key, kind="stable")
+    key_s = key[order]
+    axis = np.argmax(np.abs(normal), axis=1)
+    step = np.left_shift(np.int64(1), (2 - axis) * _KEY_BITS)
+    first, second = [], []
+    for offset in (-1, 0, 1):
+        probe = key + offset * step
+        lo = np.searchsorted(key_s, probe, side="left")
+        hi = np.searchsorted(key_s, probe, side="right")
+        n = hi - lo
+        src = np.repeat(np.arange(len(key)), n)
+        within = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+        dst = order[np.repeat(lo, n) + within]
+        keep_pair = run[src] < run[dst]
+        first.append(src[keep_pair])
+        second.append(dst[keep_pair])
     ia, ib = np.concatenate(first), np.concatenate(second)
+    if len(ia) == 0:
+        return _empty()
+    pair = np.unique(ia * len(key) + ib)
+    ia, ib = pair // len(key), pair % len(key)
 
     keep = run[ia] != run[ib]
     if allowed is not None:
