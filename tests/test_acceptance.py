@@ -1,0 +1,59 @@
+"""Acceptance on the simulator's configs: what graphcal promises a surveyor, measured against truth.
+
+Slow-ish (a full demo drive is simulated and calibrated); figures are printed with -s.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from graphcal.config import load_project
+from graphcal.evaluation import compare_to_truth
+from graphcal.pipeline import calibrate
+from graphcal.simulate.config import load_simulation_config
+from graphcal.simulate.run import simulate
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+
+
+def run(config: str, tmp: Path, mode: str = "joint"):
+    data = tmp / config
+    if not (data / "project.toml").exists():
+        simulate(load_simulation_config(CONFIGS / f"{config}.toml"), data)
+    calib = calibrate(load_project(data / "project.toml"), mode)
+    return calib, compare_to_truth(calib, data / "truth.json")
+
+
+@pytest.fixture(scope="module")
+def sims(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("acceptance")
+
+
+def test_demo_recovers_the_boresight_within_its_sigma(sims):
+    calib, cmp = run("demo", sims)
+    err = cmp.boresight_error_deg["VZ-400"]
+    print("demo error", err, "sigma ratio", cmp.sigma_ratio["VZ-400"],
+          "trajectory", cmp.trajectory_rms_before_m, "->", cmp.trajectory_rms_after_m)
+    assert np.all(np.abs(err[:2]) <= 0.005), err
+    assert np.all(cmp.sigma_ratio["VZ-400"] <= 3.0), cmp.sigma_ratio
+    # where GNSS was good the corrected trajectory is no worse than the navigation solution
+    assert cmp.trajectory_rms_after_m <= cmp.trajectory_rms_before_m
+    assert calib.result.residual_std_after_m < 0.25 * calib.result.residual_std_before_m
+
+
+def test_degenerate_geometry_is_flagged(sims):
+    calib, _ = run("degenerate", sims)
+    roll = calib.result.scanners["VZ-400"].observability[0]
+    assert roll.angle == "roll" and roll.verdict != "determined", roll
+
+
+def test_weak_gnss_joint_beats_the_seeds_boresight_only(sims):
+    _, joint = run("weak_gnss", sims, "joint")
+    _, seed = run("weak_gnss", sims, "boresight-only")
+    ej, es = np.abs(joint.boresight_error_deg["VZ-400"]), np.abs(seed.boresight_error_deg["VZ-400"])
+    print("weak joint", ej, "boresight-only", es)
+    assert np.all(ej < es), (ej, es)
+    assert joint.good_rms_after_m <= joint.good_rms_before_m
