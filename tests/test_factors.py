@@ -112,7 +112,7 @@ def test_analytic_jacobians_match_central_differences(assoc):
         for A, N in ((J_nodes, N_nodes), (J_rpy, N_rpy), (J_lever, N_lever)):
             assert A.shape == N.shape
             scale = np.max(np.abs(N))
-            assert scale > 1e-3  # the derivatives are not all zero
+            assert scale > 1e-4  # the derivatives are not all zero (the lever arm's can be small)
             np.testing.assert_allclose(A, N, rtol=1e-6, atol=1e-6 * scale)
         checked += 1
     assert checked >= 10
