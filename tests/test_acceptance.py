@@ -38,6 +38,7 @@ def test_demo_recovers_the_boresight_within_its_sigma(sims):
     print("demo error", err, "sigma ratio", cmp.sigma_ratio["VZ-400"],
           "trajectory", cmp.trajectory_rms_before_m, "->", cmp.trajectory_rms_after_m)
     assert np.all(np.abs(err[:2]) <= 0.005), err
+    assert abs(err[2]) <= 0.02, err
     assert np.all(cmp.sigma_ratio["VZ-400"] <= 3.0), cmp.sigma_ratio
     # where GNSS was good the corrected trajectory is no worse than the navigation solution
     assert cmp.trajectory_rms_after_m <= cmp.trajectory_rms_before_m
@@ -56,4 +57,8 @@ def test_weak_gnss_joint_beats_the_seeds_boresight_only(sims):
     ej, es = np.abs(joint.boresight_error_deg["VZ-400"]), np.abs(seed.boresight_error_deg["VZ-400"])
     print("weak joint", ej, "boresight-only", es)
     assert np.all(ej < es), (ej, es)
+    assert np.all(ej <= [0.005, 0.005, 0.03]), ej
+    print("weak segments", joint.weak_rms_before_m, "->", joint.weak_rms_after_m,
+          "good", joint.good_rms_before_m, "->", joint.good_rms_after_m)
+    assert joint.weak_rms_after_m <= 0.5 * joint.weak_rms_before_m
     assert joint.good_rms_after_m <= joint.good_rms_before_m

@@ -104,7 +104,7 @@ class WeakGnssSegment(_Section):
 class NavigationConfig(_Section):
     position_sigma_m: list[float] = Field([0.02, 0.02, 0.03], min_length=3, max_length=3, description="North/east/down position error sigma (good GNSS), m")
     attitude_sigma_deg: list[float] = Field([0.005, 0.005, 0.015], min_length=3, max_length=3, description="Roll/pitch/heading error sigma (good GNSS), deg")
-    correlation_time_s: float = Field(15.0, gt=0, description="Correlation time of the first-order Gauss-Markov errors, s")
+    correlation_time_s: float = Field(15.0, gt=0, description="Correlation time of the smooth (second-order Gauss-Markov) navigation errors, s")
     smrmsg_rate_hz: float = Field(1.0, gt=0, description="Rate of the smrmsg accuracy records, Hz")
     weak_gnss: list[WeakGnssSegment] = Field([], description="Weak-GNSS (urban canyon) segments")
 

@@ -10,19 +10,20 @@ True trajectory
     the vehicle is over the built-up street, |u| <= street_length / 2.
 
 Navigation errors (an Applanix POS LV 420-like post-processed solution)
-    Six independent first-order Gauss-Markov processes (north, east, down position; roll, pitch,
-    heading), each ``x(t) = sigma(t) * g(t)`` where ``g`` is a unit-variance GM1 process with the
-    correlation time ``tau``, discretised exactly (``g[k+1] = phi g[k] + sqrt(1 - phi^2) w[k]``,
-    ``phi = exp(-dt / tau)``, ``g[0] ~ N(0, 1)``), so that the error's standard deviation at each
-    epoch is exactly ``sigma(t)``: the RMS the smrmsg file reports. ``sigma(t)`` is the nominal
+    Six independent smooth correlated processes (north, east, down position; roll, pitch,
+    heading), each ``x(t) = sigma(t) * g(t)`` where ``g`` is a unit-variance critically damped
+    second-order Gauss-Markov process (:func:`smooth_gauss_markov`) of correlation time about
+    ``tau``: smooth like the error of an integrated, smoothed INS/GNSS solution (a first-order
+    process would jitter by millimetres within a patch's tenth of a second, which no navigation
+    solution does), and with standard deviation exactly ``sigma(t)`` at each epoch: the RMS the
+    smrmsg file reports. ``sigma(t)`` is the nominal
     sigma, raised smoothly (raised-cosine ramps) to the weak-GNSS plateau inside weak segments,
     sampled at the smrmsg records and linearly interpolated between them (so that interpolating
     the smrmsg file gives the process sigma exactly; ramps shorter than a few smrmsg intervals
     are therefore smoothed).
     Navigation = truth + error: positions offset along the local north/east/down axes at the true
     position, attitude angles (roll, pitch, heading) offset directly. The SBET velocity is the
-    true velocity (a first-order Gauss-Markov position error has no derivative); the smrmsg
-    velocity RMS is that of the 1-second difference quotient of the position error.
+    true velocity; the smrmsg velocity RMS is the RMS rate of change of the position error.
 """
 
 from __future__ import annotations
@@ -188,33 +189,51 @@ def simulate_drive(drive: DriveConfig, world: WorldConfig, street_azimuth_deg: f
                  np.asarray(headings))
 
 
-def gauss_markov(n: int, dt: float, tau: float, dims: int, rng: np.random.Generator,
-                 block: int = 1024) -> Array:
-    """Unit-variance first-order Gauss-Markov processes, (n, dims), exact discretisation.
+def _ar1(u: Array, phi: float, state: Array, block: int = 1024) -> Array:
+    """y[k] = phi y[k-1] + u[k] (y[-1] = state), (n, dims), vectorised in blocks.
 
-    Vectorised in blocks: within a block the recursion is a scaled cumulative sum, with factors
-    ``phi**-k`` that stay well inside float64 range.
+    Within a block the recursion is a scaled cumulative sum, with factors ``phi**-k`` that stay
+    well inside float64 range.
     """
-    phi = np.exp(-dt / tau)
-    q = np.sqrt(1.0 - phi * phi)
-    g = np.empty((n, dims))
-    state = rng.standard_normal(dims)
-    noise = rng.standard_normal((n, dims)) * q
-    log_phi = -dt / tau
+    n, dims = u.shape
+    y = np.empty((n, dims))
+    log_phi = np.log(phi)
     for start in range(0, n, block):
         m = min(block, n - start)
-        k = np.arange(m)
-        # g[start + k] = phi^(k+1) state + sum_{j<=k} phi^(k-j) noise[start+j], with g[0] = state
-        if start == 0:
-            grow = np.exp(log_phi * k)[:, None]
-            g_block = grow * (state + np.cumsum(
-                np.vstack([np.zeros((1, dims)), noise[1:m]]) / grow, axis=0))
-        else:
-            grow = np.exp(log_phi * (k + 1))[:, None]
-            g_block = grow * (state + np.cumsum(noise[start:start + m] / grow, axis=0))
-        g[start:start + m] = g_block
-        state = g_block[-1]
-    return g
+        grow = np.exp(log_phi * (np.arange(m) + 1))[:, None]
+        y_block = grow * (state + np.cumsum(u[start:start + m] / grow, axis=0))
+        y[start:start + m] = y_block
+        state = y_block[-1]
+    return y
+
+
+def gauss_markov(n: int, dt: float, tau: float, dims: int, rng: np.random.Generator) -> Array:
+    """Unit-variance first-order Gauss-Markov processes, (n, dims), exact discretisation."""
+    phi = np.exp(-dt / tau)
+    noise = rng.standard_normal((n, dims)) * np.sqrt(1.0 - phi * phi)
+    state = rng.standard_normal(dims) / phi  # so that g[0] = phi * state + noise[0] ~ N(0, 1)
+    noise[0] = 0.0
+    return _ar1(noise, phi, state)
+
+
+def smooth_gauss_markov(n: int, dt: float, tau: float, dims: int, rng: np.random.Generator
+                        ) -> Array:
+    """Unit-variance smooth (differentiable) correlated processes, (n, dims).
+
+    A first-order Gauss-Markov process of time constant tau / 2 low-passed once more with the
+    same time constant (a critically damped second-order process): its correlation time is about
+    tau, and unlike a first-order process it has a derivative, as the error of an integrated and
+    smoothed INS/GNSS solution has. A burn-in of 10 time constants makes it stationary from the
+    first epoch; it is scaled by the exact stationary standard deviation
+    sqrt((1 - phi)^2 (1 + phi^2) / (1 - phi^2)^2).
+    """
+    tau_s = tau / 2.0
+    burn = int(np.ceil(10.0 * tau_s / dt))
+    phi = np.exp(-dt / tau_s)
+    first = gauss_markov(n + burn, dt, tau_s, dims, rng)
+    second = _ar1((1.0 - phi) * first, phi, np.zeros(dims))
+    std = np.sqrt((1.0 - phi) ** 2 * (1.0 + phi * phi) / (1.0 - phi * phi) ** 2)
+    return second[burn:] / std
 
 
 def sigma_profile(time: Array, cfg: NavigationConfig, run_windows: Array) -> Array:
@@ -278,7 +297,7 @@ def simulate_navigation(drive: Drive, frame: LocalFrame, cfg: NavigationConfig, 
     t_acc = np.append(t_acc, time[-1]) if time[-1] - t_acc[-1] > 1e-6 else t_acc
     sigma_acc = sigma_profile(t_acc, cfg, drive.run_windows)
     sigma = np.stack([np.interp(time, t_acc, sigma_acc[:, k]) for k in range(6)], -1)
-    error = sigma * gauss_markov(n, 1.0 / rate_hz, cfg.correlation_time_s, 6, rng)
+    error = sigma * smooth_gauss_markov(n, 1.0 / rate_hz, cfg.correlation_time_s, 6, rng)
 
     p_local_nav = drive.p_local + np.einsum("nij,nj->ni", R_local_ned, error[:, :3])
     lat_n, lon_n, h_n = frame.local_to_geodetic(p_local_nav)
@@ -307,9 +326,9 @@ def simulate_navigation(drive: Drive, frame: LocalFrame, cfg: NavigationConfig, 
                        pitch=rph[:, 1], heading=rph[:, 2], velocity=v_ned, source="truth",
                        gps_week=gps_week)
 
-    # velocity RMS: of the 1-second difference quotient of the position error process
-    tau = cfg.correlation_time_s
-    velocity_rms = sigma_acc[:, :3] * np.sqrt(2.0 * (1.0 - np.exp(-1.0 / tau)))
+    # velocity RMS: the RMS rate of change of the unit process, times the position sigma
+    unit_rate = np.std(np.diff(error[:, :3] / sigma[:, :3], axis=0), axis=0) * rate_hz
+    velocity_rms = sigma_acc[:, :3] * unit_rate
     accuracy = TrajectoryAccuracy(t_acc, sigma_acc[:, :3], velocity_rms, sigma_acc[:, 3:],
                                   source="smrmsg")
     return Navigation(nav, accuracy, truth, error, sigma, p_local_nav - drive.p_local,
