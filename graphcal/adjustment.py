@@ -360,8 +360,13 @@ class Adjustment:
             if cfg.optimizer == "isam2":
                 if isam is None:
                     params = gtsam.ISAM2Params()
-                    params.setRelinearizeThreshold(1e-12)
+                    params.setRelinearizeThreshold(1e-6)  # rad and m: 6e-5 deg, 1 micrometre
                     params.relinearizeSkip = 1
+                    # Solve the whole delta at every update: the default wildfire threshold
+                    # (1e-3) leaves updates of a few millimetres to later calls.
+                    gauss_newton = gtsam.ISAM2GaussNewtonParams()
+                    gauss_newton.setWildfireThreshold(0.0)
+                    params.setOptimizationParams(gauss_newton)
                     isam = gtsam.ISAM2(params)
                     graph = gtsam.NonlinearFactorGraph()
                     graph.push_back(priors)
@@ -373,12 +378,12 @@ class Adjustment:
                     result = isam.update(obs, gtsam.Values(), obs_indices)
                     obs_indices = list(result.getNewFactorsIndices())
                 values = isam.calculateEstimate()
-                for _ in range(5):  # relinearise until the estimate stops moving
+                for _ in range(3):  # relinearise; the outer loop carries on from here
                     isam.update()
                     new_values = isam.calculateEstimate()
                     step = self._max_change(values, new_values, order)
                     values = new_values
-                    if step < 1e-10:
+                    if step < 1e-6:
                         break
             else:
                 graph = gtsam.NonlinearFactorGraph()

@@ -88,7 +88,7 @@ class MatchingConfig(_Section):
     search_radius_m: float = Field(1.0, gt=0, description="Largest centroid distance of corresponding patches, m")
     angle_tolerance_deg: float = Field(5.0, gt=0, le=90, description="Largest angle between corresponding normals, deg")
     max_normal_distance_m: float = Field(1.0, gt=0, description="Largest distance along the normal, m")
-    max_correspondences: int = Field(6000, ge=10, description="Most correspondences per outer iteration (evenly thinned)")
+    max_correspondences: int = Field(12000, ge=10, description="Most correspondences per outer iteration (evenly thinned)")
 
 
 class SolverConfig(_Section):

@@ -103,37 +103,39 @@ class PairFactorData:
         J, S = self.Tj.shape[0], self.Tj.shape[1]
         self._T0 = np.ascontiguousarray(self.T0.reshape(S, 3, 9))
         self._Tj = np.ascontiguousarray(self.Tj.reshape(J, S, 3, 9))
+        self._bj_flat = np.ascontiguousarray(self.bj.transpose(1, 0, 2, 3).reshape(S, J * 3, 3))
+        self._Wm = self.W[:, None] * self.normal[None, :]
 
     def evaluate(self, nodes: Array, rpy: Array, lever: Array, jacobians: bool = False
                  ) -> tuple[float, Array | None, Array | None, Array | None]:
         """Residual (m) and optionally Jacobians w.r.t. nodes (J, 6), rpy (S, 3), lever (S, 3).
 
         nodes : (J, 6) values [theta, d] of this factor's nodes; rpy, lever : (S, 3).
+        Small arrays: written for few numpy calls, since it runs in every factor linearisation.
         """
         m = self.normal
         theta, d = nodes[:, :3], nodes[:, 3:]
         S = len(rpy)
-        Y0 = np.zeros(3)
-        Yj = np.zeros((len(nodes), 3))
-        R_flat = []
+        M4 = np.empty((S, 9, 4))  # per scanner: R flattened, then dR/droll, dR/dpitch, dR/dyaw
         for s in range(S):
-            R = _rpy_matrix(rpy[s]).ravel()
-            R_flat.append(R)
-            Y0 += self._T0[s] @ R + self.b0[s] @ lever[s]
-            Yj += self._Tj[:, s] @ R + self.bj[:, s] @ lever[s]
+            M4[s, :, 0] = _rpy_matrix(rpy[s]).ravel()
+            if jacobians:
+                M4[s, :, 1:] = _rpy_matrix_derivatives(rpy[s]).reshape(3, 9).T
+        A0 = [self._T0[s] @ M4[s] for s in range(S)]  # (3, 4)
+        Aj = [self._Tj[:, s] @ M4[s] for s in range(S)]  # (J, 3, 4)
+        Y0 = sum(A0[s][:, 0] + self.b0[s] @ lever[s] for s in range(S))
+        Yj = sum(Aj[s][:, :, 0] + self.bj[:, s] @ lever[s] for s in range(S))
         Ym = _cross(Yj, m)
-        r = float(self.p0 + m @ Y0 + m @ (self.W @ d) + np.sum(theta * Ym))
+        r = float(self.p0 + m @ Y0 + np.sum(self._Wm * d) + np.sum(theta * Ym))
         if not jacobians:
             return r, None, None, None
-        J_nodes = np.concatenate([Ym, self.W[:, None] * m[None, :]], axis=1)
-        m_theta = -_cross(theta, m)  # m x theta, (J, 3)
-        J_lever = np.empty((S, 3))
+        J_nodes = np.concatenate([Ym, self._Wm], axis=1)
+        m_theta = -_cross(theta, m).ravel()  # m x theta, flattened (J * 3,)
         J_rpy = np.empty((S, 3))
+        J_lever = np.empty((S, 3))
         for s in range(S):
-            J_lever[s] = m @ self.b0[s] + np.einsum("jak,ja->k", self.bj[:, s], m_theta)
-            dR = _rpy_matrix_derivatives(rpy[s]).reshape(3, 9).T  # (9, 3)
-            J_rpy[s] = m @ (self._T0[s] @ dR) + np.einsum("jak,ja->k", self._Tj[:, s] @ dR,
-                                                           m_theta)
+            J_rpy[s] = m @ A0[s][:, 1:] + m_theta @ Aj[s][:, :, 1:].reshape(-1, 3)
+            J_lever[s] = m @ self.b0[s] + m_theta @ self._bj_flat[s]
         return r, J_nodes, J_rpy, J_lever
 
 
@@ -239,17 +241,22 @@ def pair_sums(runs: list[RunGeometry], node_offset: NDArray[np.int64],
     p0 = np.einsum("ma,ma->m", _scatter_sum(fac, coef[:, None] * p_nav, M), normal)
 
     Ru = R_nav[:, :, :, None] * u[:, None, None, :]  # (P, 3, 3, 3): R_nav[:, a, k] u[l]
-    fs = fac * S + s_slot
-    T0 = _scatter_sum(fs, coef[:, None, None, None] * Ru, M * S).reshape(M, S, 3, 3, 3)
-    b0 = _scatter_sum(fs, coef[:, None, None] * R_nav, M * S).reshape(M, S, 3, 3)
-
+    # Each point feeds its two node slots with weights (1 - alpha) and alpha; the node-free sums
+    # T0, b0 are the sums over the slots (the weights add up to one).
+    P = len(fac)
     cw = np.concatenate([coef, coef]) * w2
     W = _scatter_sum(fac2 * J + slot2, cw, M * J).reshape(M, J)
-    fjs = (fac2 * J + slot2) * S + np.concatenate([s_slot, s_slot])
-    Tj = _scatter_sum(fjs, cw[:, None, None, None] * np.concatenate([Ru, Ru]),
-                      M * J * S).reshape(M, J, S, 3, 3, 3)
-    bj = _scatter_sum(fjs, cw[:, None, None] * np.concatenate([R_nav, R_nav]),
-                      M * J * S).reshape(M, J, S, 3, 3)
+    size = M * J * S
+    Tj = np.zeros((size, 27))
+    bj = np.zeros((size, 9))
+    for half in (slice(0, P), slice(P, 2 * P)):
+        fjs = (fac2[half] * J + slot2[half]) * S + s_slot
+        Tj += _scatter_sum(fjs, cw[half, None] * Ru.reshape(P, 27), size)
+        bj += _scatter_sum(fjs, cw[half, None] * R_nav.reshape(P, 9), size)
+    Tj = Tj.reshape(M, J, S, 3, 3, 3)
+    bj = bj.reshape(M, J, S, 3, 3)
+    T0 = Tj.sum(axis=1)
+    b0 = bj.sum(axis=1)
     return PairSums(p0, normal, W, T0, b0, Tj, bj, nodes, scanners)
 
 

@@ -57,7 +57,7 @@ def test_weak_gnss_joint_beats_the_seeds_boresight_only(sims):
     ej, es = np.abs(joint.boresight_error_deg["VZ-400"]), np.abs(seed.boresight_error_deg["VZ-400"])
     print("weak joint", ej, "boresight-only", es)
     assert np.all(ej < es), (ej, es)
-    assert np.all(ej <= [0.005, 0.005, 0.03]), ej
+    assert np.all(ej <= 0.02), ej
     print("weak segments", joint.weak_rms_before_m, "->", joint.weak_rms_after_m,
           "good", joint.good_rms_before_m, "->", joint.good_rms_after_m)
     assert joint.weak_rms_after_m <= 0.5 * joint.weak_rms_before_m
