@@ -56,7 +56,7 @@ class ScannerSetup:
 
 @dataclass
 class NodePrior:
-    """Navigation accuracy at one run's nodes: (K, 6, 6) covariances of [theta, d], local ENU."""
+    """Navigation accuracy at one node group's nodes: (K, 6, 6) covariances of [theta, d]."""
 
     covariance: Array
 
@@ -67,10 +67,19 @@ class Problem:
 
     runs: list[RunGeometry]
     scanners: list[ScannerSetup]
-    node_priors: list[NodePrior]
+    node_priors: list[NodePrior]  # per node group
     config: ProjectConfig
     estimate_trajectory: bool = True
     run_pairs: NDArray[np.bool_] | None = None  # (R, R) which runs may be matched
+    initial: Estimate | None = None  # start (and held) values; default nominal and zero
+
+    @property
+    def node_times(self) -> list[Array]:
+        """Node times of each group (the runs of a group share them)."""
+        groups: dict[int, Array] = {}
+        for run in self.runs:
+            groups.setdefault(run.group, run.node_times)
+        return [groups[g] for g in range(len(groups))]
 
 
 @dataclass
@@ -124,16 +133,20 @@ class Adjustment:
         self.cfg = problem.config
         self.progress = progress or (lambda msg, frac: None)
         self.on_iteration = on_iteration
-        self.node_offset = np.cumsum([0] + [len(r.node_times) for r in problem.runs])
+        self.node_times = problem.node_times
+        self.node_offset = np.cumsum([0] + [len(t) for t in self.node_times])
+        self.run_node_offset = self.node_offset[[r.group for r in problem.runs]]
         self.timings: dict[str, float] = {"patches": 0.0, "matching": 0.0, "factors": 0.0,
                                           "solve": 0.0, "covariance": 0.0}
 
     # ----------------------------------------------------------------------------- variables
     def initial_estimate(self) -> Estimate:
+        if self.p.initial is not None:
+            return self.p.initial.copy()
         return Estimate(
             np.array([s.boresight_rpy for s in self.p.scanners], np.float64),
             np.array([s.lever_arm for s in self.p.scanners], np.float64),
-            [np.zeros((len(r.node_times), 6)) for r in self.p.runs],
+            [np.zeros((len(t), 6)) for t in self.node_times],
         )
 
     def values_of(self, est: Estimate) -> gtsam.Values:
@@ -188,8 +201,8 @@ class Adjustment:
         graph = gtsam.NonlinearFactorGraph()
         solver = self.cfg.solver
         if self.p.estimate_trajectory:
-            for i, (run, prior) in enumerate(zip(self.p.runs, self.p.node_priors)):
-                self._gauss_markov_chain(graph, i, run.node_times, prior.covariance,
+            for g, (times, prior) in enumerate(zip(self.node_times, self.p.node_priors)):
+                self._gauss_markov_chain(graph, g, times, prior.covariance,
                                          solver.correlation_time_s)
         for s, sc in enumerate(self.p.scanners):
             if sc.estimate_boresight:
@@ -259,7 +272,8 @@ class Adjustment:
         def join(parts: list[list[np.ndarray]], dtype: type) -> list[np.ndarray]:
             return [np.concatenate(p) if p else np.zeros(0, dtype) for p in parts]
 
-        return pair_sums(self.p.runs, self.node_offset, join(index, np.int64),
+        return pair_sums(self.p.runs, self.run_node_offset, int(self.node_offset[-1]),
+                         join(index, np.int64),
                          join(coef, np.float64), join(factor, np.int64), corr.normal)
 
     def factor_keys(self, data: PairFactorData, est: Estimate) -> FactorKeys:
@@ -440,12 +454,12 @@ class Adjustment:
             lever_cov.append(cov[blk[0][2]:blk[0][2] + 3, blk[0][2]:blk[0][2] + 3] if blk else None)
         node_sigma = []
         diag = np.sqrt(np.diag(cov))
-        for i, run in enumerate(self.p.runs):
+        for g, times in enumerate(self.node_times):
             if self.p.estimate_trajectory:
-                c0 = int(self.node_offset[i]) * 6
-                node_sigma.append(diag[c0:c0 + 6 * len(run.node_times)].reshape(-1, 6))
+                c0 = int(self.node_offset[g]) * 6
+                node_sigma.append(diag[c0:c0 + 6 * len(times)].reshape(-1, 6))
             else:
-                node_sigma.append(np.zeros((len(run.node_times), 6)))
+                node_sigma.append(np.zeros((len(times), 6)))
         self.timings["total"] = time.perf_counter() - start
         return Solution(
             estimate=est, boresight_cov=bore_cov, boresight_cond_sigma=bore_cond,

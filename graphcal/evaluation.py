@@ -62,7 +62,7 @@ def compare_to_truth(calib: Calibration, truth_json: str | Path) -> TruthCompari
         k = np.clip(np.searchsorted(run.node_times, t, side="right") - 1, 0,
                     len(run.node_times) - 2)
         a = ((t - run.node_times[k]) / (run.node_times[k + 1] - run.node_times[k]))[:, None]
-        d = est.nodes[i][k, 3:] * (1 - a) + est.nodes[i][k + 1, 3:] * a
+        d = est.nodes[run.group][k, 3:] * (1 - a) + est.nodes[run.group][k + 1, 3:] * a
         before.append(e)
         after.append(e + d)  # corrected = nav + d; error = nav + d - true
         is_weak.append(np.any([(t >= w0) & (t <= w1) for w0, w1 in weak], axis=0)

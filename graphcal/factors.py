@@ -189,13 +189,15 @@ def _scatter_sum(index: NDArray[np.int64], values: Array, size: int) -> Array:
     return out
 
 
-def pair_sums(runs: list[RunGeometry], node_offset: NDArray[np.int64],
+def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64], n_nodes: int,
               point_index: list[NDArray[np.int64]],
               point_coef: list[Array], point_factor: list[NDArray[np.int64]],
               normal: Array) -> PairSums:
     """Form the sums of all correspondences at once.
 
-    The points of every correspondence come as flat arrays, one block per run: for run r,
+    ``run_node_offset[r]`` is the global index of run r's first node (of its node group) and
+    ``n_nodes`` the number of nodes in all. The points of every correspondence come as flat
+    arrays, one block per run: for run r,
     ``point_index[r]`` are shot indices, ``point_coef[r]`` their coefficients (-1/n_A or +1/n_B)
     and ``point_factor[r]`` the correspondence each belongs to. ``normal`` (M, 3).
     """
@@ -213,20 +215,20 @@ def pair_sums(runs: list[RunGeometry], node_offset: NDArray[np.int64],
     u = np.concatenate([runs[r].u[i] for r, i in enumerate(point_index)])
     del idx
 
-    g0 = node_offset[run_of] + seg
+    g0 = run_node_offset[run_of] + seg
     # Node slots: rank of each (factor, node) among the factor's distinct nodes.
     nodes_fp = np.concatenate([g0, g0 + 1])
     fac2 = np.concatenate([fac, fac])
     w2 = np.concatenate([1.0 - alpha, alpha])
-    pair_key = fac2.astype(np.int64) * (int(node_offset[-1]) + 1) + nodes_fp
+    pair_key = fac2.astype(np.int64) * (n_nodes + 1) + nodes_fp
     uniq, inverse = np.unique(pair_key, return_inverse=True)
-    u_fac = uniq // (int(node_offset[-1]) + 1)
+    u_fac = uniq // (n_nodes + 1)
     first = np.r_[0, np.flatnonzero(np.diff(u_fac)) + 1]
     rank = np.arange(len(uniq)) - np.repeat(first, np.diff(np.r_[first, len(uniq)]))
     J = int(rank.max()) + 1
     slot2 = rank[inverse]
     nodes = np.full((M, J), -1, np.int64)
-    nodes[u_fac, rank] = uniq % (int(node_offset[-1]) + 1)
+    nodes[u_fac, rank] = uniq % (n_nodes + 1)
 
     sc_key = fac * 1024 + scanner
     s_uniq, s_inv = np.unique(sc_key, return_inverse=True)

@@ -51,8 +51,9 @@ class RunGeometry:
 
     Attributes
     ----------
-    name, index, scanner : the run's name, its position among the runs (the index of its nodes in
-    an :class:`Estimate`) and the index of its scanner.
+    name, group, scanner : the run's name, the index of its node group in an :class:`Estimate`
+    (runs that overlap in time, e.g. two scanners on one drive, share one group of nodes: one
+    trajectory) and the index of its scanner.
     t : (N,) shot times.  u : (N, 3) scanner points rotated by the nominal C (``C x_scanner``).
     p_nav : (N, 3) navigation IMU position at each shot (local ENU).
     R_nav : (N, 3, 3) navigation body-to-local rotation at each shot.
@@ -61,7 +62,7 @@ class RunGeometry:
     """
 
     name: str
-    index: int
+    group: int
     scanner: int
     t: Array
     u: Array
@@ -86,7 +87,7 @@ class Estimate:
     """The current values of every unknown.
 
     boresight_rpy : (S, 3) radians per scanner; lever_arm : (S, 3) metres per scanner;
-    nodes : per run, (K, 6) node corrections [theta (rad), d (m)], local ENU.
+    nodes : per node group, (K, 6) node corrections [theta (rad), d (m)], local ENU.
     """
 
     boresight_rpy: Array
@@ -111,5 +112,5 @@ def georeference_run(geom: RunGeometry, est: Estimate, index: NDArray[np.int64] 
     R_bore = rpy_to_matrix(*est.boresight_rpy[geom.scanner])
     x_body = geom.u[sl] @ R_bore.T + est.lever_arm[geom.scanner]
     y = np.einsum("nij,nj->ni", geom.R_nav[sl], x_body)
-    theta, d = interpolate_nodes(est.nodes[geom.index], geom.seg[sl], geom.alpha[sl])
+    theta, d = interpolate_nodes(est.nodes[geom.group], geom.seg[sl], geom.alpha[sl])
     return geom.p_nav[sl] + d + rotate_vectors(theta, y)

@@ -136,8 +136,11 @@ def load_drive(project: Project, progress: Progress = _noop) -> Drive:
                 runs.append(Run(name, s, path, x_scanner, part.gps_time, part, index))
                 t_georef += time.perf_counter() - tb
             done += 1
+    if len({r.name for r in runs}) != len(runs):  # e.g. run_1.las of two scanners
+        for r in runs:
+            r.name = f"{cfg.scanner[r.scanner].name}_{r.name}"
     if len({r.name for r in runs}) != len(runs):
-        raise ConfigError(f"{project.path}: two runs have the same file name; rename one")
+        raise ConfigError(f"{project.path}: a run file is listed twice; list each file once")
     timings["read_points"] = t_read
     timings["ungeoreference"] = t_georef
     return Drive(project, frame, trajectory, local, accuracy, mountings, runs, timings)
@@ -174,24 +177,46 @@ def node_priors(local: LocalTrajectory, accuracy: TrajectoryAccuracy | None, nod
     return NodePrior(cov)
 
 
+def node_groups(spans: list[tuple[float, float]]) -> tuple[list[int], list[tuple[float, float]]]:
+    """Runs whose time spans overlap share one group of trajectory nodes (one trajectory).
+
+    Returns the group of each run and each group's time span, groups in time order.
+    """
+    order = sorted(range(len(spans)), key=lambda i: spans[i][0])
+    group_of = [0] * len(spans)
+    merged: list[list[float]] = []
+    for i in order:
+        t0, t1 = spans[i]
+        if merged and t0 <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], t1)
+        else:
+            merged.append([t0, t1])
+        group_of[i] = len(merged) - 1
+    return group_of, [(a, b) for a, b in merged]
+
+
 def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | None = None,
-                  lever_arm: dict[str, Array] | None = None) -> Problem:
+                  lever_arm: dict[str, Array] | None = None, only: list[int] | None = None
+                  ) -> Problem:
     """The adjustment problem for a mode: joint, boresight-only or strip.
 
     ``boresight_deg`` / ``lever_arm`` replace the project's mounting per scanner name (strip
-    adjustment with a calibration).
+    adjustment with a calibration); ``only`` restricts the problem to some of the drive's runs.
     """
     cfg = drive.project.config
     solver = cfg.solver
-    runs, priors = [], []
-    for i, run in enumerate(drive.runs):
+    chosen = [drive.runs[i] for i in (only if only is not None else range(len(drive.runs)))]
+    group_of, spans = node_groups([(float(r.t.min()), float(r.t.max())) for r in chosen])
+    group_times = [node_times_for(t0, t1, solver.node_interval_s) for t0, t1 in spans]
+    priors = [node_priors(drive.local, drive.accuracy, times, solver.default_position_sigma_m,
+                          solver.default_attitude_sigma_deg) for times in group_times]
+    runs = []
+    for i, run in enumerate(chosen):
         p_nav, R_nav = drive.local.interpolate(run.t, source=str(run.path))
-        nodes = node_times_for(float(run.t.min()), float(run.t.max()), solver.node_interval_s)
         C = drive.mountings[run.scanner].C
-        runs.append(RunGeometry(run.name, i, run.scanner, run.t, run.x_scanner @ C.T, p_nav,
-                                R_nav, nodes))
-        priors.append(node_priors(drive.local, drive.accuracy, nodes,
-                                  solver.default_position_sigma_m, solver.default_attitude_sigma_deg))
+        g = group_of[i]
+        runs.append(RunGeometry(run.name, g, run.scanner, run.t, run.x_scanner @ C.T, p_nav,
+                                R_nav, group_times[g]))
     scanners = []
     any_reference = any(sc.reference for sc in cfg.scanner)
     for s, sc in enumerate(cfg.scanner):
@@ -205,9 +230,10 @@ def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | Non
         scanners.append(ScannerSetup(sc.name, rpy, arm, estimate_boresight=estimate,
                                      estimate_lever_arm=estimate and solver.estimate_lever_arm))
     run_pairs = None
-    if any_reference:
+    chosen_ref = [cfg.scanner[r.scanner].reference for r in chosen]
+    if any(chosen_ref) and not all(chosen_ref):
         # Reference scanners' runs only anchor the others: no pair of two reference runs.
-        ref = np.array([cfg.scanner[r.scanner].reference for r in drive.runs])
+        ref = np.array([cfg.scanner[r.scanner].reference for r in chosen])
         run_pairs = ~(ref[:, None] & ref[None, :])
     cfg_mode = cfg.model_copy(deep=True)
     cfg_mode.solver.mode = mode
@@ -267,8 +293,8 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float) -
                               {sc.name: np.degrees(h.boresight_rpy[s]).tolist()
                                for s, sc in enumerate(problem.scanners)}, h.sigma0, h.runtime_s)
                for h in sol.history]
-    corrections = [RunCorrection(r.name, r.node_times, sol.estimate.nodes[i][:, :3],
-                                 sol.estimate.nodes[i][:, 3:]) for i, r in enumerate(problem.runs)]
+    corrections = [RunCorrection(r.name, r.node_times, sol.estimate.nodes[r.group][:, :3],
+                                 sol.estimate.nodes[r.group][:, 3:]) for r in problem.runs]
     timings = dict(drive.timings)
     timings.update({k: v for k, v in sol.timings.items() if k != "total"})
     return CalibrationResult(
@@ -313,6 +339,10 @@ def calibrate(project: Project, mode: str | None = None, *, recorder: Recorder |
     recorder = recorder or Recorder.disabled()
     mode = mode or project.config.solver.mode
     drive = load_drive(project, progress)
+    reference = [sc.reference for sc in project.config.scanner]
+    if any(reference) and not all(reference) and mode != "strip":
+        return _calibrate_against_reference(project, drive, mode, recorder, progress,
+                                             boresight_deg, lever_arm, start)
     problem = build_problem(drive, mode, boresight_deg, lever_arm)
     max_points = project.config.output.max_points_per_run
     recorder.world_axes()
@@ -336,6 +366,54 @@ def calibrate(project: Project, mode: str | None = None, *, recorder: Recorder |
     return Calibration(result, drive, problem, solution)
 
 
+def _calibrate_against_reference(project: Project, drive: Drive, mode: str, recorder: Recorder,
+                                 progress: Progress, boresight_deg, lever_arm,
+                                 start: float) -> Calibration:
+    """The seed's extension to more scanners, in two stages.
+
+    1. The reference scanner(s) alone, in ``mode``: their boresight and the trajectory
+       corrections (the adjusted reference cloud).
+    2. Every other scanner's boresight against that cloud: trajectory and reference boresight
+       held at stage 1, correspondences between a calibrated scanner's run and any run other
+       than two reference runs.
+    """
+    cfg = project.config
+    ref_runs = [i for i, r in enumerate(drive.runs) if cfg.scanner[r.scanner].reference]
+    stage1 = build_problem(drive, mode, boresight_deg, lever_arm, only=ref_runs)
+    for s in stage1.scanners:  # in stage 1 the reference scanners are the ones calibrated
+        s.estimate_boresight = True
+        s.estimate_lever_arm = cfg.solver.estimate_lever_arm
+    sol1 = Adjustment(stage1, progress=progress).solve()
+    result1 = to_result(drive, stage1, sol1, time.perf_counter() - start)
+
+    stage2 = build_problem(drive, "boresight-only", boresight_deg, lever_arm)
+    stage2.estimate_trajectory = False
+    est = Adjustment(stage2).initial_estimate()
+    for s, sc in enumerate(cfg.scanner):
+        if sc.reference:
+            est.boresight_rpy[s] = sol1.estimate.boresight_rpy[s]
+            est.lever_arm[s] = sol1.estimate.lever_arm[s]
+    t1 = np.concatenate(stage1.node_times)
+    v1 = np.concatenate(sol1.estimate.nodes)
+    est.nodes = [np.stack([np.interp(times, t1, v1[:, k]) for k in range(6)], -1)
+                 for times in stage2.node_times]
+    stage2.initial = est
+    stage2.config.solver.mode = mode
+    sol2 = Adjustment(stage2, progress=progress).solve()
+    result = to_result(drive, stage2, sol2, time.perf_counter() - start)
+    for s, sc in enumerate(cfg.scanner):
+        if sc.reference:
+            result.scanners[sc.name] = result1.scanners[sc.name]
+    result.warnings = [w for w in result.warnings if not w.startswith("boresight-only")]
+    result.warnings.insert(0, "two stages: reference scanner(s) "
+                           f"{[sc.name for sc in cfg.scanner if sc.reference]} calibrated with "
+                           f"the trajectory ({result1.observations} observations), then the "
+                           "others against their adjusted cloud; their sigmas hold that "
+                           "trajectory as known, so they are formal only")
+    result.corrections = result1.corrections
+    return Calibration(result, drive, stage2, sol2)
+
+
 def _record_after(recorder: Recorder, problem: Problem, sol: Solution,
                   clouds_before: dict[str, Array], initial: Estimate, max_points: int,
                   width: float, drive: Drive) -> None:
@@ -345,7 +423,7 @@ def _record_after(recorder: Recorder, problem: Problem, sol: Solution,
     for i, r in enumerate(problem.runs):
         recorder.cloud("after", r.name, i, after[r.name], max_points)
         corrected = corrected_positions(drive.local.interpolate(r.node_times)[0],
-                                        sol.estimate.nodes[i][:, 3:])
+                                        sol.estimate.nodes[r.group][:, 3:])
         recorder.trajectory("corrected", r.name, corrected, i)
         p = sol.patches[i]
         recorder.patches(r.name, p.centroid, p.normal, p.size, i)
@@ -381,8 +459,7 @@ def corrected_trajectory(drive: Drive, problem: Problem, est: Estimate) -> Traje
     local = drive.local
     p = local.p_local.copy()
     R = local.R_local_body.copy()
-    for i, run in enumerate(problem.runs):
-        nt = run.node_times
+    for i, nt in enumerate(problem.node_times):
         sel = np.flatnonzero((local.time >= nt[0]) & (local.time <= nt[-1]))
         if len(sel) == 0:
             continue
@@ -421,7 +498,10 @@ def write_corrected_points(calib: Calibration, out_dir: Path, fmt: str = "same")
             else:
                 xyz[run.file_index] = new
         suffix = path.suffix if fmt == "same" else f".{fmt}"
-        out = out_dir / f"{path.stem}_adjusted{suffix}"
+        stem = first.name if first.file_index is None else path.stem
+        if first.file_index is not None and first.name != f"{path.stem}_{first.cloud.point_source_id[0]}":
+            stem = f"{drive.project.config.scanner[first.scanner].name}_{path.stem}"
+        out = out_dir / f"{stem}_adjusted{suffix}"
         write_like(path, out, xyz)
         written.append(out)
     return written
