@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import sys
 from collections.abc import Iterator
@@ -69,6 +70,21 @@ class _Ui:
 
             yield update
             p.update(task, completed=1.0)
+
+
+def _interruptible(command):
+    """Ctrl-C: say that nothing half-written was left (every output goes through a temporary
+    file that is renamed when whole), exit 130. Typer alone would exit silently."""
+
+    @functools.wraps(command)
+    def run(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except KeyboardInterrupt:
+            err_console.print("[red]interrupted:[/red] no partial output was left behind")
+            raise typer.Exit(130) from None
+
+    return run
 
 
 def _version(value: bool) -> None:
@@ -183,6 +199,7 @@ _NO_RERUN = typer.Option(True, "--rerun/--no-rerun", help="Write DIR/graphcal.rr
 
 
 @app.command("calibrate")
+@_interruptible
 def calibrate_cmd(
     project: Path = typer.Argument(..., help="Project file (TOML, see README)."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
@@ -206,6 +223,7 @@ def calibrate_cmd(
 
 
 @app.command("adjust")
+@_interruptible
 def adjust_cmd(
     project: Path = typer.Argument(..., help="Project file (TOML)."),
     calibration: Path = typer.Option(..., "--calibration", "-c",
@@ -228,6 +246,7 @@ def adjust_cmd(
 
 
 @app.command("simulate")
+@_interruptible
 def simulate_cmd(
     config: Path = typer.Argument(REPO_CONFIGS / "demo.toml", help="Simulation config (TOML)."),
     out_dir: Path = typer.Argument(Path("sim_out"), help="Output folder."),
@@ -258,6 +277,7 @@ def report_cmd(
 
 
 @app.command("demo")
+@_interruptible
 def demo_cmd(
     out: Path = typer.Option(Path("demo_out"), "--out", "-o", help="Output folder."),
     config: Path = typer.Option(REPO_CONFIGS / "demo.toml", "--config", help="Simulation config."),
@@ -311,9 +331,6 @@ def main() -> None:
     except GraphcalError as exc:
         err_console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True, markup=True)
         sys.exit(1)
-    except KeyboardInterrupt:
-        err_console.print("[red]interrupted:[/red] no partial output was left behind")
-        sys.exit(130)
 
 
 if __name__ == "__main__":

@@ -699,6 +699,9 @@ class Recorder:
                 f"rerun: could not deliver the recording to {self._target} ({failure})"
             )
         if self._tmp_path is not None and self.path is not None:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(self._tmp_path, 0o666 & ~umask)  # mkstemp makes 0600
             os.replace(self._tmp_path, self.path)
             self._tmp_path = None
 
