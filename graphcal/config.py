@@ -142,12 +142,13 @@ class Project(BaseModel):
         return p if p.is_absolute() else (self.base_dir / p)
 
 
-def _format_error(source: str, exc: ValidationError) -> str:
+def format_validation_error(source: str, exc: ValidationError, hint: str = "") -> str:
+    """One line naming the file and the first bad key, for a pydantic ValidationError."""
     err = exc.errors()[0]
     loc = [str(x) for x in err["loc"]]
     key = ".".join(loc) if loc else "(root)"
     if err["type"] == "extra_forbidden":
-        return f"{source}: unknown key '{key}'; remove it or check its spelling (graphcal config lists every key)"
+        return f"{source}: unknown key '{key}'; remove it or check its spelling{hint}"
     if err["type"] == "missing":
         return f"{source}: missing key '{key}'"
     return f"{source}: key '{key}': {err['msg']}"
@@ -158,7 +159,8 @@ def parse_config(data: dict, *, source: str = "config") -> ProjectConfig:
     try:
         return ProjectConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(_format_error(source, exc)) from None
+        raise ConfigError(format_validation_error(
+            source, exc, " (graphcal config lists every key)")) from None
 
 
 def load_project(path: str | Path, overrides: dict | None = None) -> Project:

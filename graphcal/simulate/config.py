@@ -17,6 +17,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from graphcal.config import format_validation_error
 from graphcal.errors import ConfigError
 
 
@@ -175,22 +176,12 @@ class SimulationConfig(_Section):
         return self
 
 
-def _format_error(source: str, exc: ValidationError) -> str:
-    err = exc.errors()[0]
-    key = ".".join(str(x) for x in err["loc"]) or "(root)"
-    if err["type"] == "extra_forbidden":
-        return f"{source}: unknown key '{key}'; remove it or check its spelling"
-    if err["type"] == "missing":
-        return f"{source}: missing key '{key}'"
-    return f"{source}: key '{key}': {err['msg']}"
-
-
 def parse_simulation_config(data: dict, *, source: str = "simulation config") -> SimulationConfig:
     """Validate a simulation config dictionary, raising ConfigError naming the key."""
     try:
         return SimulationConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(_format_error(source, exc)) from None
+        raise ConfigError(format_validation_error(source, exc)) from None
 
 
 def load_simulation_config(path: str | Path) -> SimulationConfig:
