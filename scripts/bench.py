@@ -7,7 +7,8 @@ the seed's protocol, runtime split, throughput, peak memory and scaling, with PA
 
 Every (scenario, method) runs in its own child process (``--scenario NAME --method M --json
 OUT``), so ``ru_maxrss`` is that step's own peak and peaks never accumulate; simulations are
-children too and are cached in ``<out>/sim/<scenario>`` (keyed by the config's SHA-256).
+children too and are cached in ``<out>/sim/<scenario>`` (keyed by the SHA-256 of the config and
+of graphcal/simulate/*.py).
 
 Scenarios (simulation configs): demo (good GNSS), weak_gnss, outage (configs/bench_outage.toml,
 one run with a 0.5 m sigma window over most of its length), paper_vz400 (the seed's survey) and
@@ -129,7 +130,21 @@ def clean(x):
 
 
 def sha(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+    """Cache key of a simulation: the config and the simulator's sources."""
+    h = hashlib.sha256(path.read_bytes())
+    for src in sorted((ROOT / "graphcal" / "simulate").glob("*.py")):
+        h.update(src.read_bytes())
+    return h.hexdigest()
+
+
+def code_identity() -> dict:
+    """The commit and a hash of graphcal/*.py as this process runs them (others edit too)."""
+    h = hashlib.sha256()
+    for src in sorted((ROOT / "graphcal").rglob("*.py")):
+        h.update(src.read_bytes())
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                            capture_output=True, text=True).stdout.strip() or "?"
+    return {"commit": commit, "graphcal_sha256": h.hexdigest()[:12]}
 
 
 class Truth:
@@ -214,30 +229,34 @@ def evaluate_clouds(clouds, drive, project, truth: Truth, corrected_sample=None)
 # ======================================================================== child: one method
 
 class StageTimer:
-    """Wrap graphcal.adjustment's georeference_run and extract_patches to split their time."""
+    """Time functions graphcal calls by wrapping the names in the calling modules (no edits).
+
+    georeference: graphcal.adjustment.georeference_run (every outer iteration); patches:
+    graphcal.adjustment.extract_patches; build_problem: graphcal.pipeline.build_problem
+    (trajectory interpolation at every shot); georeference_before: graphcal.pipeline's
+    georeference_run (the "before" clouds calibrate() computes for the rerun recording).
+    """
 
     def __init__(self) -> None:
         import graphcal.adjustment as adj
+        import graphcal.pipeline as pipe
 
-        self.t = {"georeference": 0.0, "patches": 0.0}
-        self._orig = (adj.georeference_run, adj.extract_patches)
-        geo, ext = self._orig
+        self.t = {"georeference": 0.0, "patches": 0.0, "build_problem": 0.0,
+                  "georeference_before": 0.0}
+        for module, attr, key in ((adj, "georeference_run", "georeference"),
+                                  (adj, "extract_patches", "patches"),
+                                  (pipe, "build_problem", "build_problem"),
+                                  (pipe, "georeference_run", "georeference_before")):
+            setattr(module, attr, self._wrap(getattr(module, attr), key))
 
-        def georeference_run(*a, **k):
+    def _wrap(self, fn, key):
+        def timed(*a, **k):
             t0 = time.perf_counter()
             try:
-                return geo(*a, **k)
+                return fn(*a, **k)
             finally:
-                self.t["georeference"] += time.perf_counter() - t0
-
-        def extract_patches(*a, **k):
-            t0 = time.perf_counter()
-            try:
-                return ext(*a, **k)
-            finally:
-                self.t["patches"] += time.perf_counter() - t0
-
-        adj.georeference_run, adj.extract_patches = georeference_run, extract_patches
+                self.t[key] += time.perf_counter() - t0
+        return timed
 
 
 def run_calibration(mode: str, sim_dir: Path) -> dict:
@@ -268,6 +287,8 @@ def run_calibration(mode: str, sim_dir: Path) -> dict:
         "factors": tm.get("factors", 0.0),
         "solve": tm.get("solve", 0.0),
         "covariance": tm.get("covariance", 0.0),
+        "build_problem": timer.t["build_problem"],
+        "georeference_before": timer.t["georeference_before"],
     }
     split["other"] = max(res.runtime_s - sum(split.values()), 0.0)
     sc = res.scanners[NAME]
@@ -452,8 +473,10 @@ def child(args) -> None:
         data = {"micro": run_micro(sim_dir)}
     else:
         data = {args.method: run_calibration(args.method, sim_dir)}
+    code = code_identity()
     for v in data.values():
         v["peak_rss_mb"] = peak_rss_mb()
+        v["code"] = code
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(clean(data), indent=1))
 
@@ -575,6 +598,10 @@ def markdown(doc: dict) -> str:
     res = doc["scenarios"]
     L = [f"# graphcal bench ({doc['meta']['date']}, {doc['meta']['machine']}, "
          f"commit {doc['meta']['commit']})", ""]
+    codes = doc["meta"].get("code_versions", [])
+    if len(codes) > 1:
+        L += [f"WARNING: graphcal changed during the run: children ran {len(codes)} versions "
+              f"({', '.join(codes)}); see each method's 'code' in results.json.", ""]
     L += ["## Accuracy against truth (calibration modes)", "",
           "| scenario | mode | points | obs | iter | roll / pitch / yaw error [deg] | sigma [deg] "
           "| traj RMS before -> after [cm] | good before -> after [cm] | weak before -> after [cm] "
@@ -638,16 +665,21 @@ def markdown(doc: dict) -> str:
                          f"{m['runtime_s']:.1f} | "
                          + " / ".join(f"{x:+.3f}" for x in m["boresight_deg"]) + " |")
     L += ["", "## Runtime split, throughput, peak memory", "",
-          "| scenario | mode | points | runtime [s] | read | ungeoref | georef | patches | "
-          "matching | factors | solve | covariance | other | M points/s | peak RSS [MB] |",
-          "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+          "Seconds per stage. georef = georeference_run in the outer loop; problem = "
+          "build_problem (trajectory interpolated at every shot); before = the 'before' clouds "
+          "calibrate() georeferences for the rerun recording.", "",
+          "| scenario | mode | points | runtime [s] | read | ungeoref | problem | before | georef "
+          "| patches | matching | factors | solve | covariance | other | M points/s "
+          "| peak RSS [MB] |",
+          "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, sc in res.items():
         for mode, m in sc["methods"].items():
             if "timings_s" not in m or mode == "icp":
                 continue
             t = m["timings_s"]
             L.append(f"| {name} | {mode} | {m['n_points'] / 1e6:.2f} M | {m['runtime_s']:.1f} | "
-                     + " | ".join(f"{t[k]:.1f}" for k in ("read", "ungeoreference", "georeference",
+                     + " | ".join(f"{t[k]:.1f}" for k in ("read", "ungeoreference", "build_problem",
+                                                          "georeference_before", "georeference",
                                                           "patches", "matching", "factors", "solve",
                                                           "covariance", "other"))
                      + f" | {m['points_per_s'] / 1e6:.2f} | {m['peak_rss_mb']:.0f} |")
@@ -655,7 +687,7 @@ def markdown(doc: dict) -> str:
         if m and "timings_s" in m:
             t = m["timings_s"]
             L.append(f"| {name} | icp | {m['n_points'] / 1e6:.2f} M | {m['runtime_s']:.1f} | "
-                     f"{t['load_drive']:.1f} (load_drive) | | {t['georeference']:.1f} | "
+                     f"{t['load_drive']:.1f} (load_drive) | | | | {t['georeference']:.1f} | "
                      f"voxel {t['voxel']:.1f}, normals {t['normals']:.1f} | | | ICP {t['icp']:.1f} "
                      f"| | {t['apply']:.1f} | {m['points_per_s'] / 1e6:.2f} | {m['peak_rss_mb']:.0f} |")
     sc = doc.get("scaling")
@@ -729,6 +761,10 @@ def main() -> None:
         "scaling": summary["scaling"],
         "targets": summary["targets"],
     }
+    doc["meta"]["code_versions"] = sorted({
+        f"{m['code']['commit']}/{m['code']['graphcal_sha256']}"
+        for sc in results.values() for m in list(sc["methods"].values()) + [sc.get("micro") or {}]
+        if isinstance(m, dict) and "code" in m})
     doc = clean(doc)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(doc, indent=1))
