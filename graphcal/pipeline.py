@@ -43,11 +43,12 @@ Array = NDArray[np.float64]
 Progress = Callable[[str, float], None]
 
 # Observability verdicts: a posterior sigma above this share of the prior means the data did not
-# determine the angle; above WEAK_SIGMA_DEG, or inflated this much by the trajectory unknowns,
-# it is weak.
+# determine the angle; above WEAK_SIGMA_DEG, or above WEAK_INFLATED_SIGMA_DEG while inflated
+# WEAK_INFLATION times by the trajectory unknowns, it is weak.
 NOT_DETERMINED_RATIO = 0.5
 WEAK_SIGMA_DEG = 0.01
 WEAK_INFLATION = 30.0
+WEAK_INFLATED_SIGMA_DEG = 0.005
 
 
 @dataclass
@@ -253,11 +254,14 @@ def observability(sigma_deg: Array, cond_sigma_deg: Array, prior_deg: float, mod
             verdict = "not determined"
             note = (f"the data add little to the {prior_deg:g} deg prior: no pair of runs sees "
                     f"a {angle} error differently (one driving direction, or parallel planes)")
-        elif sigma > WEAK_SIGMA_DEG or (mode == "joint" and inflation > WEAK_INFLATION):
+        elif sigma > WEAK_SIGMA_DEG or (mode == "joint" and inflation > WEAK_INFLATION
+                                         and sigma > WEAK_INFLATED_SIGMA_DEG):
             verdict = "weak"
+            trades = ("lateral shifts of the trajectory nodes" if angle == "yaw"
+                      else f"the nodes' {angle} corrections")
             note = (f"sigma {sigma:.4f} deg, {inflation:.0f}x the value with the trajectory held: "
-                    "it trades with trajectory corrections (for yaw: lateral node shifts); add "
-                    "runs at forward/backward frame angles or turned facades")
+                    f"it trades with {trades}; add runs at forward/backward frame angles, "
+                    "turned facades or side walls")
         else:
             verdict = "determined"
             note = ""
