@@ -479,32 +479,32 @@ def corrected_trajectory(drive: Drive, problem: Problem, est: Estimate) -> Traje
 
 
 def write_corrected_points(calib: Calibration, out_dir: Path, fmt: str = "same") -> list[Path]:
-    """Corrected LAS/LAZ per input file: every attribute kept, coordinates replaced."""
+    """Corrected LAS/LAZ per input file: every attribute kept, coordinates replaced.
+
+    Written as ``<file stem>_adjusted.<las|laz>`` (the scanner's name in front when two scanners'
+    files share a stem).
+    """
     drive, problem, est = calib.drive, calib.problem, calib.solution.estimate
+    cfg = drive.project.config
     by_file: dict[Path, list[int]] = {}
     for i, run in enumerate(drive.runs):
+        if cfg.scanner[run.scanner].points_frame == "scanner":
+            raise ConfigError(f"{run.path}: corrected export of scanner-frame runs is not "
+                              "supported; export the world-frame runs instead")
         by_file.setdefault(run.path, []).append(i)
+    stems = [p.stem for p in by_file]
     written = []
     for path, members in by_file.items():
-        first = drive.runs[members[0]]
-        xyz = first.cloud.xyz.copy() if first.file_index is None else None
-        if xyz is None:
-            xyz = np.empty((sum(len(drive.runs[i].t) for i in members), 3))
+        xyz = np.empty((sum(len(drive.runs[i].t) for i in members), 3))
         for i in members:
             run = drive.runs[i]
             p_local = georeference_run(problem.runs[i], est)
-            if drive.project.config.scanner[run.scanner].points_frame == "scanner":
-                raise ConfigError(f"{path}: corrected export of scanner-frame runs is not "
-                                  "supported; export the world-frame runs instead")
             new = run.cloud.crs.from_ecef(drive.frame.local_to_ecef(p_local))
-            if run.file_index is None:
-                xyz = new
-            else:
-                xyz[run.file_index] = new
+            xyz[slice(None) if run.file_index is None else run.file_index] = new
+        stem = path.stem
+        if stems.count(stem) > 1:
+            stem = f"{cfg.scanner[drive.runs[members[0]].scanner].name}_{stem}"
         suffix = path.suffix if fmt == "same" else f".{fmt}"
-        stem = first.name if first.file_index is None else path.stem
-        if first.file_index is not None and first.name != f"{path.stem}_{first.cloud.point_source_id[0]}":
-            stem = f"{drive.project.config.scanner[first.scanner].name}_{path.stem}"
         out = out_dir / f"{stem}_adjusted{suffix}"
         write_like(path, out, xyz)
         written.append(out)
