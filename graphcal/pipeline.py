@@ -269,6 +269,15 @@ def observability(sigma_deg: Array, cond_sigma_deg: Array, prior_deg: float, mod
     return out
 
 
+def one_driving_direction(runs: list[RunGeometry]) -> bool:
+    """True when every run's mean forward direction is within 90 deg of every other's."""
+    forward = np.array([r.R_nav[:, :2, 0].mean(axis=0) for r in runs])
+    if len(forward) < 2:
+        return True
+    forward /= np.linalg.norm(forward, axis=1, keepdims=True)
+    return bool(np.all(forward @ forward.T > 0.0))
+
+
 def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float) -> CalibrationResult:
     cfg = problem.config
     mode = cfg.solver.mode
@@ -279,6 +288,11 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float) -
         cond = np.degrees(sol.boresight_cond_sigma[s])
         obs = observability(sigma, cond, cfg.solver.boresight_prior_sigma_deg, mode) \
             if sc.estimate_boresight else []
+        if obs and one_driving_direction([r for r in problem.runs if r.scanner == s]):
+            obs[0].verdict = "not determined"
+            obs[0].note = ("every run drives the same way: a roll error moves all runs alike, "
+                           "so nothing separates it (the seed's protocol needs opposite "
+                           "directions); the sigma is formal only")
         lever_sigma = (np.sqrt(np.clip(np.diag(sol.lever_cov[s]), 0, None))
                        if sol.lever_cov[s] is not None else None)
         scanners[sc.name] = ScannerResult(

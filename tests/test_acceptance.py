@@ -43,12 +43,19 @@ def test_demo_recovers_the_boresight_within_its_sigma(sims):
     # where GNSS was good the corrected trajectory is no worse than the navigation solution
     assert cmp.trajectory_rms_after_m <= cmp.trajectory_rms_before_m
     assert calib.result.residual_std_after_m < 0.25 * calib.result.residual_std_before_m
+    # both driving directions: no angle is "not determined"
+    assert all(o.verdict != "not determined"
+               for o in calib.result.scanners["VZ-400"].observability)
 
 
 def test_degenerate_geometry_is_flagged(sims):
-    calib, _ = run("degenerate", sims)
+    calib, cmp = run("degenerate", sims)
+    print("degenerate error", cmp.boresight_error_deg["VZ-400"], "ratio", cmp.sigma_ratio["VZ-400"])
+    assert cmp.sigma_ratio["VZ-400"][2] <= 3.0  # yaw is still inside 3 sigma
+    assert cmp.good_rms_after_m <= cmp.good_rms_before_m
     roll = calib.result.scanners["VZ-400"].observability[0]
-    assert roll.angle == "roll" and roll.verdict != "determined", roll
+    assert roll.angle == "roll" and roll.verdict == "not determined", roll
+    assert any("roll" in w for w in calib.result.warnings)
 
 
 def test_weak_gnss_joint_beats_the_seeds_boresight_only(sims):
