@@ -365,10 +365,13 @@ def calibrate(project: Project, mode: str | None = None, *, recorder: Recorder |
     max_points = project.config.output.max_points_per_run
     recorder.world_axes()
     initial = Adjustment(problem).initial_estimate()
-    clouds_before = {r.name: georeference_run(r, initial) for r in problem.runs}
-    for i, r in enumerate(problem.runs):
-        recorder.cloud("before", r.name, i, clouds_before[r.name], max_points)
-        recorder.trajectory("navigation", r.name, drive.local.interpolate(r.node_times)[0], i)
+    clouds_before: dict[str, Array] = {}
+    if recorder.enabled:  # georeferencing every run once more is for the recording only
+        clouds_before = {r.name: georeference_run(r, initial) for r in problem.runs}
+        for i, r in enumerate(problem.runs):
+            recorder.cloud("before", r.name, i, clouds_before[r.name], max_points)
+            recorder.trajectory("navigation", r.name,
+                                drive.local.interpolate(r.node_times)[0], i)
 
     def on_iteration(rec, corr, patches) -> None:
         recorder.iteration(rec.iteration, rec.rms_m,
