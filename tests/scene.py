@@ -125,7 +125,7 @@ def make_drive(true_rpy_deg=(0.05, -0.03, 0.12), frame_angles=(90, 270, 60, 240,
         x_s = d_s[ok] * meas[:, None]
         tt = t[ok]
         runs.append(RunGeometry(
-            name=f"run_{i + 1}", index=i, scanner=0, t=tt, u=x_s @ C.T, p_nav=p_nav[ok],
+            name=f"run_{i + 1}", group=i, scanner=0, t=tt, u=x_s @ C.T, p_nav=p_nav[ok],
             R_nav=R_nav[ok], node_times=node_times_for(tt.min(), tt.max(), node_interval)))
         errors.append(err_at(et))
         etimes.append(et)
