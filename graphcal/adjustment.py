@@ -90,6 +90,7 @@ class IterationRecord:
     sigma0: float
     boresight_rpy: Array
     runtime_s: float
+    solve_s: float = 0.0  # the solver alone: graph update and relinearisation
 
 
 @dataclass
@@ -109,6 +110,8 @@ class Solution:
     history: list[IterationRecord] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     iterations: int = 0
+    graph: gtsam.NonlinearFactorGraph | None = None  # priors + the last correspondences
+    initial_values: gtsam.Values | None = None  # where the adjustment started
 
 
 def node_key(offset: int) -> int:
@@ -392,35 +395,21 @@ class Adjustment:
                     result = isam.update(obs, gtsam.Values(), obs_indices)
                     obs_indices = list(result.getNewFactorsIndices())
                 values = isam.calculateEstimate()
-                for _ in range(3):  # relinearise; the outer loop carries on from here
-                    isam.update()
-                    new_values = isam.calculateEstimate()
-                    step = self._max_change(values, new_values, order)
-                    values = new_values
-                    if step < 1e-6:
-                        break
+                # One relinearisation per outer iteration; the next re-association carries on
+                # from here, and the last iteration is polished below.
+                values = self._relinearise(isam, values, order, max_updates=1)
             else:
-                graph = gtsam.NonlinearFactorGraph()
-                graph.push_back(priors)
-                graph.push_back(obs)
-                params = gtsam.LevenbergMarquardtParams()
-                params.setRelativeErrorTol(1e-12)
-                params.setAbsoluteErrorTol(1e-14)
-                params.setMaxIterations(100)
-                values = gtsam.LevenbergMarquardtOptimizer(graph, self.values_of(est),
-                                                           params).optimize()
+                values = gtsam.LevenbergMarquardtOptimizer(
+                    self._graph(priors, obs), self.values_of(est), self._lm_params()).optimize()
             est = self.estimate_of(values, est)
-            self.timings["solve"] += time.perf_counter() - t0
+            solve_s = time.perf_counter() - t0
+            self.timings["solve"] += solve_s
 
             # Variance component of the observations (Foerstner): s^2 <- s^2 v'Pv / r_obs.
             t0 = time.perf_counter()
             res = self.residuals(data, est)
-            full = gtsam.NonlinearFactorGraph()
-            full.push_back(priors)
-            full.push_back(obs)
-            info_full = self.information(full, values, order)
+            info_full, cov = self._covariance(priors, obs, values, order)
             info_obs = info_full - info_priors  # the priors are linear: their information is fixed
-            cov = np.linalg.inv(info_full)
             redundancy = len(res) - float(np.sum(info_obs * cov))
             omega = float(np.sum((res / sigmas) ** 2))
             sigma0 = float(np.sqrt(omega / max(redundancy, 1.0)))
@@ -430,7 +419,7 @@ class Adjustment:
 
             rms = float(np.sqrt(np.mean(res ** 2)))
             record = IterationRecord(it + 1, rms, len(corr), sigma0, est.boresight_rpy.copy(),
-                                     time.perf_counter() - t_it)
+                                     time.perf_counter() - t_it, solve_s)
             history.append(record)
             if self.on_iteration is not None:
                 self.on_iteration(record, corr, patches)
@@ -439,6 +428,16 @@ class Adjustment:
             prev_rms = rms
             if converged:
                 break
+
+        if isam is not None:  # converge the last linearisation fully before reporting
+            t0 = time.perf_counter()
+            values = self._relinearise(isam, values, order, max_updates=5)
+            est = self.estimate_of(values, est)
+            res = self.residuals(data, est)
+            self.timings["solve"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            info_full, cov = self._covariance(priors, obs, values, order)
+            self.timings["covariance"] += time.perf_counter() - t0
 
         bore_cov, bore_cond, lever_cov = [], [], []
         for s, sc in enumerate(self.p.scanners):
@@ -467,7 +466,51 @@ class Adjustment:
             residuals_after=res, correspondences=corr, patches=patches,
             variance_factor=variance_factor, sigma0=sigma0, observation_sigma=sigmas,
             history=history, timings=dict(self.timings), iterations=len(history),
+            graph=self._graph(priors, obs), initial_values=self.values_of(self.initial_estimate()),
         )
+
+    def _relinearise(self, isam: gtsam.ISAM2, values: gtsam.Values, order: gtsam.Ordering,
+                     max_updates: int, tolerance: float = 1e-7) -> gtsam.Values:
+        """Further iSAM2 updates until the estimate moves less than ``tolerance`` (rad, m)."""
+        for _ in range(max_updates):
+            isam.update()
+            new_values = isam.calculateEstimate()
+            step = self._max_change(values, new_values, order)
+            values = new_values
+            if step < tolerance:
+                break
+        return values
+
+    def _covariance(self, priors: gtsam.NonlinearFactorGraph, obs: gtsam.NonlinearFactorGraph,
+                    values: gtsam.Values, order: gtsam.Ordering) -> tuple[Array, Array]:
+        """Information matrix of the whole graph at ``values`` and its inverse (dense)."""
+        info = self.information(self._graph(priors, obs), values, order)
+        return info, np.linalg.inv(info)
+
+    @staticmethod
+    def _graph(*parts: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
+        graph = gtsam.NonlinearFactorGraph()
+        for part in parts:
+            graph.push_back(part)
+        return graph
+
+    def batch_estimate(self, sol: Solution) -> Estimate:
+        """Batch Levenberg-Marquardt on the solution's final graph, from the starting values.
+
+        The same problem the incremental solver ended with (priors and the last
+        correspondences): the two optimisers must agree on it.
+        """
+        values = gtsam.LevenbergMarquardtOptimizer(sol.graph, sol.initial_values,
+                                                   self._lm_params()).optimize()
+        return self.estimate_of(values, sol.estimate)
+
+    @staticmethod
+    def _lm_params() -> gtsam.LevenbergMarquardtParams:
+        params = gtsam.LevenbergMarquardtParams()
+        params.setRelativeErrorTol(1e-12)
+        params.setAbsoluteErrorTol(1e-14)
+        params.setMaxIterations(100)
+        return params
 
     @staticmethod
     def _max_change(a: gtsam.Values, b: gtsam.Values, order: gtsam.Ordering) -> float:

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from graphcal.adjustment import Adjustment
 from graphcal.config import load_project
 from graphcal.evaluation import compare_to_truth
 from graphcal.pipeline import calibrate
@@ -43,6 +44,11 @@ def test_demo_recovers_the_boresight_within_its_sigma(sims):
     # where GNSS was good the corrected trajectory is no worse than the navigation solution
     assert cmp.trajectory_rms_after_m <= cmp.trajectory_rms_before_m
     assert calib.result.residual_std_after_m < 0.25 * calib.result.residual_std_before_m
+    # batch Levenberg-Marquardt on the same final graph agrees with iSAM2
+    lm = Adjustment(calib.problem).batch_estimate(calib.solution)
+    gap = np.degrees(np.abs(calib.solution.estimate.boresight_rpy[0] - lm.boresight_rpy[0]))
+    print("iSAM2 - LM [deg]", gap)
+    assert np.all(gap < 0.0005), gap
     # both driving directions: no angle is "not determined"
     assert all(o.verdict != "not determined"
                for o in calib.result.scanners["VZ-400"].observability)
