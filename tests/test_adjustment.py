@@ -166,3 +166,18 @@ def test_no_correspondences_is_a_solver_error():
                    _config())
     adj = Adjustment(prob)
     assert len(adj.associate(adj.initial_estimate())[1]) >= 10
+
+
+def test_lever_arm_estimated_from_a_wrong_nominal(drive):
+    """Horizontal lever-arm components come back from 3 cm off; the vertical one stays near its
+    prior (it trades with the nodes' vertical shifts) and its sigma says so."""
+    wrong = LEVER + np.array([0.03, -0.02, 0.02])
+    prob = Problem(drive.runs, [ScannerSetup("s", np.zeros(3), wrong, estimate_lever_arm=True)],
+                   _priors(drive.runs), _config(estimate_lever_arm=True))
+    sol = Adjustment(prob).solve()
+    err = sol.estimate.lever_arm[0] - LEVER
+    sigma = np.sqrt(np.diag(sol.lever_cov[0]))
+    print("lever error", err, "sigma", sigma)
+    assert np.all(np.abs(err[:2]) < 0.005) and np.all(np.abs(err[:2]) < 3 * sigma[:2] + 1e-3)
+    assert sigma[2] > 5 * sigma[:2].max()  # vertical: not determined by the patches
+    assert np.all(np.abs(np.degrees(sol.estimate.boresight_rpy[0] - drive.true_rpy)[:2]) < 0.005)
