@@ -163,17 +163,23 @@ def parse_config(data: dict, *, source: str = "config") -> ProjectConfig:
             source, exc, " (graphcal config lists every key)")) from None
 
 
-def load_project(path: str | Path, overrides: dict | None = None) -> Project:
-    """Read and validate a TOML project file; ``overrides`` are merged per section."""
+def read_toml(path: str | Path, kind: str) -> dict:
+    """The table of a TOML file; a missing, binary or malformed file is a ConfigError naming it."""
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"{path}: project file not found")
+        raise ConfigError(f"{path}: {kind} not found")
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not a text (UTF-8) TOML file") from None
+
+
+def load_project(path: str | Path, overrides: dict | None = None) -> Project:
+    """Read and validate a TOML project file; ``overrides`` are merged per section."""
+    path = Path(path)
+    data = read_toml(path, "project file")
     for section, values in (overrides or {}).items():
         data.setdefault(section, {}).update(values)
     return Project(config=parse_config(data, source=str(path)), path=path.resolve())

@@ -11,13 +11,12 @@ of the street is +v (the left of a forward run).
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from graphcal.config import format_validation_error
+from graphcal.config import format_validation_error, read_toml
 from graphcal.errors import ConfigError
 
 
@@ -186,13 +185,4 @@ def parse_simulation_config(data: dict, *, source: str = "simulation config") ->
 
 def load_simulation_config(path: str | Path) -> SimulationConfig:
     """Read and validate a simulation TOML file (every key has a default: an empty file works)."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: simulation config not found")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"{path}: not a text (UTF-8) TOML file") from None
-    return parse_simulation_config(data, source=str(path))
+    return parse_simulation_config(read_toml(path, "simulation config"), source=str(path))
