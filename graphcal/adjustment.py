@@ -102,6 +102,7 @@ class Solution:
     node_sigma: list[Array]  # (K, 6) per run
     residuals_before: Array
     residuals_after: Array
+    residuals_final_at_start: Array  # the last correspondences at the starting values
     correspondences: Correspondences
     patches: list[Patches]
     variance_factor: float  # s^2 applied to the a-priori observation sigmas
@@ -463,7 +464,8 @@ class Adjustment:
         return Solution(
             estimate=est, boresight_cov=bore_cov, boresight_cond_sigma=bore_cond,
             lever_cov=lever_cov, node_sigma=node_sigma, residuals_before=residuals_before,
-            residuals_after=res, correspondences=corr, patches=patches,
+            residuals_after=res, residuals_final_at_start=self.residuals(
+                data, self.initial_estimate()), correspondences=corr, patches=patches,
             variance_factor=variance_factor, sigma0=sigma0, observation_sigma=sigmas,
             history=history, timings=dict(self.timings), iterations=len(history),
             graph=self._graph(priors, obs), initial_values=self.values_of(self.initial_estimate()),

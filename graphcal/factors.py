@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graphcal.model import RunGeometry
-from graphcal.rotations import rpy_jacobians, rpy_to_matrix  # noqa: F401  (tests compare)
+from graphcal.rotations import rpy_to_matrix
 
 Array = NDArray[np.float64]
 

@@ -219,7 +219,6 @@ def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | Non
         runs.append(RunGeometry(run.name, g, run.scanner, run.t, run.x_scanner @ C.T, p_nav,
                                 R_nav, group_times[g]))
     scanners = []
-    any_reference = any(sc.reference for sc in cfg.scanner)
     for s, sc in enumerate(cfg.scanner):
         m = drive.mountings[s]
         rpy = m.boresight_rpy
@@ -443,8 +442,7 @@ def _record_after(recorder: Recorder, problem: Problem, sol: Solution,
     after = {r.name: georeference_run(r, sol.estimate) for r in problem.runs}
     for i, r in enumerate(problem.runs):
         recorder.cloud("after", r.name, i, after[r.name], max_points)
-        corrected = corrected_positions(drive.local.interpolate(r.node_times)[0],
-                                        sol.estimate.nodes[r.group][:, 3:])
+        corrected = drive.local.interpolate(r.node_times)[0] + sol.estimate.nodes[r.group][:, 3:]
         recorder.trajectory("corrected", r.name, corrected, i)
         p = sol.patches[i]
         recorder.patches(r.name, p.centroid, p.normal, p.size, i)
@@ -453,8 +451,7 @@ def _record_after(recorder: Recorder, problem: Problem, sol: Solution,
     offset = np.cumsum([0] + [len(p) for p in sol.patches])
     p1 = ca[offset[corr.run_a] + corr.patch_a]
     p2 = ca[offset[corr.run_b] + corr.patch_b]
-    recorder.correspondences("before", p1, p2, sol.residuals_before[:len(p1)]
-                             if len(sol.residuals_before) == len(p1) else np.zeros(len(p1)))
+    recorder.correspondences("before", p1, p2, sol.residuals_final_at_start)
     recorder.correspondences("after", p1, p2, sol.residuals_after)
     recorder.histogram("before", sol.residuals_before)
     recorder.histogram("after", sol.residuals_after)
@@ -464,10 +461,6 @@ def _record_after(recorder: Recorder, problem: Problem, sol: Solution,
         idx = {r.name: i for i, r in enumerate(problem.runs)}
         recorder.cross_section("before", clouds_before, plane.origin, plane.normal, width, idx)
         recorder.cross_section("after", after, plane.origin, plane.normal, width, idx)
-
-
-def corrected_positions(p_nav: Array, d: Array) -> Array:
-    return p_nav + d
 
 
 # ------------------------------------------------------------------------------------ exports
