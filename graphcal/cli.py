@@ -136,18 +136,26 @@ def _project_inputs(project) -> list[Path]:
     return paths
 
 
-def run_calibration(project_path: Path, out: Path, mode: str, ui: _Ui, *, force: bool,
-                    optimizer: Optional[str] = None, rerun: bool = True, spawn: bool = False,
-                    connect: Optional[str] = None, calibration: Optional[Path] = None,
-                    export_points: bool = False, into_input: bool = False):
-    """Shared by calibrate, adjust and demo: solve, then write every output."""
+def run_calibration(project_path: Path, out: Path, mode: Optional[str], ui: _Ui, *, force: bool,
+                    optimizer: Optional[str] = None, rerun: Optional[bool] = None,
+                    spawn: bool = False, connect: Optional[str] = None,
+                    calibration: Optional[Path] = None, export_points: bool = False,
+                    into_input: bool = False):
+    """Shared by calibrate, adjust and demo: solve, then write every output.
+
+    mode, optimizer and rerun override the project's [solver] mode / optimizer and [output]
+    rerun only when given (not None), so config_effective.json holds what was run.
+    """
     from graphcal.config import load_project
     from graphcal.pipeline import calibrate, write_corrected_points, write_corrected_sbet
     from graphcal.report import load_result_json, write_result
     from graphcal.io.atomic import write_text_atomic
 
-    overrides = {"solver": {"optimizer": optimizer}} if optimizer else None
+    solver = {k: v for k, v in (("mode", mode), ("optimizer", optimizer)) if v is not None}
+    output = {} if rerun is None else {"rerun": rerun}
+    overrides = {k: v for k, v in (("solver", solver), ("output", output)) if v}
     project = load_project(project_path, overrides)
+    mode = project.config.solver.mode
     boresight = lever = None
     if calibration is not None:
         data = load_result_json(calibration)
@@ -158,7 +166,7 @@ def run_calibration(project_path: Path, out: Path, mode: str, ui: _Ui, *, force:
             raise ConfigError(f"{calibration}: scanner(s) {sorted(unknown)} are not in "
                               f"{project_path}; use the calibration of this system")
     out = prepare_out_dir(out, force, _project_inputs(project), into_input)
-    recorder = _recorder(out, rerun and project.config.output.rerun, spawn, connect)
+    recorder = _recorder(out, project.config.output.rerun, spawn, connect)
     with recorder:
         with ui.progress(f"graphcal {mode}") as progress:
             calib = calibrate(project, mode, recorder=recorder, progress=progress,
@@ -195,7 +203,8 @@ _FORCE = typer.Option(False, "--force", help="Overwrite the outputs in an existi
 _SPAWN = typer.Option(False, "--rerun-spawn", help="Stream the recording to a new rerun viewer.")
 _CONNECT = typer.Option(None, "--rerun-connect", metavar="URL",
                         help="Stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.")
-_NO_RERUN = typer.Option(True, "--rerun/--no-rerun", help="Write DIR/graphcal.rrd.")
+_NO_RERUN = typer.Option(None, "--rerun/--no-rerun", show_default=False,
+                         help="Write DIR/graphcal.rrd (default: the project's output.rerun).")
 
 
 @app.command("calibrate")
@@ -203,11 +212,14 @@ _NO_RERUN = typer.Option(True, "--rerun/--no-rerun", help="Write DIR/graphcal.rr
 def calibrate_cmd(
     project: Path = typer.Argument(..., help="Project file (TOML, see README)."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
-    mode: Mode = typer.Option(Mode.joint, "--mode", help="joint | boresight-only | strip."),
-    optimizer: Optional[Optimizer] = typer.Option(None, "--optimizer", help="isam2 | lm."),
+    mode: Optional[Mode] = typer.Option(
+        None, "--mode",
+        help="joint | boresight-only | strip (default: the project's solver.mode)."),
+    optimizer: Optional[Optimizer] = typer.Option(
+        None, "--optimizer", help="isam2 | lm (default: the project's solver.optimizer)."),
     export_points: bool = typer.Option(False, "--export-points",
                                        help="Also write the corrected LAS/LAZ of every run."),
-    force: bool = _FORCE, rerun: bool = _NO_RERUN, rerun_spawn: bool = _SPAWN,
+    force: bool = _FORCE, rerun: Optional[bool] = _NO_RERUN, rerun_spawn: bool = _SPAWN,
     rerun_connect: Optional[str] = _CONNECT,
     into_input: bool = typer.Option(False, "--into-input", help="Allow --out to be the input folder."),
     quiet: bool = _QUIET, verbose: bool = _VERBOSE,
@@ -215,9 +227,9 @@ def calibrate_cmd(
     """Estimate the boresight (and trajectory corrections) from plane patches."""
     ui = _Ui(quiet, verbose)
     calib, written = run_calibration(
-        project, out, mode.value, ui, force=force, optimizer=optimizer.value if optimizer else None,
-        rerun=rerun, spawn=rerun_spawn, connect=rerun_connect, export_points=export_points,
-        into_input=into_input)
+        project, out, mode.value if mode else None, ui, force=force,
+        optimizer=optimizer.value if optimizer else None, rerun=rerun, spawn=rerun_spawn,
+        connect=rerun_connect, export_points=export_points, into_input=into_input)
     _print_protocol(ui, calib)
     _print_written(ui, out, written)
 
@@ -229,8 +241,9 @@ def adjust_cmd(
     calibration: Path = typer.Option(..., "--calibration", "-c",
                                      help="calibration.json of an earlier `graphcal calibrate`."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
-    optimizer: Optional[Optimizer] = typer.Option(None, "--optimizer", help="isam2 | lm."),
-    force: bool = _FORCE, rerun: bool = _NO_RERUN, rerun_spawn: bool = _SPAWN,
+    optimizer: Optional[Optimizer] = typer.Option(
+        None, "--optimizer", help="isam2 | lm (default: the project's solver.optimizer)."),
+    force: bool = _FORCE, rerun: Optional[bool] = _NO_RERUN, rerun_spawn: bool = _SPAWN,
     rerun_connect: Optional[str] = _CONNECT,
     into_input: bool = typer.Option(False, "--into-input", help="Allow --out to be the input folder."),
     quiet: bool = _QUIET, verbose: bool = _VERBOSE,
@@ -281,7 +294,8 @@ def report_cmd(
 def demo_cmd(
     out: Path = typer.Option(Path("demo_out"), "--out", "-o", help="Output folder."),
     config: Path = typer.Option(REPO_CONFIGS / "demo.toml", "--config", help="Simulation config."),
-    force: bool = _FORCE, rerun: bool = _NO_RERUN, quiet: bool = _QUIET, verbose: bool = _VERBOSE,
+    force: bool = _FORCE, rerun: Optional[bool] = _NO_RERUN, quiet: bool = _QUIET,
+    verbose: bool = _VERBOSE,
 ) -> None:
     """Simulate configs/demo.toml, calibrate it, and compare with the truth."""
     from graphcal.evaluation import compare_to_truth

@@ -324,10 +324,11 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float) -
         n_patches=int(sum(len(p) for p in sol.patches)),
         n_points=int(sum(len(r) for r in problem.runs)),
         settings={
-            "min_change_m": cfg.solver.min_change_m, "search_active": True,
+            "min_change_m": cfg.solver.min_change_m,
             "search_radius_m": cfg.matching.search_radius_m,
             "angle_tolerance_deg": cfg.matching.angle_tolerance_deg,
             "max_normal_distance_m": cfg.matching.max_normal_distance_m,
+            "max_correspondences": cfg.matching.max_correspondences,
             "cell_size_m": cfg.patches.cell_size_m, "node_interval_s": cfg.solver.node_interval_s,
             "correlation_time_s": cfg.solver.correlation_time_s,
             "robust_kernel": cfg.solver.robust_kernel,

@@ -33,15 +33,19 @@ _MODE_TEXT = {
 }
 _OPTIMIZER_TEXT = {"isam2": "iSAM2", "lm": "Levenberg-Marquardt"}
 
-# Settings the protocol names on their own line, as (key, label, format).
+# The matching thresholds, each on its own line, as (key, label, format). Where the seed's
+# Table 3 has "Search active" and "Quadtree cells", the protocol says what graphcal does: a voxel
+# grid of cell_size_m (patches.py), candidates in the same cell or the two cells beside it along
+# the patch normal (matching.py), at most max_correspondences pairs per iteration.
 _SETTING_LINES = (
-    ("min_change_m", "Min. change of error [m]", "{:.6f}"),
-    ("search_active", "Search active", "{}"),
     ("search_radius_m", "Search radius [m]", "{:.3f}"),
     ("angle_tolerance_deg", "Angle tolerance [deg]", "{:.3f}"),
     ("max_normal_distance_m", "Max. normal dist. [m]", "{:.3f}"),
-    ("quadtree_active", "Quadtree cells - active", "{}"),
 )
+_CANDIDATE_SEARCH = "same cell + the two neighbours along the normal"
+# Named above, or not graphcal's behaviour (older result files carry "search_active": true).
+_SHOWN_SETTINGS = {key for key, _, _ in _SETTING_LINES} | {
+    "min_change_m", "cell_size_m", "max_correspondences", "search_active", "quadtree_active"}
 _LABEL_WIDTH = 34
 
 
@@ -288,20 +292,32 @@ def _header_rows(data: Mapping[str, Any]) -> list[tuple[str, str]]:
     rows = [
         ("Calculation mode", calculation_mode(data.get("mode"), data.get("optimizer"))),
         ("Calculation time", format_duration(_f(data.get("runtime_s")))),
+        ("Min. change of error [m]", _num(settings.get("min_change_m"), "{:.6f}")),
+        ("Voxel cells [m]", _num(settings.get("cell_size_m"), "{:.3f}")),
+        ("Plane patches", _patches(data)),
+        ("Candidate search", _CANDIDATE_SEARCH),
     ]
-    defaults = {"search_active": True, "quadtree_active": True}
     for key, label, fmt in _SETTING_LINES:
-        value = settings.get(key, defaults.get(key))
-        rows.append((label, _num(value, fmt)))
-    rows.append(("Quadtree cells - count", _num(data.get("n_patches"), "{:d}")))
-    rows.append(("Cell size [m]", _num(settings.get("cell_size_m"), "{:.3f}")))
+        rows.append((label, _num(settings.get(key), fmt)))
+    cap = settings.get("max_correspondences")
+    rows.append(("Max. correspondences", "-" if cap is None else
+                 f"{_num(cap, '{:d}')} per iteration (a uniform random subset when more)"))
     return rows
 
 
+def _patches(data: Mapping[str, Any]) -> str:
+    """The patches of all runs, e.g. "629 (of 6 runs)" (one correction entry per run)."""
+    text = _num(data.get("n_patches"), "{:d}")
+    runs = len(data.get("corrections") or [])
+    if runs:
+        text += f" (of {runs} run{'s' if runs != 1 else ''})"
+    return text
+
+
 def _other_settings(data: Mapping[str, Any]) -> list[tuple[str, str]]:
-    shown = {key for key, _, _ in _SETTING_LINES} | {"cell_size_m"}
     settings = data.get("settings") or {}
-    return [(str(k), _num(v, "{}")) for k, v in sorted(settings.items()) if k not in shown]
+    return [(str(k), _num(v, "{}")) for k, v in sorted(settings.items())
+            if k not in _SHOWN_SETTINGS]
 
 
 def _results_rows(data: Mapping[str, Any]) -> list[tuple[str, str]]:

@@ -147,14 +147,36 @@ def test_truncated_sbet_is_one_line_exit_1(drive, tmp_path):
     assert "Traceback" not in out.stderr
 
 
-def test_unknown_key_in_project_is_named(drive, tmp_path):
-    project = tmp_path / "project.toml"
-    text = (drive / "project.toml").read_text().replace("[trajectory]", "[trajectory]\nbogus = 1")
+def project_elsewhere(drive: Path, folder: Path, text: str | None = None) -> Path:
+    """The drive's project (or ``text``, a variant of it) in another folder, paths absolute."""
+    text = (drive / "project.toml").read_text() if text is None else text
     text = text.replace('path = "', f'path = "{drive}/').replace('accuracy = "', f'accuracy = "{drive}/')
     text = text.replace('runs = ["', f'runs = ["{drive}/').replace('", "', f'", "{drive}/')
+    project = folder / "project.toml"
     project.write_text(text)
-    out = graphcal("calibrate", project, "--out", tmp_path / "o")
+    return project
+
+
+def test_unknown_key_in_project_is_named(drive, tmp_path):
+    text = (drive / "project.toml").read_text().replace("[trajectory]", "[trajectory]\nbogus = 1")
+    out = graphcal("calibrate", project_elsewhere(drive, tmp_path, text), "--out", tmp_path / "o")
     assert out.returncode == 1 and "trajectory.bogus" in out.stderr
+
+
+def test_options_override_the_project_only_when_given(drive, tmp_path):
+    """Issue 9: without --mode / --rerun the project's [solver] mode and [output] rerun hold."""
+    project = project_elsewhere(drive, tmp_path, (drive / "project.toml").read_text()
+                                + '\n[solver]\nmode = "boresight-only"\nmax_iterations = 2\n'
+                                + "\n[output]\nrerun = false\n")
+    for args, mode, rrd in (((), "boresight-only", False),
+                            (("--mode", "joint", "--rerun"), "joint", True)):
+        out = tmp_path / mode
+        res = graphcal("calibrate", project, "--out", out, "--quiet", *args)
+        assert res.returncode == 0, res.stderr
+        assert json.loads((out / "calibration.json").read_text())["mode"] == mode, args
+        effective = json.loads((out / "config_effective.json").read_text())
+        assert effective["solver"]["mode"] == mode and effective["output"]["rerun"] == rrd
+        assert (out / "graphcal.rrd").exists() == rrd, args
 
 
 def test_recording_passes_rerun_verify(calibrated):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +85,7 @@ def make_result() -> CalibrationResult:
             "search_radius_m": 1.0,
             "angle_tolerance_deg": 5.0,
             "max_normal_distance_m": 1.0,
+            "max_correspondences": 12000,
             "cell_size_m": 1.0,
             "robust_kernel": "huber",
             "estimate_variance": True,
@@ -110,12 +112,13 @@ def test_protocol_has_the_seed_table_3_fields_and_numbers(result: CalibrationRes
         "Calculation mode:",
         "Calculation time:",
         "Min. change of error [m]:",
-        "Search active:",
+        "Voxel cells [m]:",
+        "Plane patches:",
+        "Candidate search:",
         "Search radius [m]:",
         "Angle tolerance [deg]:",
         "Max. normal dist. [m]:",
-        "Quadtree cells - active:",
-        "Quadtree cells - count:",
+        "Max. correspondences:",
         "Number of observations:",
         "Error (Std. deviation) [m]:",
         "Std. deviation of unit weight:",
@@ -129,6 +132,11 @@ def test_protocol_has_the_seed_table_3_fields_and_numbers(result: CalibrationRes
     assert "8 secs, 79 msec" in text
     assert "0.000100" in text
     assert "629" in text and "471" in text
+    assert re.search(r"^Plane patches: +629 \(of 1 run\)$", text, re.M)
+    assert "same cell + the two neighbours along the normal" in text
+    assert "12000 per iteration" in text
+    for seed_only in ("Quadtree", "Search active", "search_active"):  # not graphcal's behaviour
+        assert seed_only not in text, seed_only
     assert "0.0143" in text and "0.0510" in text
     assert "-0.0320" in text and "+0.2090" in text and "-0.8680" in text
     assert "0.0045" in text  # yaw 1-sigma
@@ -205,6 +213,16 @@ def test_protocol_from_minimal_conventions_json() -> None:
     }
     text = protocol_from_json(minimal)
     assert "471" in text and "0.0143" in text and "-0.8680" in text and "8 secs, 100 msec" in text
+    assert "Max. correspondences:" in text  # "-" without settings
+
+
+def test_protocol_of_an_older_result_file_hides_search_active(result: CalibrationResult) -> None:
+    data = result_json(result)
+    data["settings"]["search_active"] = True  # what graphcal wrote before issue 9
+    del data["settings"]["max_correspondences"]
+    text = protocol_from_json(data)
+    assert "search_active" not in text and "Search active" not in text
+    assert "Max. correspondences:" in text and "Voxel cells [m]:" in text
 
 
 def test_residuals_png_is_valid(result: CalibrationResult, tmp_path: Path) -> None:
