@@ -16,8 +16,13 @@ from graphcal.georeference import Mounting, georeference, ungeoreference
 from graphcal.io.las import read_points
 from graphcal.io.sbet import read_sbet, read_smrmsg
 from graphcal.simulate import load_simulation_config, parse_simulation_config, simulate
-from graphcal.simulate.navigation import gauss_markov
-from graphcal.simulate.run import _describe_view, make_world
+from graphcal.simulate.navigation import (
+    gauss_markov,
+    simulate_drive,
+    simulate_navigation,
+    unit_error_process,
+)
+from graphcal.simulate.run import _describe_view, _rngs, make_world, site_frame
 from graphcal.simulate.scanner import point_spacing
 from graphcal.simulate.world import Surface, R_local_street
 from graphcal.trajectory import Trajectory
@@ -248,3 +253,112 @@ def test_demo_config_size_and_time(tmp_path):
     elapsed = time.perf_counter() - start
     assert 2_000_000 < out.n_points < 3_000_000
     assert elapsed < 30.0
+
+
+# ------------------------------------------------------------------ error models and smrmsg lies
+
+ERROR_MODELS = ("gauss_markov_2", "gauss_markov_1", "sinusoids", "random_walk")
+
+
+def _navigation(config: dict, **navigation):
+    """The drive and navigation of a config, with navigation keys overridden (no scanning)."""
+    cfg = parse_simulation_config(config)
+    cfg = cfg.model_copy(update={"navigation": cfg.navigation.model_copy(update=navigation)})
+    _, rng_drive, rng_nav, *_ = _rngs(cfg.seed, len(cfg.runs))
+    drive = simulate_drive(cfg.drive, cfg.world, cfg.site.street_azimuth_deg, cfg.runs, rng_drive)
+    nav = simulate_navigation(drive, site_frame(cfg), cfg.navigation, cfg.drive.rate_hz,
+                              cfg.drive.gps_week, cfg.drive.wander_angle_deg, rng_nav)
+    return drive, nav
+
+
+@pytest.mark.parametrize("model", ERROR_MODELS)
+def test_every_error_model_has_unit_rms_and_is_continuous(model):
+    cfg = parse_simulation_config({"navigation": {"error_model": model}}).navigation
+    time = np.arange(0.0, 600.0, 0.02)
+    run_windows = np.array([[a, a + 20.0] for a in range(10, 590, 40)], float)
+    g = np.concatenate([unit_error_process(time, cfg, run_windows, 50.0,
+                                           np.random.default_rng(seed))[0]
+                        for seed in range(4)])
+    assert g.shape == (4 * len(time), 6)
+    assert np.allclose(np.sqrt((g**2).mean(axis=0)), 1.0, atol=0.15), model
+    jumps = np.abs(np.diff(g, axis=0))[np.arange(len(g) - 1) % len(time) != len(time) - 1]
+    assert jumps.max() < (0.8 if model == "gauss_markov_1" else 0.15), model   # 50 Hz steps
+
+
+def test_sinusoid_periods_lie_in_the_range_and_random_walks_in_their_windows():
+    cfg = parse_simulation_config({"navigation": {"error_model": "sinusoids",
+                                                  "sinusoid_period_s": [8.0, 20.0],
+                                                  "sinusoid_count": 4}}).navigation
+    time = np.arange(0.0, 100.0, 0.01)
+    _, drawn = unit_error_process(time, cfg, np.array([[10.0, 30.0]]), 100.0,
+                                  np.random.default_rng(3))
+    periods = drawn["sinusoid_periods_s"]
+    assert periods.shape == (4, 6)
+    assert np.all((periods >= 8.0) & (periods <= 20.0))
+    cfg = parse_simulation_config({"navigation": {
+        "error_model": "random_walk",
+        "random_walk_windows": [{"run": 2, "start_fraction": 0.25, "end_fraction": 0.75}]}},
+    ).navigation
+    plain = unit_error_process(time, cfg.model_copy(update={"error_model": "gauss_markov_2"}),
+                               np.array([[10.0, 30.0], [50.0, 70.0]]), 100.0,
+                               np.random.default_rng(3))[0]
+    walk, drawn = unit_error_process(time, cfg, np.array([[10.0, 30.0], [50.0, 70.0]]), 100.0,
+                                     np.random.default_rng(3))
+    assert drawn["random_walk_windows_s"] == [(55.0, 65.0)]
+    outside = (time < 55.0) | (time > 65.0)
+    np.testing.assert_array_equal(walk[outside], plain[outside])
+    drift = np.abs(walk[~outside] - plain[~outside]).max(axis=1)
+    assert drift.max() > 0.3                                      # it drifts away inside
+    assert drift[0] < 0.01 and drift[-1] < 0.01                   # and is continuous at the edges
+
+
+def test_smrmsg_scale_heading_factor_and_weak_lies_change_only_what_they_say():
+    base_cfg = small_config()
+    _, base = _navigation(base_cfg)
+    _, scaled = _navigation(base_cfg, smrmsg_scale=1.7)
+    np.testing.assert_array_equal(scaled.error, base.error)
+    np.testing.assert_array_equal(scaled.sigma, base.sigma)
+    np.testing.assert_allclose(scaled.accuracy.position_rms, 1.7 * base.accuracy.position_rms)
+    np.testing.assert_allclose(scaled.accuracy.attitude_rms, 1.7 * base.accuracy.attitude_rms)
+    np.testing.assert_allclose(scaled.accuracy.velocity_rms, 1.7 * base.accuracy.velocity_rms)
+
+    _, heading = _navigation(base_cfg, heading_factor=3.0)
+    np.testing.assert_array_equal(heading.error[:, :5], base.error[:, :5])
+    np.testing.assert_allclose(heading.error[:, 5], 3.0 * base.error[:, 5])
+    np.testing.assert_array_equal(heading.accuracy.attitude_rms, base.accuracy.attitude_rms)
+
+    _, lying = _navigation(base_cfg, smrmsg_constant_in_weak=True)
+    np.testing.assert_array_equal(lying.error, base.error)
+    assert base.accuracy.position_rms.max() > 0.15                  # the weak segment shows
+    assert np.allclose(lying.accuracy.position_rms, [0.02, 0.02, 0.03], atol=1e-12)
+    assert np.allclose(np.degrees(lying.accuracy.attitude_rms), [0.005, 0.005, 0.015],
+                       atol=1e-12)
+
+
+def test_zero_errors_give_the_true_trajectory_and_the_nominal_smrmsg():
+    drive, base = _navigation(small_config())
+    _, perfect = _navigation(small_config(), zero_errors=True)
+    assert not np.any(perfect.error) and not np.any(perfect.sigma)
+    nav, truth = perfect.trajectory, perfect.truth
+    for key in ("lat", "lon", "roll", "pitch"):
+        np.testing.assert_allclose(getattr(nav, key), getattr(truth, key), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(nav.height, truth.height, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (nav.heading - truth.heading))), 0.0,
+                               atol=1e-12)
+    assert np.abs(perfect.position_error_local).max() < 1e-9
+    np.testing.assert_array_equal(perfect.accuracy.position_rms, base.accuracy.position_rms)
+    np.testing.assert_array_equal(perfect.accuracy.attitude_rms, base.accuracy.attitude_rms)
+
+
+def test_default_errors_are_those_of_the_code_before_the_error_models():
+    """Reference values of the demo's injected errors, computed before error_model existed."""
+    _, nav = _navigation(load_simulation_config(CONFIGS / "demo.toml").model_dump())
+    assert len(nav.error) == 53401
+    np.testing.assert_allclose(
+        nav.error[1000], [0.019741677064770938, -0.0353338712929974, 0.002747554509186339,
+                          5.627197149552719e-05, 0.00014575774574064268, -4.412360740515999e-05],
+        rtol=1e-12)
+    np.testing.assert_allclose(
+        nav.error[-1], [0.016968220707439502, -0.011682924915922278, 0.019233144896480776,
+                        -0.00017874812624031088, -0.0001594705012347673, 0.00017431992099080143],
+        rtol=1e-12)

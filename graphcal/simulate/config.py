@@ -86,27 +86,47 @@ class DriveConfig(_Section):
     wander_angle_deg: float = Field(0.0, description="Wander angle at the site origin, deg; non-zero follows a wander-azimuth mechanisation")
 
 
-class WeakGnssSegment(_Section):
-    run: int = Field(..., ge=1, description="Run (1-based) the weak segment lies in")
-    start_fraction: float = Field(0.3, ge=0, le=1, description="Start of the segment as a fraction of the run's time span")
-    end_fraction: float = Field(0.7, ge=0, le=1, description="End of the segment as a fraction of the run's time span")
-    ramp_s: float = Field(4.0, ge=0, description="Time over which the sigma ramps up and back down (inside the segment), s")
-    position_sigma_m: list[float] = Field([0.2, 0.2, 0.3], min_length=3, max_length=3, description="North/east/down position sigma on the plateau, m")
-    attitude_sigma_deg: list[float] = Field([0.01, 0.01, 0.03], min_length=3, max_length=3, description="Roll/pitch/heading sigma on the plateau, deg")
+class RunWindow(_Section):
+    run: int = Field(..., ge=1, description="Run (1-based) the window lies in")
+    start_fraction: float = Field(0.3, ge=0, le=1, description="Start of the window as a fraction of the run's time span")
+    end_fraction: float = Field(0.7, ge=0, le=1, description="End of the window as a fraction of the run's time span")
 
     @model_validator(mode="after")
-    def _window(self) -> WeakGnssSegment:
+    def _window(self) -> RunWindow:
         if self.end_fraction <= self.start_fraction:
             raise ValueError("end_fraction must be larger than start_fraction")
         return self
 
 
+class WeakGnssSegment(RunWindow):
+    ramp_s: float = Field(4.0, ge=0, description="Time over which the sigma ramps up and back down (inside the segment), s")
+    position_sigma_m: list[float] = Field([0.2, 0.2, 0.3], min_length=3, max_length=3, description="North/east/down position sigma on the plateau, m")
+    attitude_sigma_deg: list[float] = Field([0.01, 0.01, 0.03], min_length=3, max_length=3, description="Roll/pitch/heading sigma on the plateau, deg")
+
+
 class NavigationConfig(_Section):
     position_sigma_m: list[float] = Field([0.02, 0.02, 0.03], min_length=3, max_length=3, description="North/east/down position error sigma (good GNSS), m")
     attitude_sigma_deg: list[float] = Field([0.005, 0.005, 0.015], min_length=3, max_length=3, description="Roll/pitch/heading error sigma (good GNSS), deg")
-    correlation_time_s: float = Field(15.0, gt=0, description="Correlation time of the smooth (second-order Gauss-Markov) navigation errors, s")
+    correlation_time_s: float = Field(15.0, gt=0, description="Correlation time of the Gauss-Markov navigation errors (first or second order), s")
     smrmsg_rate_hz: float = Field(1.0, gt=0, description="Rate of the smrmsg accuracy records, Hz")
     weak_gnss: list[WeakGnssSegment] = Field([], description="Weak-GNSS (urban canyon) segments")
+    error_model: Literal["gauss_markov_2", "gauss_markov_1", "sinusoids", "random_walk"] = Field(
+        "gauss_markov_2", description="Unit process of the errors: smooth second-order or first-order Gauss-Markov, a sum of sinusoids, or second-order Gauss-Markov with random-walk stretches")
+    sinusoid_period_s: Range = Field([6.0, 60.0], description="error_model sinusoids: periods drawn log-uniformly from [min, max], s")
+    sinusoid_count: int = Field(3, ge=1, le=20, description="error_model sinusoids: sinusoids per axis")
+    random_walk_windows: list[RunWindow] = Field([], description="error_model random_walk: windows where the error drifts; none: one window per run (random_walk_fraction)")
+    random_walk_fraction: float = Field(0.4, gt=0, le=1, description="error_model random_walk without random_walk_windows: each run drifts over this fraction of its time span, placed at random")
+    heading_factor: float = Field(1.0, ge=0, description="True heading error = this times the heading sigma the smrmsg is based on")
+    smrmsg_scale: float = Field(1.0, gt=0, description="The smrmsg reports sigma times this (< 1 optimistic, > 1 pessimistic); the true errors keep their sigma")
+    smrmsg_constant_in_weak: bool = Field(False, description="The smrmsg stays at the nominal sigma inside weak-GNSS segments (a lying INS)")
+    zero_errors: bool = Field(False, description="Perfect navigation (no error at all) while the smrmsg still reports the sigmas")
+
+    @model_validator(mode="after")
+    def _periods(self) -> NavigationConfig:
+        _check_range(self.sinusoid_period_s, "sinusoid_period_s")
+        if self.sinusoid_period_s[0] <= 0:
+            raise ValueError("sinusoid_period_s must be positive")
+        return self
 
 
 class ScannerSimConfig(_Section):
@@ -168,10 +188,13 @@ class SimulationConfig(_Section):
 
     @model_validator(mode="after")
     def _weak_runs(self) -> SimulationConfig:
-        for seg in self.navigation.weak_gnss:
-            if seg.run > len(self.runs):
-                raise ValueError(f"navigation.weak_gnss: run {seg.run} does not exist "
-                                 f"({len(self.runs)} runs)")
+        nav = self.navigation
+        for key, windows in (("weak_gnss", nav.weak_gnss),
+                             ("random_walk_windows", nav.random_walk_windows)):
+            for seg in windows:
+                if seg.run > len(self.runs):
+                    raise ValueError(f"navigation.{key}: run {seg.run} does not exist "
+                                     f"({len(self.runs)} runs)")
         return self
 
 

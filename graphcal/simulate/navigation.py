@@ -9,26 +9,51 @@ True trajectory
     ``imu_height_m`` above the road along its normal. Each run is the time window of one pass while
     the vehicle is over the built-up street, |u| <= street_length / 2.
 
-Navigation errors (an Applanix POS LV 420-like post-processed solution)
-    Six independent smooth correlated processes (north, east, down position; roll, pitch,
-    heading), each ``x(t) = sigma(t) * g(t)`` where ``g`` is a unit-variance critically damped
-    second-order Gauss-Markov process (:func:`smooth_gauss_markov`) of correlation time about
-    ``tau``: smooth like the error of an integrated, smoothed INS/GNSS solution (a first-order
-    process would jitter by millimetres within a patch's tenth of a second, which no navigation
-    solution does), and with standard deviation exactly ``sigma(t)`` at each epoch: the RMS the
-    smrmsg file reports. ``sigma(t)`` is the nominal
-    sigma, raised smoothly (raised-cosine ramps) to the weak-GNSS plateau inside weak segments,
-    sampled at the smrmsg records and linearly interpolated between them (so that interpolating
-    the smrmsg file gives the process sigma exactly; ramps shorter than a few smrmsg intervals
-    are therefore smoothed).
+Navigation errors (an Applanix POS LV 420-like post-processed solution, and variations on it)
+    Six independent correlated processes (north, east, down position; roll, pitch, heading),
+    each ``x(t) = f * sigma(t) * g(t)`` with a unit-RMS process ``g`` chosen by
+    ``error_model`` and ``f`` = ``heading_factor`` for heading, 1 otherwise (0 everywhere with
+    ``zero_errors``: perfect navigation). The unit processes (:func:`unit_error_process`):
+
+    ``gauss_markov_2`` (default)
+        a critically damped second-order Gauss-Markov process (:func:`smooth_gauss_markov`) of
+        correlation time about ``tau``: smooth like the error of an integrated, smoothed
+        INS/GNSS solution (a first-order process would jitter by millimetres within a patch's
+        tenth of a second, which no navigation solution does), with standard deviation exactly 1
+        at each epoch;
+    ``gauss_markov_1``
+        a first-order Gauss-Markov process of time constant ``tau`` (:func:`gauss_markov`, exact
+        discretisation): continuous, but rough at the sample rate;
+    ``sinusoids``
+        per axis a sum of ``sinusoid_count`` sinusoids with random phases, random weights and
+        periods drawn log-uniformly from ``sinusoid_period_s`` (:func:`sinusoid_process`),
+        scaled to unit RMS: deterministic, slowly varying, not a Gauss-Markov process at all;
+    ``random_walk``
+        the default process with random-walk stretches (:func:`add_random_walks`): inside
+        ``random_walk_windows`` (or, without them, one window of ``random_walk_fraction`` of
+        each run at a random place) the error integrates white noise (low-passed with
+        a quarter-second time constant, so that it stays smooth) and drifts. The walk is pinned
+        to zero at both window edges (a Brownian bridge) and the Gauss-Markov part fades out
+        towards the middle as the walk's variance grows, so the sum stays continuous and has
+        variance 1 at every epoch: bounded, and drifting rather than wandering about a mean.
+
+    ``sigma(t)`` is the nominal sigma, raised smoothly (raised-cosine ramps) to the weak-GNSS
+    plateau inside weak segments, sampled at the smrmsg records and linearly interpolated between
+    them (so that interpolating the smrmsg file gives the process sigma exactly; ramps shorter
+    than a few smrmsg intervals are therefore smoothed).
+    The smrmsg reports ``smrmsg_scale * sigma(t)`` (``smrmsg_scale`` < 1: optimistic, it claims
+    less than the truth; > 1: pessimistic); with ``smrmsg_constant_in_weak`` it reports the
+    nominal sigma inside weak segments too (an INS that does not admit its weak GNSS).
+    ``heading_factor`` and ``zero_errors`` change the true error only, never the smrmsg.
     Navigation = truth + error: positions offset along the local north/east/down axes at the true
     position, attitude angles (roll, pitch, heading) offset directly. The SBET velocity is the
-    true velocity; the smrmsg velocity RMS is the RMS rate of change of the position error.
+    true velocity; the smrmsg velocity RMS is the RMS rate of change of the unit position
+    process times the reported position RMS.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -236,6 +261,95 @@ def smooth_gauss_markov(n: int, dt: float, tau: float, dims: int, rng: np.random
     return second[burn:] / std
 
 
+def sinusoid_process(t: Array, period_range_s: list[float], count: int, dims: int,
+                     rng: np.random.Generator) -> tuple[Array, Array]:
+    """Unit-RMS sums of ``count`` sinusoids per axis, and their periods.
+
+    Periods are log-uniform in ``period_range_s``, phases uniform, weights uniform in [0.5, 1]
+    and scaled so that the squared amplitudes sum to 2 (unit RMS over a long time, and unit
+    variance at each epoch over the random phases).
+
+    Returns
+    -------
+    values : (N, dims) at the times ``t`` (s).
+    periods : (count, dims) s.
+    """
+    log_lo, log_hi = np.log(period_range_s)
+    periods = np.exp(rng.uniform(log_lo, log_hi, (count, dims)))
+    phases = rng.uniform(0.0, 2 * np.pi, (count, dims))
+    weights = rng.uniform(0.5, 1.0, (count, dims))
+    amplitudes = weights * np.sqrt(2.0 / np.sum(weights**2, axis=0))
+    values = np.zeros((len(t), dims))
+    for k in range(count):
+        values += amplitudes[k] * np.sin(2 * np.pi * t[:, None] / periods[k] + phases[k])
+    return values, periods
+
+
+_WALK_SMOOTHING_S = 0.25
+
+
+def add_random_walks(g: Array, time: Array, windows: list[tuple[float, float]],
+                     rng: np.random.Generator) -> Array:
+    """A unit-variance process ``g`` (N, dims) with a random walk inside each window.
+
+    In a window [t0, t1] of length T the result is ``sqrt(1 - v) g + b``: ``b`` integrates white
+    noise (low-passed with a time constant of ``_WALK_SMOOTHING_S``), pinned to zero at both
+    edges (a Brownian bridge) and scaled to the variance ``v(t) = 4 (t - t0)(t1 - t) / T^2``,
+    which reaches 1 in the middle. The variance stays 1 at every epoch, and the result is
+    continuous at the edges.
+    """
+    out = g.copy()
+    dims = g.shape[1]
+    for t0, t1 in windows:
+        sel = np.flatnonzero((time >= t0) & (time <= t1))
+        if len(sel) < 3:
+            continue
+        t = time[sel]
+        dt = float(np.median(np.diff(t)))
+        walk = np.cumsum(gauss_markov(len(sel), dt, _WALK_SMOOTHING_S, dims, rng), axis=0) * dt
+        s = ((t - t[0]) / (t[-1] - t[0]))[:, None]
+        bridge = walk - walk[0] - s * (walk[-1] - walk[0])
+        span = t[-1] - t[0]
+        # the integral of a unit first-order process diffuses at 2 tau per second; the bridge's
+        # variance is 2 tau (t - t0)(t1 - t) / T, scaled here to 4 (t - t0)(t1 - t) / T^2
+        bridge *= np.sqrt(2.0 / (span * _WALK_SMOOTHING_S))
+        v = np.clip(4.0 * s * (1.0 - s), 0.0, 1.0)
+        out[sel] = np.sqrt(1.0 - v) * out[sel] + bridge
+    return out
+
+
+def random_walk_windows(cfg: NavigationConfig, run_windows: Array,
+                        rng: np.random.Generator) -> list[tuple[float, float]]:
+    """Absolute windows (GPS s of week) of the random-walk stretches of ``error_model`` random_walk."""
+    if cfg.random_walk_windows:
+        return [weak_window(w.run, w.start_fraction, w.end_fraction, run_windows)
+                for w in cfg.random_walk_windows]
+    f = cfg.random_walk_fraction
+    starts = rng.uniform(0.0, 1.0 - f, len(run_windows)) if f < 1 else np.zeros(len(run_windows))
+    return [weak_window(k, a, a + f, run_windows) for k, a in enumerate(starts, start=1)]
+
+
+def unit_error_process(time: Array, cfg: NavigationConfig, run_windows: Array, rate_hz: float,
+                       rng: np.random.Generator) -> tuple[Array, dict]:
+    """The unit-RMS process g (N, 6) of ``cfg.error_model``, and what was drawn for it.
+
+    The second value holds ``sinusoid_periods_s`` (count, 6) or ``random_walk_windows_s``
+    (list of (t0, t1)) for those models, for the truth file.
+    """
+    n, dt, tau = len(time), 1.0 / rate_hz, cfg.correlation_time_s
+    if cfg.error_model == "gauss_markov_1":
+        return gauss_markov(n, dt, tau, 6, rng), {}
+    if cfg.error_model == "sinusoids":
+        g, periods = sinusoid_process(time - time[0], cfg.sinusoid_period_s, cfg.sinusoid_count,
+                                      6, rng)
+        return g, {"sinusoid_periods_s": periods}
+    g = smooth_gauss_markov(n, dt, tau, 6, rng)
+    if cfg.error_model == "random_walk":
+        windows = random_walk_windows(cfg, run_windows, rng)
+        return add_random_walks(g, time, windows, rng), {"random_walk_windows_s": windows}
+    return g, {}
+
+
 def sigma_profile(time: Array, cfg: NavigationConfig, run_windows: Array) -> Array:
     """Per-epoch sigma (N, 6): north, east, down (m), roll, pitch, heading (rad)."""
     nominal = np.concatenate([cfg.position_sigma_m, np.radians(cfg.attitude_sigma_deg)])
@@ -263,12 +377,14 @@ class Navigation:
     Attributes
     ----------
     trajectory : the navigation solution (what the SBET holds), geodetic / NED angles.
-    accuracy : its smrmsg accuracy (the sigma of the error process at each record time).
+    accuracy : its smrmsg accuracy (what the INS reports: see the module docstring).
     truth : the true trajectory in the same geodetic / NED-angle form (wander zero).
     error : (N, 6) injected error at each epoch: north, east, down (m), roll, pitch, heading (rad).
-    sigma : (N, 6) sigma of the error process at each epoch, same units.
+    sigma : (N, 6) true sigma of the error process at each epoch (heading_factor
+        applied, zero with zero_errors), same units.
     position_error_local : (N, 3) navigation minus true IMU position, local ENU metres.
     attitude_error_local : (N, 3) rotation vector of R_nav R_true^T, local ENU axes, radians.
+    drawn : what the error model drew (:func:`unit_error_process`).
     """
 
     trajectory: Trajectory
@@ -278,12 +394,13 @@ class Navigation:
     sigma: Array
     position_error_local: Array
     attitude_error_local: Array
+    drawn: dict = field(default_factory=dict)
 
 
 def simulate_navigation(drive: Drive, frame: LocalFrame, cfg: NavigationConfig, rate_hz: float,
                         gps_week: int, wander_angle_deg: float,
                         rng: np.random.Generator) -> Navigation:
-    """Truth + Gauss-Markov errors; the smrmsg RMS is the error process's sigma."""
+    """Truth + errors of ``cfg.error_model``, and the smrmsg (see the module docstring)."""
     time = drive.time
     n = len(time)
     lat, lon, h = frame.local_to_geodetic(drive.p_local)
@@ -296,8 +413,14 @@ def simulate_navigation(drive: Drive, frame: LocalFrame, cfg: NavigationConfig, 
     t_acc = np.arange(time[0], time[-1], 1.0 / cfg.smrmsg_rate_hz)
     t_acc = np.append(t_acc, time[-1]) if time[-1] - t_acc[-1] > 1e-6 else t_acc
     sigma_acc = sigma_profile(t_acc, cfg, drive.run_windows)
-    sigma = np.stack([np.interp(time, t_acc, sigma_acc[:, k]) for k in range(6)], -1)
-    error = sigma * smooth_gauss_markov(n, 1.0 / rate_hz, cfg.correlation_time_s, 6, rng)
+    sigma_nominal = np.stack([np.interp(time, t_acc, sigma_acc[:, k]) for k in range(6)], -1)
+    g, drawn = unit_error_process(time, cfg, drive.run_windows, rate_hz, rng)
+    error_nominal = sigma_nominal * g
+    factor = np.array([1.0, 1.0, 1.0, 1.0, 1.0, cfg.heading_factor])
+    if cfg.zero_errors:
+        factor[:] = 0.0
+    error = error_nominal * factor
+    sigma = sigma_nominal * factor
 
     p_local_nav = drive.p_local + np.einsum("nij,nj->ni", R_local_ned, error[:, :3])
     lat_n, lon_n, h_n = frame.local_to_geodetic(p_local_nav)
@@ -326,10 +449,16 @@ def simulate_navigation(drive: Drive, frame: LocalFrame, cfg: NavigationConfig, 
                        pitch=rph[:, 1], heading=rph[:, 2], velocity=v_ned, source="truth",
                        gps_week=gps_week)
 
-    # velocity RMS: the RMS rate of change of the unit process, times the position sigma
-    unit_rate = np.std(np.diff(error[:, :3] / sigma[:, :3], axis=0), axis=0) * rate_hz
-    velocity_rms = sigma_acc[:, :3] * unit_rate
-    accuracy = TrajectoryAccuracy(t_acc, sigma_acc[:, :3], velocity_rms, sigma_acc[:, 3:],
+    # what the INS reports: the nominal-sigma profile (or the nominal sigma throughout), scaled
+    reported = (sigma_profile(t_acc, cfg.model_copy(update={"weak_gnss": []}), drive.run_windows)
+                if cfg.smrmsg_constant_in_weak else sigma_acc)
+    if cfg.smrmsg_scale != 1.0:
+        reported = reported * cfg.smrmsg_scale
+    # velocity RMS: the RMS rate of change of the unit process, times the position RMS
+    unit_rate = np.std(np.diff(error_nominal[:, :3] / sigma_nominal[:, :3], axis=0),
+                       axis=0) * rate_hz
+    velocity_rms = reported[:, :3] * unit_rate
+    accuracy = TrajectoryAccuracy(t_acc, reported[:, :3], velocity_rms, reported[:, 3:],
                                   source="smrmsg")
     return Navigation(nav, accuracy, truth, error, sigma, p_local_nav - drive.p_local,
-                      att_err_local)
+                      att_err_local, drawn)

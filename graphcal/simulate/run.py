@@ -4,7 +4,8 @@ Steps (each a function of :mod:`graphcal.simulate`):
 
 1. world      build the street (buildings, ground, clutter) from the seed;
 2. drive      the true trajectory, back and forth along the street;
-3. navigation truth + Gauss-Markov errors = the navigation solution and its smrmsg;
+3. navigation truth + errors (:mod:`graphcal.simulate.navigation`) = the navigation solution
+              and its smrmsg;
 4. scan       each run's line scans, ray-cast with the TRUE trajectory and TRUE mounting;
 5. export     each run georeferenced "as exported" (NAVIGATION solution, NOMINAL mounting), local
               -> ECEF -> UTM, written with graphcal's own writers; plus the project file and the
@@ -296,7 +297,13 @@ def write_truth(json_path: Path, npz_path: Path, config: SimulationConfig, crs: 
       ``attitude_error_local_rad`` (N, 3) rotation vector of ``R_local_body_nav @
       R_local_body_true.T`` (local ENU axes), radians;
     - ``position_sigma_m`` (N, 3) north/east/down and ``attitude_sigma_rad`` (N, 3)
-      roll/pitch/heading sigma of the error process (what smrmsg reports, interpolated).
+      roll/pitch/heading true sigma of the error process (what smrmsg reports, interpolated,
+      unless the config's navigation sets ``smrmsg_scale``, ``smrmsg_constant_in_weak``,
+      ``heading_factor`` or ``zero_errors``).
+
+    truth.json's ``navigation`` names the error model and those settings, and what the model drew
+    (``random_walk_windows_s``: [t0, t1] per window; ``sinusoid_periods_s``: per axis north,
+    east, down, roll, pitch, heading, the periods of its sinusoids).
     """
     t = nav.truth
     write_npz_deterministic(npz_path, {
@@ -347,11 +354,17 @@ def write_truth(json_path: Path, npz_path: Path, config: SimulationConfig, crs: 
             "range_noise_m": s.range_noise_m,
         },
         "navigation": {
-            "process": "first-order Gauss-Markov, independent per axis, x(t) = sigma(t) g(t)",
+            "process": f"{n.error_model}, independent per axis, x(t) = f sigma(t) g(t)",
             "correlation_time_s": n.correlation_time_s,
             "position_sigma_m": list(n.position_sigma_m),
             "attitude_sigma_deg": list(n.attitude_sigma_deg),
             "weak_gnss": weak,
+            "error_model": n.error_model,
+            "heading_factor": n.heading_factor,
+            "smrmsg_scale": n.smrmsg_scale,
+            "smrmsg_constant_in_weak": n.smrmsg_constant_in_weak,
+            "zero_errors": n.zero_errors,
+            **_drawn_for_json(nav.drawn),
         },
         "trajectory": {
             "file": npz_path.name,
@@ -363,3 +376,13 @@ def write_truth(json_path: Path, npz_path: Path, config: SimulationConfig, crs: 
         "simulation_config": config.model_dump(mode="json"),
     }
     write_text_atomic(json_path, json.dumps(truth, indent=2) + "\n")
+
+
+def _drawn_for_json(drawn: dict) -> dict:
+    out = {}
+    if "random_walk_windows_s" in drawn:
+        out["random_walk_windows_s"] = [[float(a), float(b)]
+                                        for a, b in drawn["random_walk_windows_s"]]
+    if "sinusoid_periods_s" in drawn:
+        out["sinusoid_periods_s"] = np.asarray(drawn["sinusoid_periods_s"]).T.tolist()
+    return out
