@@ -5,16 +5,19 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from graphcal.config import load_project
-from graphcal.errors import ConfigError
+from graphcal.errors import ConfigError, InputError
+from graphcal.evaluation import compare_to_independent_truth, compare_to_truth
 from graphcal.geodesy import LocalFrame
 from graphcal.georeference import Mounting, georeference, ungeoreference
 from graphcal.io.las import read_points
 from graphcal.io.sbet import read_sbet, read_smrmsg
+from graphcal.model import Estimate, RunGeometry
 from graphcal.simulate import load_simulation_config, parse_simulation_config, simulate
 from graphcal.simulate.navigation import (
     gauss_markov,
@@ -24,10 +27,17 @@ from graphcal.simulate.navigation import (
 )
 from graphcal.simulate.run import _describe_view, _rngs, make_world, site_frame
 from graphcal.simulate.scanner import point_spacing
+from graphcal.simulate.variety import (
+    ERROR_MODELS,
+    PROTOCOL,
+    SMRMSG_SCALES,
+    random_drive_config,
+)
 from graphcal.simulate.world import Surface, R_local_street
 from graphcal.trajectory import Trajectory
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+INDEPENDENT = Path(__file__).resolve().parents[2] / "shared" / "data" / "independent" / "street-22"
 
 
 def small_config(seed: int = 11, **overrides) -> dict:
@@ -257,9 +267,6 @@ def test_demo_config_size_and_time(tmp_path):
 
 # ------------------------------------------------------------------ error models and smrmsg lies
 
-ERROR_MODELS = ("gauss_markov_2", "gauss_markov_1", "sinusoids", "random_walk")
-
-
 def _navigation(config: dict, **navigation):
     """The drive and navigation of a config, with navigation keys overridden (no scanning)."""
     cfg = parse_simulation_config(config)
@@ -362,3 +369,97 @@ def test_default_errors_are_those_of_the_code_before_the_error_models():
         nav.error[-1], [0.016968220707439502, -0.011682924915922278, 0.019233144896480776,
                         -0.00017874812624031088, -0.0001594705012347673, 0.00017431992099080143],
         rtol=1e-12)
+
+
+# ------------------------------------------------------------------------ randomised drives
+
+def test_random_drive_configs_are_deterministic_valid_and_varied():
+    configs = [random_drive_config(seed) for seed in range(40)]
+    assert random_drive_config(7) == configs[7]
+    assert random_drive_config(7).model_dump() != configs[8].model_dump()
+    for cfg in configs:
+        assert 120.0 <= cfg.world.street_length_m <= 200.0
+        assert cfg.world.setback_m[0] >= cfg.world.sidewalk_offset_m + 1.0
+        assert cfg.world.building_sides in ("left", "both")
+        assert 5.0 <= cfg.drive.speed_mps <= 12.0
+        assert all(0.05 <= a <= 0.3 for a in cfg.drive.suspension_deg)
+        assert max(map(abs, cfg.scanner.true_boresight_rpy_deg)) <= 1.5
+        assert cfg.scanner.nominal_boresight_rpy_deg == [0.0, 0.0, 0.0]
+        assert [(r.frame_angle_deg, r.direction) for r in cfg.runs] == list(PROTOCOL)
+        nav = cfg.navigation
+        assert nav.error_model in ERROR_MODELS and nav.smrmsg_scale in SMRMSG_SCALES
+        assert len(nav.weak_gnss) <= 3 and len({s.run for s in nav.weak_gnss}) == len(nav.weak_gnss)
+        assert all(0.1 <= s.position_sigma_m[0] <= 0.3 for s in nav.weak_gnss)
+        run_s = cfg.world.street_length_m / cfg.drive.speed_mps
+        lines = 6 * run_s * cfg.scanner.line_rate_hz
+        assert 7_000 < lines < 12_000            # 1.5-2.5 M points at about 213 hits per line
+    assert len({c.navigation.error_model for c in configs}) == 4
+    assert len({c.navigation.smrmsg_scale for c in configs}) == 3
+    assert {bool(c.navigation.weak_gnss) for c in configs} == {True, False}
+
+
+def test_random_drive_overrides_change_only_their_keys():
+    base = random_drive_config(3).model_dump()
+    slow = random_drive_config(3, drive={"speed_mps": 5.0},
+                               navigation={"weak_gnss": [], "zero_errors": True}).model_dump()
+    assert slow["drive"]["speed_mps"] == 5.0 and slow["navigation"]["zero_errors"]
+    assert slow["navigation"]["weak_gnss"] == []
+    # the line rate follows the speed, so that the point count stays
+    assert slow["scanner"]["line_rate_hz"] / base["scanner"]["line_rate_hz"] == pytest.approx(
+        5.0 / base["drive"]["speed_mps"], rel=0.01)
+    for section in ("site", "world", "output", "runs"):
+        assert slow[section] == base[section], section
+    assert slow["scanner"]["true_boresight_rpy_deg"] == base["scanner"]["true_boresight_rpy_deg"]
+    assert slow["navigation"]["error_model"] == base["navigation"]["error_model"]
+    with pytest.raises(ConfigError, match="speed_mps"):
+        random_drive_config(3, drive={"speed_mps": -1.0})
+
+
+# ----------------------------------------------------------------- evaluation against truth
+
+def _fake_calibration(truth_runs: list[tuple[float, float]], d: list[float], error_deg):
+    """A Calibration-like object: one scanner, constant corrections d over each run's span."""
+    runs = []
+    for i, (t0, t1) in enumerate(truth_runs):
+        t = np.linspace(t0 + 0.1, t1 - 0.1, 50)
+        zeros = np.zeros((len(t), 3))
+        runs.append(RunGeometry(f"run_{i + 1}", i, 0, t, zeros, zeros,
+                                np.broadcast_to(np.eye(3), (len(t), 3, 3)),
+                                np.linspace(t0, t1, 10)))
+    nodes = [np.tile(np.r_[0.0, 0.0, 0.0, d], (10, 1)) for _ in runs]
+    scanner = SimpleNamespace(boresight_rpy_deg=np.asarray(error_deg, float),
+                              boresight_sigma_deg=np.array([0.01, 0.01, 0.02]))
+    return SimpleNamespace(result=SimpleNamespace(scanners={"VZ-400": scanner}),
+                           problem=SimpleNamespace(runs=runs),
+                           solution=SimpleNamespace(estimate=Estimate(
+                               np.zeros((1, 3)), np.zeros((1, 3)), nodes)))
+
+
+def test_compare_to_truth_lists_every_run_good_or_weak(survey):
+    truth = json.loads(survey.truth_json.read_text())
+    calib = _fake_calibration([(r["start_time_s"], r["end_time_s"]) for r in truth["runs"]],
+                              [0.0, 0.0, 0.0], truth["scanner"]["true_boresight_rpy_deg"])
+    cmp = compare_to_truth(calib, survey.truth_json)
+    assert [r.name for r in cmp.runs] == [f"run_{k}" for k in range(1, 7)]
+    assert [r.kind for r in cmp.runs] == ["good", "weak", "good", "good", "good", "good"]
+    for r in cmp.runs:
+        assert r.rms_after_m == pytest.approx(r.rms_before_m) and r.rms_before_m > 0.005
+    assert cmp.weak_rms_before_m > cmp.good_rms_before_m
+    np.testing.assert_allclose(cmp.boresight_error_deg["VZ-400"], 0.0, atol=1e-12)
+
+
+@pytest.mark.skipif(not INDEPENDENT.is_dir(), reason="../shared/data/independent not here")
+def test_compare_to_independent_truth_reads_its_truth_json(tmp_path):
+    truth = json.loads((INDEPENDENT / "truth.json").read_text())
+    true_rpy = np.asarray(truth["boresight_rpy_deg"])
+    calib = _fake_calibration([(r["t0"], r["t1"]) for r in truth["runs"]], [0.003, -0.004, 0.0],
+                              true_rpy + [0.01, 0.0, -0.04])
+    cmp = compare_to_independent_truth(calib, INDEPENDENT / "truth.json")
+    np.testing.assert_allclose(cmp.boresight_error_deg["VZ-400"], [0.01, 0.0, -0.04], atol=1e-12)
+    np.testing.assert_allclose(cmp.sigma_ratio["VZ-400"], [1.0, 0.0, 2.0], atol=1e-9)
+    assert [r.kind for r in cmp.runs] == ["good"] * 6
+    assert all(r.rms_before_m == 0.0 and r.rms_after_m == pytest.approx(0.005) for r in cmp.runs)
+    assert cmp.trajectory_rms_after_m == pytest.approx(0.005)
+    (tmp_path / "truth.json").write_text(json.dumps({"runs": []}))
+    with pytest.raises(InputError, match="boresight_rpy_deg"):
+        compare_to_independent_truth(calib, tmp_path / "truth.json")
