@@ -1,7 +1,9 @@
 """Synthetic mobile-laser-scanning surveys with known truth (RIEGL VZ-400 + POS LV 420 style).
 
 ``simulate(config, out_dir)`` writes what a real export holds (SBET, smrmsg, one LAS/LAZ per run,
-a project file) plus the truth (truth.json, truth.npz). See :mod:`graphcal.simulate.run`.
+a project file) plus the truth (truth.json, truth.npz). See :mod:`graphcal.simulate.run`; the
+navigation error models are described in :mod:`graphcal.simulate.navigation`, and
+``random_drive_config(seed)`` (:mod:`graphcal.simulate.variety`) draws varied drives.
 """
 
 from graphcal.simulate.config import SimulationConfig, load_simulation_config, parse_simulation_config

@@ -34,8 +34,8 @@ Navigation errors (an Applanix POS LV 420-like post-processed solution, and vari
         each run at a random place) the error integrates white noise (low-passed with
         a quarter-second time constant, so that it stays smooth) and drifts. The walk is pinned
         to zero at both window edges (a Brownian bridge) and the Gauss-Markov part fades out
-        towards the middle as the walk's variance grows, so the sum stays continuous and has
-        variance 1 at every epoch: bounded, and drifting rather than wandering about a mean.
+        towards the middle as the walk's variance grows, so the sum is continuous, has
+        variance 1 at every epoch and stays bounded.
 
     ``sigma(t)`` is the nominal sigma, raised smoothly (raised-cosine ramps) to the weak-GNSS
     plateau inside weak segments, sampled at the smrmsg records and linearly interpolated between
@@ -325,7 +325,7 @@ def random_walk_windows(cfg: NavigationConfig, run_windows: Array,
         return [weak_window(w.run, w.start_fraction, w.end_fraction, run_windows)
                 for w in cfg.random_walk_windows]
     f = cfg.random_walk_fraction
-    starts = rng.uniform(0.0, 1.0 - f, len(run_windows)) if f < 1 else np.zeros(len(run_windows))
+    starts = rng.uniform(0.0, 1.0 - f, len(run_windows))
     return [weak_window(k, a, a + f, run_windows) for k, a in enumerate(starts, start=1)]
 
 
