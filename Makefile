@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench bench-matrix clean
 
 $(STAMP): pyproject.toml
 	@bash scripts/install_system_deps.sh
@@ -23,6 +23,10 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python scripts/bench.py
+	$(BIN)/python scripts/bench_matrix.py
+
+bench-matrix: $(STAMP)
+	$(BIN)/python scripts/bench_matrix.py
 
 clean:
 	rm -rf $(VENV) demo_out bench/out

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -37,7 +39,7 @@ from graphcal.simulate.world import Surface, R_local_street
 from graphcal.trajectory import Trajectory
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-INDEPENDENT = Path(__file__).resolve().parents[2] / "shared" / "data" / "independent" / "street-22"
+INDEPENDENT = Path(__file__).resolve().parents[2] / "shared/data/independent/street-22"
 
 
 def small_config(seed: int = 11, **overrides) -> dict:
@@ -316,7 +318,7 @@ def test_sinusoid_periods_lie_in_the_range_and_random_walks_in_their_windows():
     np.testing.assert_array_equal(walk[outside], plain[outside])
     drift = np.abs(walk[~outside] - plain[~outside]).max(axis=1)
     assert drift.max() > 0.3                                      # it drifts away inside
-    assert drift[0] < 0.01 and drift[-1] < 0.01                   # and is continuous at the edges
+    assert drift[0] < 0.01 and drift[-1] < 0.01                   # continuous at the edges
 
 
 def test_smrmsg_scale_heading_factor_and_weak_lies_change_only_what_they_say():
@@ -388,7 +390,8 @@ def test_random_drive_configs_are_deterministic_valid_and_varied():
         assert [(r.frame_angle_deg, r.direction) for r in cfg.runs] == list(PROTOCOL)
         nav = cfg.navigation
         assert nav.error_model in ERROR_MODELS and nav.smrmsg_scale in SMRMSG_SCALES
-        assert len(nav.weak_gnss) <= 3 and len({s.run for s in nav.weak_gnss}) == len(nav.weak_gnss)
+        weak_runs = [s.run for s in nav.weak_gnss]
+        assert len(weak_runs) <= 3 and len(set(weak_runs)) == len(weak_runs)
         assert all(0.1 <= s.position_sigma_m[0] <= 0.3 for s in nav.weak_gnss)
         run_s = cfg.world.street_length_m / cfg.drive.speed_mps
         lines = 6 * run_s * cfg.scanner.line_rate_hz
@@ -463,3 +466,23 @@ def test_compare_to_independent_truth_reads_its_truth_json(tmp_path):
     (tmp_path / "truth.json").write_text(json.dumps({"runs": []}))
     with pytest.raises(InputError, match="boresight_rpy_deg"):
         compare_to_independent_truth(calib, tmp_path / "truth.json")
+
+
+def test_bench_matrix_quick_runs_two_drives_and_reports_them(tmp_path):
+    """Smoke test of scripts/bench_matrix.py --quick (two short drives, about 20 s)."""
+    script = Path(__file__).resolve().parents[1] / "scripts" / "bench_matrix.py"
+    proc = subprocess.run([sys.executable, str(script), "--quick", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-3000:]
+    assert "of 2 drives pass" in proc.stdout
+    doc = json.loads((tmp_path / "matrix_quick.json").read_text())
+    assert set(doc["drives"]) == {"quick_good_gm2", "quick_perfect_a"}
+    for name, drive in doc["drives"].items():
+        c = drive["calibrate"]
+        assert len(c["boresight_error_deg"]) == 3 and len(c["observability"]) == 3, name
+        assert c["peak_rss_mb"] > 50 and c["iterations"] == len(c["rms_history_m"]), name
+        assert len(c["runs"]) == 6 and {r["kind"] for r in c["runs"]} == {"good"}, name
+        assert isinstance(drive["pass"], bool) and "boresight" in drive["checks"], name
+    assert doc["drives"]["quick_perfect_a"]["perfect_deviation_cm"] is not None
+    assert (tmp_path / "out" / "matrix" / "quick_good_gm2" / "truth.json").is_file()
+    assert "| quick_perfect_a |" in (tmp_path / "matrix_quick.md").read_text()
