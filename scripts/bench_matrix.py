@@ -175,7 +175,7 @@ def spawn(step: str, case: dict, out_dir: Path) -> dict:
     return data
 
 
-def run_case(name: str, case: dict, work: Path) -> dict:
+def run_case(name: str, case: dict, work: Path, calibrate: bool = True) -> dict:
     out_dir = work / name
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg_path = out_dir / "simulation_config.json"
@@ -197,6 +197,8 @@ def run_case(name: str, case: dict, work: Path) -> dict:
         stamp.write_text(sha(cfg_path))
         print(f"  {name}: simulated {entry['simulate']['n_points'] / 1e6:.2f} M points in "
               f"{entry['simulate']['wall_s']:.0f} s", flush=True)
+    if not calibrate:
+        return entry
     entry["calibrate"] = spawn("calibrate", case, out_dir)
     entry["config"] = describe_config(json.loads(cfg_text))
     entry.update(judge(entry["calibrate"], entry["config"]))
@@ -310,6 +312,8 @@ def main() -> None:
     ap.add_argument("--only", nargs="+", metavar="NAME", help="run only these cases "
                     f"(merged into an existing matrix.json): {', '.join(CASES)}")
     ap.add_argument("--jobs", type=int, default=1, help="drives at a time (default 1)")
+    ap.add_argument("--simulate-only", action="store_true",
+                    help="only simulate the drives (or find them up to date); no results")
     ap.add_argument("--out", default=str(ROOT / "bench"),
                     help="folder of matrix.json/.md; drives go to OUT/out/matrix/<case>/")
     ap.add_argument("--child", choices=["simulate", "calibrate"], help=argparse.SUPPRESS)
@@ -331,9 +335,11 @@ def main() -> None:
     t0 = time.perf_counter()
     print(f"graphcal drive matrix: {len(selected)} drives -> {work}", flush=True)
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        futures = {name: pool.submit(run_case, name, case, work)
+        futures = {name: pool.submit(run_case, name, case, work, not args.simulate_only)
                    for name, case in selected.items()}
         results = {name: f.result() for name, f in futures.items()}
+    if args.simulate_only:
+        return
     previous = out / f"{stem}.json"
     drives = {}
     if args.only and previous.is_file():
