@@ -56,9 +56,20 @@ class ScannerSetup:
 
 @dataclass
 class NodePrior:
-    """Navigation accuracy at one node group's nodes: (K, 6, 6) covariances of [theta, d]."""
+    """Navigation accuracy at one node group's nodes.
+
+    covariance : (K, 6, 6) of [theta, d] at each node.
+    whitening : (K, 6, 6) W with W cov W^T = I whose rows are the channels roll, pitch, heading,
+        east, north, up (each channel's prior is scaled by its own variance component). Without
+        it, the inverse Cholesky factor of the covariance.
+    """
 
     covariance: Array
+    whitening: Array | None = None
+
+    def __post_init__(self) -> None:
+        if self.whitening is None:
+            self.whitening = np.linalg.inv(np.linalg.cholesky(self.covariance))
 
 
 @dataclass
@@ -82,6 +93,12 @@ class Problem:
         return [groups[g] for g in range(len(groups))]
 
 
+# Variance components of the navigation prior: the whitened channels roll, pitch, heading, east,
+# north, up map to four components per node group (tilt, heading, horizontal, vertical).
+PRIOR_COMPONENTS = ("tilt", "heading", "horizontal", "vertical")
+_CHANNEL_COMPONENT = np.array([0, 0, 1, 2, 2, 3])
+
+
 @dataclass
 class IterationRecord:
     iteration: int
@@ -91,6 +108,12 @@ class IterationRecord:
     boresight_rpy: Array
     runtime_s: float
     solve_s: float = 0.0  # the solver alone: graph update and relinearisation
+    stage: str = "joint"  # "boresight" (trajectory held), "joint" or "strip"
+    robust_std_m: float = 0.0  # 1.4826 MAD of the residuals after the solve
+    gate_m: float = 0.0  # largest |residual| admitted into this iteration's association
+    n_outliers: int = 0  # correspondences beyond the gate after the solve
+    observation_variance: float = 1.0  # variance component of the observations
+    prior_variance: Array | None = None  # (G, 4) components of the navigation prior
 
 
 @dataclass
@@ -113,6 +136,11 @@ class Solution:
     iterations: int = 0
     graph: gtsam.NonlinearFactorGraph | None = None  # priors + the last correspondences
     initial_values: gtsam.Values | None = None  # where the adjustment started
+    prior_variance: Array | None = None  # (G, 4) final components of the navigation prior
+    predicted_std_m: float = 0.0  # residual std the patch noise alone predicts
+    inliers: NDArray[np.bool_] | None = None  # (M,) final correspondences within the gate
+    converged: bool = True
+    warnings: list[str] = field(default_factory=list)
 
 
 def node_key(offset: int) -> int:
@@ -127,8 +155,58 @@ def lever_key(s: int) -> int:
     return gtsam.symbol("l", s)
 
 
+def robust_std(x: Array) -> float:
+    """1.4826 x the median absolute value: the std of the bulk, blind to a tail of mismatches."""
+    return float(1.4826 * np.median(np.abs(x))) if len(x) else 0.0
+
+
+@dataclass
+class PriorRows:
+    """The navigation prior of one node group as unit-variance linear rows (before the components).
+
+    Every row is ``coef . [v_k0, v_k1]`` for two nodes (k0 == k1 for the first node's absolute
+    prior): the exact first-order Gauss-Markov chain e_0 ~ N(0, I), (e_{k+1} - rho_k e_k) /
+    sqrt(1 - rho_k^2) ~ N(0, I) of the whitened channels e_k = W_k v_k. ``component`` says which
+    variance component scales the row.
+    """
+
+    nodes: NDArray[np.int64]  # (L, 2) global node index of the two nodes of each row
+    coef: Array  # (L, 12) coefficients of [v_k0, v_k1]
+    component: NDArray[np.int64]  # (L,) 0..3, PRIOR_COMPONENTS
+
+    @staticmethod
+    def chain(first_node: int, times: Array, whitening: Array, tau: float) -> PriorRows:
+        K = len(times)
+        rho = np.exp(-np.diff(times) / tau)
+        scale = 1.0 / np.sqrt(np.maximum(1.0 - rho**2, 1e-12))
+        coef = np.zeros((K, 6, 12))
+        coef[0, :, 6:] = whitening[0]  # the first node: absolute prior (its pair is itself)
+        coef[1:, :, :6] = -(rho * scale)[:, None, None] * whitening[:-1]
+        coef[1:, :, 6:] = scale[:, None, None] * whitening[1:]
+        k = np.arange(K)
+        nodes = np.stack([np.r_[0, k[:-1]], k], -1) + first_node
+        return PriorRows(np.repeat(nodes, 6, axis=0), coef.reshape(K * 6, 12),
+                         np.tile(_CHANNEL_COMPONENT, K))
+
+    def values(self, all_nodes: Array) -> Array:
+        """(L,) whitened prior residuals at the node values (G, 6)."""
+        v = np.concatenate([all_nodes[self.nodes[:, 0]], all_nodes[self.nodes[:, 1]]], axis=1)
+        return np.einsum("lc,lc->l", self.coef, v)
+
+    def columns(self) -> NDArray[np.int64]:
+        """(L, 12) columns of each coefficient in the ordering (nodes first, 6 each)."""
+        return (6 * self.nodes[:, :, None] + np.arange(6)).reshape(-1, 12)
+
+
 class Adjustment:
-    """Builds and solves the graph; one instance per calibration or strip adjustment."""
+    """Builds and solves the graph; one instance per calibration or strip adjustment.
+
+    The solve runs in stages: in joint mode the boresight first with the trajectory held (the
+    seed's method, whose basin is wide), then boresight and trajectory together from there with
+    the association redone from scratch, so the trajectory never absorbs a boresight the data
+    have not yet settled. Each stage iterates association and solution with a residual gate
+    and damped variance components until both settle.
+    """
 
     def __init__(self, problem: Problem, progress: Callable[[str, float], None] | None = None,
                  on_iteration: Callable[[IterationRecord, Correspondences, list[Patches]], None]
@@ -140,6 +218,9 @@ class Adjustment:
         self.node_times = problem.node_times
         self.node_offset = np.cumsum([0] + [len(t) for t in self.node_times])
         self.run_node_offset = self.node_offset[[r.group for r in problem.runs]]
+        # Whether the trajectory is a variable in the current stage (held in the first stage of
+        # a joint solve).
+        self.trajectory_free = problem.estimate_trajectory
         self.timings: dict[str, float] = {"patches": 0.0, "matching": 0.0, "factors": 0.0,
                                           "solve": 0.0, "covariance": 0.0}
 
@@ -155,7 +236,7 @@ class Adjustment:
 
     def values_of(self, est: Estimate) -> gtsam.Values:
         v = gtsam.Values()
-        if self.p.estimate_trajectory:
+        if self.trajectory_free:
             for i, nodes in enumerate(est.nodes):
                 for k, value in enumerate(nodes):
                     v.insert(node_key(self.node_offset[i] + k), value)
@@ -168,7 +249,7 @@ class Adjustment:
 
     def estimate_of(self, values: gtsam.Values, previous: Estimate) -> Estimate:
         est = previous.copy()
-        if self.p.estimate_trajectory:
+        if self.trajectory_free:
             for i, nodes in enumerate(est.nodes):
                 for k in range(len(nodes)):
                     nodes[k] = values.atVector(node_key(self.node_offset[i] + k))
@@ -184,7 +265,7 @@ class Adjustment:
         order = gtsam.Ordering()
         blocks: list[tuple[str, int, int, int]] = []
         col = 0
-        if self.p.estimate_trajectory:
+        if self.trajectory_free:
             for g in range(int(self.node_offset[-1])):
                 order.push_back(node_key(g))
                 blocks.append(("node", g, col, 6))
@@ -201,13 +282,22 @@ class Adjustment:
         return order, blocks
 
     # ------------------------------------------------------------------------------- priors
-    def prior_factors(self) -> gtsam.NonlinearFactorGraph:
+    def prior_rows(self) -> list[PriorRows]:
+        """The navigation prior of every node group, unit-variance rows (see PriorRows)."""
+        tau = self.cfg.solver.correlation_time_s
+        return [PriorRows.chain(int(self.node_offset[g]), times, prior.whitening, tau)
+                for g, (times, prior) in enumerate(zip(self.node_times, self.p.node_priors))]
+
+    def prior_factors(self, prior_variance: Array | None = None, chain: bool = True
+                      ) -> gtsam.NonlinearFactorGraph:
+        """Navigation priors (scaled per group and component) and the weak mounting priors."""
         graph = gtsam.NonlinearFactorGraph()
         solver = self.cfg.solver
-        if self.p.estimate_trajectory:
-            for g, (times, prior) in enumerate(zip(self.node_times, self.p.node_priors)):
-                self._gauss_markov_chain(graph, g, times, prior.covariance,
-                                         solver.correlation_time_s)
+        if self.trajectory_free and chain:
+            G = len(self.node_times)
+            comps = np.ones((G, 4)) if prior_variance is None else prior_variance
+            for g, rows in enumerate(self.prior_rows()):
+                self._chain_factors(graph, rows, np.sqrt(comps[g][rows.component]))
         for s, sc in enumerate(self.p.scanners):
             if sc.estimate_boresight:
                 graph.add(gtsam.PriorFactorVector(
@@ -219,41 +309,80 @@ class Adjustment:
                     gtsam.noiseModel.Isotropic.Sigma(3, solver.lever_arm_prior_sigma_m)))
         return graph
 
-    def _gauss_markov_chain(self, graph: gtsam.NonlinearFactorGraph, run: int, times: Array,
-                            cov: Array, tau: float) -> None:
-        """Exact first-order Gauss-Markov prior over one run's nodes.
+    @staticmethod
+    def _chain_factors(graph: gtsam.NonlinearFactorGraph, rows: PriorRows, sigma: Array) -> None:
+        """One 6-row linear factor per node of the chain (the first: its absolute prior)."""
+        for k in range(len(rows.nodes) // 6):
+            sl = slice(6 * k, 6 * k + 6)
+            n0, n1 = rows.nodes[6 * k]
+            A0, A1 = rows.coef[sl, :6].copy(), rows.coef[sl, 6:].copy()
+            noise = gtsam.noiseModel.Diagonal.Sigmas(sigma[sl])
+            k1 = node_key(int(n1))
+            if n0 == n1:
+                def error(_, values, H, A1=A1, k1=k1):
+                    if H is not None:
+                        H[0] = A1
+                    return A1 @ values.atVector(k1)
 
-        With L_k L_k^T = Sigma_k, e_k = L_k^-1 v_k is a unit process: e_0 ~ N(0, I) and
-        e_{k+1} - rho_k e_k ~ N(0, (1 - rho_k^2) I), rho_k = exp(-(t_{k+1} - t_k) / tau).
-        """
-        L_inv = np.linalg.inv(np.linalg.cholesky(cov))  # (K, 6, 6)
-        first = node_key(self.node_offset[run])
-        graph.add(gtsam.PriorFactorVector(first, np.zeros(6),
-                                          gtsam.noiseModel.Gaussian.Covariance(cov[0])))
-        rho = np.exp(-np.diff(times) / tau)
-        for k in range(len(times) - 1):
-            A0, A1 = -rho[k] * L_inv[k], L_inv[k + 1].copy()
-            k0, k1 = node_key(self.node_offset[run] + k), node_key(self.node_offset[run] + k + 1)
+                graph.add(gtsam.CustomFactor(noise, [k1], error))
+                continue
+            k0 = node_key(int(n0))
 
             def error(_, values, H, A0=A0, A1=A1, k0=k0, k1=k1):
                 if H is not None:
                     H[0], H[1] = A0, A1
                 return A0 @ values.atVector(k0) + A1 @ values.atVector(k1)
 
-            sigma = float(np.sqrt(max(1.0 - rho[k] ** 2, 1e-12)))
-            graph.add(gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(6, sigma), [k0, k1],
-                                         error))
+            graph.add(gtsam.CustomFactor(noise, [k0, k1], error))
 
     # ------------------------------------------------------------------------- observations
-    def associate(self, est: Estimate) -> tuple[list[Patches], Correspondences]:
+    def associate(self, est: Estimate, gate_m: float | None = None,
+                  prior_variance: Array | None = None) -> tuple[list[Patches], Correspondences]:
+        """Patches of every run under ``est`` and their correspondences.
+
+        A pair's distance along the normal (its residual at ``est``) must be within the
+        matching window, and within ``gate_m`` when given: once the adjustment has converged
+        near the data, a pair far beyond the residuals' spread is a mismatch (neighbouring
+        facades a few decimetres apart). With ``prior_variance`` (the first association of a
+        stage that frees the trajectory) each pair may also be as far apart as the navigation
+        errors of its two runs allow at its times (``nav_gate_k`` sigma): decimetres where GNSS
+        was weak, a few centimetres elsewhere.
+        """
         t0 = time.perf_counter()
         patches = [extract_patches(georeference_run(r, est), r.t, self.cfg.patches, i)
                    for i, r in enumerate(self.p.runs)]
         t1 = time.perf_counter()
-        corr = match_patches(patches, self.cfg.matching, allowed=self.p.run_pairs)
+        corr = match_patches(patches, self.cfg.matching, allowed=self.p.run_pairs, thin=False)
+        if gate_m is not None:
+            limit = np.full(len(corr), gate_m)
+            if prior_variance is not None:
+                limit = np.maximum(limit, self.cfg.solver.nav_gate_k
+                                   * self.navigation_spread(patches, corr, prior_variance))
+            corr = corr.subset(np.abs(corr.residual) <= limit)
+        most = self.cfg.matching.max_correspondences
+        if not self.trajectory_free and self.stages()[-1] != "boresight":
+            most = min(most, self.cfg.solver.first_stage_correspondences)
+        corr = corr.thinned(most)
         self.timings["patches"] += t1 - t0
         self.timings["matching"] += time.perf_counter() - t1
         return patches, corr
+
+    def navigation_spread(self, patches: list[Patches], corr: Correspondences,
+                          prior_variance: Array) -> Array:
+        """(M,) std of each pair's residual from the navigation prior's position sigmas alone."""
+        var = np.zeros(len(corr))
+        n = corr.normal
+        for run_col, patch_col in ((corr.run_a, corr.patch_a), (corr.run_b, corr.patch_b)):
+            for r in np.unique(run_col):
+                sel = run_col == r
+                run = self.p.runs[r]
+                pt = patches[r]
+                t = 0.5 * (pt.t_min + pt.t_max)[patch_col[sel]]
+                k = np.clip(np.searchsorted(run.node_times, t), 0, len(run.node_times) - 1)
+                cov = self.p.node_priors[run.group].covariance[k, 3:, 3:]  # ENU, m^2
+                scale = prior_variance[run.group][[2, 2, 3]]
+                var[sel] += np.einsum("mi,mij,mj->m", n[sel] * scale, cov, n[sel])
+        return np.sqrt(var)
 
     def pair_sums(self, patches: list[Patches], corr: Correspondences) -> PairSums:
         """Gather every correspondence's points (both patches) and form the factor sums."""
@@ -281,7 +410,7 @@ class Adjustment:
                          join(coef, np.float64), join(factor, np.int64), corr.normal)
 
     def factor_keys(self, data: PairFactorData, est: Estimate) -> FactorKeys:
-        if self.p.estimate_trajectory:
+        if self.trajectory_free:
             node_keys, node_values = [node_key(int(g)) for g in data.nodes], None
         else:
             node_keys, node_values = None, np.concatenate(est.nodes)[data.nodes]
@@ -295,16 +424,26 @@ class Adjustment:
             lever_values=est.lever_arm[scanners].copy(),
         )
 
-    def base_sigmas(self, patches: list[Patches], corr: Correspondences) -> Array:
-        """A-priori sigma of each observation: patch-fit noise of both centroids and a floor."""
+    def patch_noise(self, patches: list[Patches], corr: Correspondences) -> Array:
+        """(M,) std of each observation from the patch fits alone.
+
+        The residual is a difference of two means of at most ``sample_points`` points each, so
+        each patch contributes rms^2 / min(count, sample_points).
+        """
+        rms = np.concatenate([p.rms for p in patches])
+        used = np.minimum(np.concatenate([p.count for p in patches]),
+                          self.cfg.patches.sample_points)
+        offset = np.cumsum([0] + [len(p) for p in patches])
         fit = np.zeros(len(corr))
         for run_col, patch_col in ((corr.run_a, corr.patch_a), (corr.run_b, corr.patch_b)):
-            rms = np.concatenate([patches[r].rms for r in range(len(patches))])
-            count = np.concatenate([patches[r].count for r in range(len(patches))])
-            offset = np.cumsum([0] + [len(p) for p in patches])
             g = offset[run_col] + patch_col
-            fit += rms[g] ** 2 / count[g]
-        return np.sqrt(fit + self.cfg.solver.observation_sigma_floor_m ** 2)
+            fit += rms[g] ** 2 / used[g]
+        return np.sqrt(fit)
+
+    def base_sigmas(self, patches: list[Patches], corr: Correspondences) -> Array:
+        """A-priori sigma of each observation: patch-fit noise of both centroids and a floor."""
+        return np.sqrt(self.patch_noise(patches, corr) ** 2
+                       + self.cfg.solver.observation_sigma_floor_m ** 2)
 
     def noise(self, sigma: float) -> gtsam.noiseModel.Base:
         base = gtsam.noiseModel.Isotropic.Sigma(1, sigma)
@@ -317,14 +456,16 @@ class Adjustment:
         return gtsam.noiseModel.Robust.Create(m, base)
 
     def observation_factors(self, sums: PairSums, sigmas: Array, est: Estimate
-                            ) -> gtsam.NonlinearFactorGraph:
-        graph = gtsam.NonlinearFactorGraph()
+                            ) -> list[gtsam.CustomFactor]:
+        """One factor per correspondence, in the correspondences' order."""
+        factors = []
         for c, sigma in enumerate(sigmas):
             data = sums.factor(c)
             keys = self.factor_keys(data, est)
-            if keys.ordered():
-                graph.add(make_custom_factor(data, keys, self.noise(float(sigma))))
-        return graph
+            if not keys.ordered():
+                raise SolverError("a correspondence without unknowns: nothing to estimate")
+            factors.append(make_custom_factor(data, keys, self.noise(float(sigma))))
+        return factors
 
     def residuals(self, sums: PairSums, est: Estimate) -> Array:
         return sums.residuals(np.concatenate(est.nodes), est.boresight_rpy, est.lever_arm)
@@ -337,27 +478,58 @@ class Adjustment:
         return info
 
     # -------------------------------------------------------------------------------- solve
+    def stages(self) -> list[str]:
+        """The stages of this solve: boresight (trajectory held), joint, strip."""
+        estimates_mounting = any(s.estimate_boresight or s.estimate_lever_arm
+                                 for s in self.p.scanners)
+        if not self.p.estimate_trajectory:
+            return ["boresight"]
+        if not estimates_mounting:
+            return ["strip"]
+        return ["boresight", "joint"] if self.cfg.solver.coarse_to_fine else ["joint"]
+
     def solve(self) -> Solution:
         cfg = self.cfg.solver
-        est = self.initial_estimate()
         if not any(s.estimate_boresight or s.estimate_lever_arm for s in self.p.scanners) \
                 and not self.p.estimate_trajectory:
             raise SolverError("nothing to estimate: every boresight is held and the trajectory too")
-        priors = self.prior_factors()
-        order, blocks = self.ordering()
-        variance_factor = 1.0
-        isam: gtsam.ISAM2 | None = None
-        obs_indices: list[int] = []
-        history: list[IterationRecord] = []
-        residuals_before = np.zeros(0)
-        prev_rms = np.inf
-        sigma0 = 1.0
-        info_priors = self.information(priors, self.values_of(est), order)
         start = time.perf_counter()
-        for it in range(cfg.max_iterations):
+        state = _SolveState(est=self.initial_estimate(), obs_variance=1.0,
+                            prior_variance=np.ones((len(self.node_times), 4)))
+        stages = self.stages()
+        for stage in stages:
+            self.trajectory_free = stage != "boresight"
+            self._run_stage(stage, state, budget=cfg.max_iterations if stage == stages[-1]
+                            else cfg.first_stage_iterations)
+        self._polish(state, self.ordering()[0])
+        self.timings["total"] = time.perf_counter() - start
+        return self._solution(state)
+
+    def _run_stage(self, stage: str, state: _SolveState, budget: int) -> None:
+        """Associate, solve, re-estimate the variance components, until all of them settle."""
+        cfg = self.cfg.solver
+        order, _ = self.ordering()
+        # The first association of a stage starts from scratch. When the stage frees the
+        # trajectory, a pair may be as far apart as the navigation errors of its runs allow
+        # (the spread the previous stage ended with is the navigation's, not the noise's); the
+        # observations' weight starts again from the a-priori sigmas.
+        gate = state.gate
+        if self.trajectory_free:
+            gate = cfg.outlier_gate_min_m if gate is not None else None
+            state.obs_variance = 1.0
+        prev_rms = np.inf
+        prev_log_var: Array | None = None
+        prev_rpy = state.est.boresight_rpy.copy()
+        first_stage = stage != self.stages()[-1]
+        state.converged = False
+        for it in range(budget):
             t_it = time.perf_counter()
-            self.progress(f"iteration {it + 1}: patches and correspondences", it / cfg.max_iterations)
-            patches, corr = self.associate(est)
+            n = len(state.history) + 1
+            self.progress(f"iteration {n} ({stage}): patches and correspondences",
+                          min(n / (cfg.max_iterations + cfg.first_stage_iterations), 1.0))
+            patches, corr = self.associate(
+                state.est, gate, state.prior_variance if self.trajectory_free and it == 0
+                else None)
             if len(corr) < 10:
                 raise SolverError(
                     f"only {len(corr)} patch correspondences between the runs: the runs do not "
@@ -366,80 +538,275 @@ class Adjustment:
             t0 = time.perf_counter()
             data = self.pair_sums(patches, corr)
             base = self.base_sigmas(patches, corr)
-            sigmas = base * np.sqrt(variance_factor)
-            if it == 0:
-                residuals_before = self.residuals(data, est)
-            obs = self.observation_factors(data, sigmas, est)
+            sigmas = base * np.sqrt(state.obs_variance)
+            if state.residuals_before is None:
+                state.residuals_before = self.residuals(data, state.est)
+            factors = self.observation_factors(data, sigmas, state.est)
+            obs = self._graph(factors)
+            priors = self.prior_factors(state.prior_variance)
             self.timings["factors"] += time.perf_counter() - t0
 
             t0 = time.perf_counter()
-            self.progress(f"iteration {it + 1}: solving {len(corr)} observations",
-                          (it + 0.5) / cfg.max_iterations)
-            if cfg.optimizer == "isam2":
-                if isam is None:
-                    params = gtsam.ISAM2Params()
-                    params.setRelinearizeThreshold(1e-6)  # rad and m: 6e-5 deg, 1 micrometre
-                    params.relinearizeSkip = 1
-                    # Solve the whole delta at every update: the default wildfire threshold
-                    # (1e-3) leaves updates of a few millimetres to later calls.
-                    gauss_newton = gtsam.ISAM2GaussNewtonParams()
-                    gauss_newton.setWildfireThreshold(0.0)
-                    params.setOptimizationParams(gauss_newton)
-                    isam = gtsam.ISAM2(params)
-                    graph = gtsam.NonlinearFactorGraph()
-                    graph.push_back(priors)
-                    n_prior = graph.size()
-                    graph.push_back(obs)
-                    result = isam.update(graph, self.values_of(est))
-                    obs_indices = list(result.getNewFactorsIndices())[n_prior:]
-                else:
-                    result = isam.update(obs, gtsam.Values(), obs_indices)
-                    obs_indices = list(result.getNewFactorsIndices())
-                values = isam.calculateEstimate()
-                # One relinearisation per outer iteration; the next re-association carries on
-                # from here, and the last iteration is polished below.
-                values = self._relinearise(isam, values, order, max_updates=1)
-            else:
-                values = gtsam.LevenbergMarquardtOptimizer(
-                    self._graph(priors, obs), self.values_of(est), self._lm_params()).optimize()
-            est = self.estimate_of(values, est)
+            self.progress(f"iteration {n} ({stage}): solving {len(corr)} observations",
+                          min((n + 0.5) / (cfg.max_iterations + cfg.first_stage_iterations), 1.0))
+            start = state.est
+            values = self._optimise(self._graph(priors, obs), start, order)
+            est = self.estimate_of(values, start)
+            res = self.residuals(data, est)
+            spread = robust_std(res)
+            inliers = np.abs(res) <= max(cfg.outlier_gate_k * spread, cfg.outlier_gate_min_m)
+            if it == 0 and not inliers.all():
+                # The first association of a stage admits mismatches (its gate is wide): solve
+                # once more without the pairs the first solution leaves far out.
+                obs = self._graph(factors, mask=inliers)
+                values = self._optimise(self._graph(priors, obs), start, order)
+                est = self.estimate_of(values, start)
+                res = self.residuals(data, est)
+                spread = robust_std(res[inliers])
+                inliers &= np.abs(res) <= max(cfg.outlier_gate_k * spread,
+                                              cfg.outlier_gate_min_m)
+            state.est = est
             solve_s = time.perf_counter() - t0
             self.timings["solve"] += solve_s
 
-            # Variance component of the observations (Foerstner): s^2 <- s^2 v'Pv / r_obs.
             t0 = time.perf_counter()
-            res = self.residuals(data, est)
-            info_full, cov = self._covariance(priors, obs, values, order)
-            info_obs = info_full - info_priors  # the priors are linear: their information is fixed
-            redundancy = len(res) - float(np.sum(info_obs * cov))
-            omega = float(np.sum((res / sigmas) ** 2))
-            sigma0 = float(np.sqrt(omega / max(redundancy, 1.0)))
-            if cfg.estimate_variance:
-                variance_factor *= sigma0 ** 2
+            sigma0 = self._estimate_variances(data, sigmas, inliers, priors,
+                                              self._graph(factors, mask=inliers), values, order,
+                                              state)
+            # Settled: the observations' component and each prior component's median over the
+            # runs (a single run's component has few degrees of freedom and wanders with the
+            # re-association).
+            log_var = np.log(np.r_[state.obs_variance,
+                                   np.median(state.prior_variance, axis=0)])
             self.timings["covariance"] += time.perf_counter() - t0
 
-            rms = float(np.sqrt(np.mean(res ** 2)))
-            record = IterationRecord(it + 1, rms, len(corr), sigma0, est.boresight_rpy.copy(),
-                                     time.perf_counter() - t_it, solve_s)
-            history.append(record)
+            rms = float(np.sqrt(np.mean(res[inliers] ** 2)))
+            record = IterationRecord(
+                n, rms, len(corr), sigma0, state.est.boresight_rpy.copy(),
+                time.perf_counter() - t_it, solve_s, stage=stage, robust_std_m=spread,
+                gate_m=gate if gate is not None else self.cfg.matching.max_normal_distance_m,
+                n_outliers=int((~inliers).sum()), observation_variance=state.obs_variance,
+                prior_variance=state.prior_variance.copy() if self.trajectory_free else None)
+            state.history.append(record)
+            state.last = _Last(patches, corr, data, sigmas, res, inliers, priors, obs, values,
+                               base)
             if self.on_iteration is not None:
                 self.on_iteration(record, corr, patches)
-            converged = abs(prev_rms - rms) < cfg.min_change_m and (
-                not cfg.estimate_variance or abs(sigma0 - 1.0) < 0.05)
-            prev_rms = rms
-            if converged:
-                break
+            if first_stage:
+                # The first stage only has to bring the boresight near the optimum: the next
+                # one re-associates from scratch and re-estimates the variance components.
+                moved = float(np.max(np.abs(state.est.boresight_rpy - prev_rpy)))
+                if moved < np.radians(cfg.first_stage_tolerance_deg) \
+                        or abs(prev_rms - rms) < cfg.min_change_m:
+                    state.converged = True
+                    break
+            else:
+                settled = (prev_log_var is not None and float(
+                    np.max(np.abs(log_var - prev_log_var))) < cfg.variance_tolerance)
+                if abs(prev_rms - rms) < cfg.min_change_m \
+                        and (settled or not cfg.estimate_variance):
+                    state.converged = True
+                    break
+            prev_rms, prev_log_var = rms, log_var
+            prev_rpy = state.est.boresight_rpy.copy()
+            gate = state.gate = max(cfg.outlier_gate_k * spread, cfg.outlier_gate_min_m)
+        if not state.converged and not first_stage:
+            state.warnings.append(
+                f"{stage} stage: not converged in {budget} iterations (RMS change or variance "
+                "components still moving); raise [solver] max_iterations")
 
-        if isam is not None:  # converge the last linearisation fully before reporting
-            t0 = time.perf_counter()
-            values = self._relinearise(isam, values, order, max_updates=5)
-            est = self.estimate_of(values, est)
+    def _optimise(self, graph: gtsam.NonlinearFactorGraph, est: Estimate, order: gtsam.Ordering,
+                  polish: bool = False) -> gtsam.Values:
+        """One iteration's solution: iSAM2 (one relinearisation) or batch LM."""
+        if self.cfg.solver.optimizer == "lm":
+            return gtsam.LevenbergMarquardtOptimizer(graph, self.values_of(est),
+                                                     self._lm_params()).optimize()
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(1e-6)  # rad and m: 6e-5 deg, 1 micrometre
+        params.relinearizeSkip = 1
+        # Solve the whole delta at every update: the default wildfire threshold (1e-3) leaves
+        # updates of a few millimetres to later calls.
+        gauss_newton = gtsam.ISAM2GaussNewtonParams()
+        gauss_newton.setWildfireThreshold(0.0)
+        params.setOptimizationParams(gauss_newton)
+        isam = gtsam.ISAM2(params)
+        isam.update(graph, self.values_of(est))
+        values = isam.calculateEstimate()
+        return self._relinearise(isam, values, order, max_updates=5 if polish else 1)
+
+    def _polish(self, state: _SolveState, order: gtsam.Ordering) -> None:
+        """The final solve: the last correspondences less their outliers, weighted with the
+        final variance components, converged fully (the covariance is taken there)."""
+        last = state.last
+        t0 = time.perf_counter()
+        last.sigmas = last.base * np.sqrt(state.obs_variance)
+        last.priors = self.prior_factors(state.prior_variance)
+        last.obs = self._graph(self.observation_factors(last.data, last.sigmas, state.est),
+                               mask=last.inliers)
+        values = self._optimise(self._graph(last.priors, last.obs), state.est, order, polish=True)
+        state.est = self.estimate_of(values, state.est)
+        last.values = values
+        last.residuals = self.residuals(last.data, state.est)
+        self.timings["solve"] += time.perf_counter() - t0
+
+    def _estimate_variances(self, data: PairSums, sigmas: Array, inliers: NDArray[np.bool_],
+                            priors: gtsam.NonlinearFactorGraph,
+                            obs: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                            order: gtsam.Ordering, state: _SolveState) -> float:
+        """Variance components by Foerstner's iteration on the problem linearised at ``values``.
+
+        Groups: the observations (inliers), and per node group and component the navigation
+        prior's chain rows. Each step solves the linear system with the current components and
+        sets every component to v'Pv / r of its group (r = n - tr(N_c Q)), until they settle;
+        a component whose redundancy is below 2 (the data do not see it) keeps its value.
+        The linear system is exact for the priors and first-order for the observations, so the
+        components converge within the outer iteration instead of oscillating with it.
+        Returns sigma0 of the observations at the weights the iteration was solved with.
+        """
+        cfg = self.cfg.solver
+        x0 = self._vector(state.est)
+        N_m, eta_m = self._mount_prior_system(values, len(x0))
+        rows = self.prior_rows() if self.trajectory_free else []
+        A = [self._dense_rows(r, len(x0)) for r in rows]  # (L, P) per node group
+        comp = [r.component for r in rows]
+        # The observations' system: the whole graph's (every variable in it) less the priors',
+        # which are linear and known exactly.
+        N_obs, eta_obs = self._graph(priors, obs).linearize(values).hessian(order)
+        N_obs, eta_obs = N_obs - N_m, eta_obs - eta_m
+        for g, Ag in enumerate(A):
+            w = 1.0 / state.prior_variance[g][comp[g]]
+            N_obs -= (Ag.T * w) @ Ag
+            eta_obs += (Ag.T * w) @ (Ag @ x0)
+        f_obs = 1.0
+        prior = state.prior_variance.copy()
+        n_obs = float(inliers.sum())
+        share = inliers.mean()
+        lo, hi = cfg.prior_scale_bounds
+        sigma0 = 1.0
+        for step in range(cfg.variance_iterations):
+            N = N_obs / f_obs + N_m
+            rhs = eta_obs / f_obs + eta_m
+            for g, Ag in enumerate(A):
+                w = 1.0 / prior[g][comp[g]]
+                N = N + (Ag.T * w) @ Ag
+                rhs = rhs - (Ag.T * w) @ (Ag @ x0)
+            Q = np.linalg.inv(N)
+            delta = Q @ rhs
+            est = self._from_vector(x0 + delta, state.est)
             res = self.residuals(data, est)
-            self.timings["solve"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            info_full, cov = self._covariance(priors, obs, values, order)
-            self.timings["covariance"] += time.perf_counter() - t0
+            omega = float(np.sum((res[inliers] / sigmas[inliers]) ** 2)) / f_obs
+            r_obs = n_obs - float(np.sum(N_obs * Q)) / f_obs * share
+            ratio_obs = omega / max(r_obs, 1.0)
+            if step == 0:
+                sigma0 = float(np.sqrt(ratio_obs))
+            new_prior = prior.copy()
+            if cfg.estimate_prior_variance and A:
+                new_prior = self._prior_components(A, comp, x0 + delta, Q, prior)
+            new_f = f_obs * ratio_obs if cfg.estimate_variance else 1.0
+            change = max(abs(np.log(new_f / f_obs)),
+                         float(np.max(np.abs(np.log(new_prior / prior)))) if prior.size else 0.0)
+            f_obs, prior = new_f, new_prior
+            if change < 1e-2:
+                break
+        state.obs_variance = float(np.clip(state.obs_variance * f_obs, 1e-6, 1e4))
+        state.prior_variance = prior
+        return sigma0
 
+    def _prior_components(self, A: list[Array], comp: list[NDArray[np.int64]], x: Array,
+                          Q: Array, prior: Array) -> Array:
+        """One Foerstner step for the navigation prior's components (G, 4).
+
+        Per run and component s^2 = v'Pv / r; a run has only a few dozen nodes, so its own
+        estimate is shrunk towards the pooled one of all runs (``prior_pooling_dof`` pseudo
+        degrees of freedom), and a component the data do not see in a run (redundancy below 2:
+        e.g. the height of a run that saw only vertical facades) takes the pooled value: the
+        scale the same navigation shows where it is seen, not the smrmsg's word.
+        """
+        G = len(A)
+        omega, red = np.zeros((G, 4)), np.zeros((G, 4))
+        for g, Ag in enumerate(A):
+            e2 = (Ag @ x) ** 2
+            q = np.sum((Ag @ Q) * Ag, axis=1)  # a^T Q a per unit row
+            w = 1.0 / prior[g][comp[g]]
+            np.add.at(omega[g], comp[g], e2 * w)
+            np.add.at(red[g], comp[g], 1.0 - q * w)
+        seen = red >= 2.0
+        # each run's own estimate, log domain; the pooled one: their redundancy-weighted mean
+        own = np.log(np.maximum(prior * omega / np.maximum(red, 1e-9), 1e-12))
+        weight = np.where(seen, red, 0.0)
+        total = weight.sum(axis=0)
+        pooled = np.where(total > 0, np.sum(weight * np.where(seen, own, 0.0), axis=0)
+                          / np.maximum(total, 1e-9), np.log(prior).mean(axis=0))
+        k = self.cfg.solver.prior_pooling_dof
+        shrunk = np.where(seen, (weight * own + k * pooled) / (weight + k), pooled)
+        lo, hi = self.cfg.solver.prior_scale_bounds
+        out = np.clip(np.exp(shrunk), lo**2, hi**2)
+        if not self.cfg.solver.estimate_attitude_prior_variance:
+            # A constant attitude correction of a run rotates its points about the IMU as the
+            # boresight does (up to the lever arm): the data cannot tell the two apart, so the
+            # attitude accuracy stays the smrmsg's, and the boresight rests on it.
+            out[:, :2] = prior[:, :2]
+        return out
+
+    def _mount_prior_system(self, values: gtsam.Values, n_cols: int) -> tuple[Array, Array]:
+        """Information and right-hand side of the weak mounting priors, full-size."""
+        N, eta = np.zeros((n_cols, n_cols)), np.zeros(n_cols)
+        mount = self.prior_factors(chain=False)
+        _, blocks = self.ordering()
+        mounted = [b for b in blocks if b[0] != "node"]
+        if not mounted:
+            return N, eta
+        sub = gtsam.Ordering()
+        for kind, index, _, _ in mounted:
+            sub.push_back(rpy_key(index) if kind == "rpy" else lever_key(index))
+        N_sub, eta_sub = mount.linearize(values).hessian(sub)
+        cols = np.concatenate([np.arange(c, c + d) for _, _, c, d in mounted])
+        N[np.ix_(cols, cols)] = N_sub
+        eta[cols] = eta_sub
+        return N, eta
+
+    def _vector(self, est: Estimate) -> Array:
+        """The unknowns of the current stage as one vector in the ordering's column order."""
+        parts = [np.concatenate(est.nodes).ravel()] if self.trajectory_free else []
+        for s, sc in enumerate(self.p.scanners):
+            if sc.estimate_boresight:
+                parts.append(est.boresight_rpy[s])
+            if sc.estimate_lever_arm:
+                parts.append(est.lever_arm[s])
+        return np.concatenate(parts)
+
+    def _from_vector(self, x: Array, previous: Estimate) -> Estimate:
+        est = previous.copy()
+        col = 0
+        if self.trajectory_free:
+            for nodes in est.nodes:
+                nodes[:] = x[col:col + nodes.size].reshape(nodes.shape)
+                col += nodes.size
+        for s, sc in enumerate(self.p.scanners):
+            if sc.estimate_boresight:
+                est.boresight_rpy[s] = x[col:col + 3]
+                col += 3
+            if sc.estimate_lever_arm:
+                est.lever_arm[s] = x[col:col + 3]
+                col += 3
+        return est
+
+    @staticmethod
+    def _dense_rows(rows: PriorRows, n_cols: int) -> Array:
+        """The chain rows as a dense (L, P) matrix (both nodes of the first row are one)."""
+        A = np.zeros((len(rows.nodes), n_cols))
+        cols = rows.columns()
+        np.add.at(A, (np.arange(len(cols))[:, None], cols), rows.coef)
+        return A
+
+    def _solution(self, state: _SolveState) -> Solution:
+        last = state.last
+        order, blocks = self.ordering()
+        t0 = time.perf_counter()
+        info_full, cov = self._covariance(last.priors, last.obs, last.values, order)
+        self.timings["covariance"] += time.perf_counter() - t0
+        # Sigmas of the observations as estimated, the prior components as estimated: the
+        # covariance is the a-posteriori one of the final weights.
         bore_cov, bore_cond, lever_cov = [], [], []
         for s, sc in enumerate(self.p.scanners):
             blk = [b for b in blocks if b[0] == "rpy" and b[1] == s]
@@ -455,20 +822,36 @@ class Adjustment:
         node_sigma = []
         diag = np.sqrt(np.diag(cov))
         for g, times in enumerate(self.node_times):
-            if self.p.estimate_trajectory:
+            if self.trajectory_free:
                 c0 = int(self.node_offset[g]) * 6
                 node_sigma.append(diag[c0:c0 + 6 * len(times)].reshape(-1, 6))
             else:
                 node_sigma.append(np.zeros((len(times), 6)))
-        self.timings["total"] = time.perf_counter() - start
+        res = last.residuals
+        predicted = float(np.sqrt(np.mean(self.patch_noise(last.patches, last.corr)[last.inliers]
+                                          ** 2)))
+        rms_inliers = float(np.sqrt(np.mean(res[last.inliers] ** 2)))
+        warnings = list(state.warnings)
+        ratio = self.cfg.solver.residual_warning_ratio
+        if rms_inliers > ratio * predicted:
+            warnings.append(
+                f"the residual std {1000 * rms_inliers:.1f} mm is {rms_inliers / predicted:.1f}x "
+                f"what the patch noise predicts ({1000 * predicted:.1f} mm): unmodelled errors "
+                "(scanner, timing, moving objects) or a wrong fixed point; check the "
+                "cross-section in the recording")
         return Solution(
-            estimate=est, boresight_cov=bore_cov, boresight_cond_sigma=bore_cond,
-            lever_cov=lever_cov, node_sigma=node_sigma, residuals_before=residuals_before,
-            residuals_after=res, residuals_final_at_start=self.residuals(
-                data, self.initial_estimate()), correspondences=corr, patches=patches,
-            variance_factor=variance_factor, sigma0=sigma0, observation_sigma=sigmas,
-            history=history, timings=dict(self.timings), iterations=len(history),
-            graph=self._graph(priors, obs), initial_values=self.values_of(self.initial_estimate()),
+            estimate=state.est, boresight_cov=bore_cov, boresight_cond_sigma=bore_cond,
+            lever_cov=lever_cov, node_sigma=node_sigma,
+            residuals_before=state.residuals_before, residuals_after=res,
+            residuals_final_at_start=self.residuals(last.data, self.initial_estimate()),
+            correspondences=last.corr, patches=last.patches,
+            variance_factor=state.obs_variance, sigma0=state.history[-1].sigma0,
+            observation_sigma=last.sigmas, history=state.history, timings=dict(self.timings),
+            iterations=len(state.history), graph=self._graph(last.priors, last.obs),
+            initial_values=self.values_of(self.initial_estimate()),
+            prior_variance=state.prior_variance if self.trajectory_free else None,
+            predicted_std_m=predicted, inliers=last.inliers, converged=state.converged,
+            warnings=warnings,
         )
 
     def _relinearise(self, isam: gtsam.ISAM2, values: gtsam.Values, order: gtsam.Ordering,
@@ -490,10 +873,17 @@ class Adjustment:
         return info, np.linalg.inv(info)
 
     @staticmethod
-    def _graph(*parts: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
+    def _graph(*parts: gtsam.NonlinearFactorGraph | list[gtsam.NonlinearFactor],
+               mask: NDArray[np.bool_] | None = None) -> gtsam.NonlinearFactorGraph:
+        """One graph of graphs and lists of factors (of a list, those where ``mask`` is set)."""
         graph = gtsam.NonlinearFactorGraph()
         for part in parts:
-            graph.push_back(part)
+            if isinstance(part, list):
+                for i, factor in enumerate(part):
+                    if mask is None or mask[i]:
+                        graph.add(factor)
+            else:
+                graph.push_back(part)
         return graph
 
     def batch_estimate(self, sol: Solution) -> Estimate:
@@ -518,3 +908,34 @@ class Adjustment:
     def _max_change(a: gtsam.Values, b: gtsam.Values, order: gtsam.Ordering) -> float:
         return max(float(np.max(np.abs(a.atVector(order.at(i)) - b.atVector(order.at(i)))))
                    for i in range(order.size()))
+
+
+@dataclass
+class _Last:
+    """What the last iteration built, for the report and the covariance."""
+
+    patches: list[Patches]
+    corr: Correspondences
+    data: PairSums
+    sigmas: Array
+    residuals: Array
+    inliers: NDArray[np.bool_]
+    priors: gtsam.NonlinearFactorGraph
+    obs: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    base: Array
+
+
+@dataclass
+class _SolveState:
+    """What carries over from iteration to iteration and from stage to stage."""
+
+    est: Estimate
+    obs_variance: float
+    prior_variance: Array  # (G, 4)
+    history: list[IterationRecord] = field(default_factory=list)
+    residuals_before: Array | None = None
+    last: _Last | None = None
+    converged: bool = False
+    gate: float | None = None  # the residual gate the last stage ended with, m
+    warnings: list[str] = field(default_factory=list)

@@ -35,9 +35,30 @@ class Correspondences:
     patch_b: NDArray[np.int64]
     normal: Array
     residual: Array
+    priority: NDArray[np.uint64] | None = None  # (M,) a hash of the pair's cells and runs
 
     def __len__(self) -> int:
         return len(self.run_a)
+
+    def subset(self, keep: NDArray[np.bool_] | NDArray[np.int64]) -> Correspondences:
+        """The correspondences selected by a mask or index array."""
+        return Correspondences(self.run_a[keep], self.patch_a[keep], self.run_b[keep],
+                               self.patch_b[keep], self.normal[keep], self.residual[keep],
+                               None if self.priority is None else self.priority[keep])
+
+    def thinned(self, most: int, rng_seed: int = 0) -> Correspondences:
+        """At most ``most`` of them, in their original order.
+
+        The ``most`` of lowest priority (a hash of the pair's cells): the same pieces of surface
+        from one re-association to the next, so the thinning adds no noise of its own to the
+        iterations. Without priorities, a uniform random subset.
+        """
+        if len(self) <= most:
+            return self
+        if self.priority is not None:
+            return self.subset(np.sort(np.argpartition(self.priority, most - 1)[:most]))
+        return self.subset(np.sort(np.random.default_rng(rng_seed).choice(
+            len(self), most, replace=False)))
 
 
 def symmetric_distance(c_a: Array, n_a: Array, c_b: Array, n_b: Array) -> Array:
@@ -50,7 +71,7 @@ def symmetric_distance(c_a: Array, n_a: Array, c_b: Array, n_b: Array) -> Array:
 
 def match_patches(patches: list[Patches], cfg: MatchingConfig, *,
                   allowed: NDArray[np.bool_] | None = None,
-                  rng_seed: int = 0) -> Correspondences:
+                  rng_seed: int = 0, thin: bool = True) -> Correspondences:
     """All acceptable pairs of patches of different runs in the same cell, thinned evenly.
 
     Parameters
@@ -106,14 +127,21 @@ def match_patches(patches: list[Patches], cfg: MatchingConfig, *,
         & (np.abs(residual) <= cfg.max_normal_distance_m)
     )
     ia, ib, residual = ia[keep], ib[keep], residual[keep]
-    if len(ia) > cfg.max_correspondences:
-        pick = np.sort(np.random.default_rng(rng_seed).choice(
-            len(ia), cfg.max_correspondences, replace=False))
-        ia, ib, residual = ia[pick], ib[pick], residual[pick]
     sign = np.sign(np.sum(normal[ia] * normal[ib], axis=1))
     sign[sign == 0] = 1.0
     mean_normal = 0.5 * (normal[ia] + normal[ib] * sign[:, None])
-    return Correspondences(run[ia], local[ia], run[ib], local[ib], mean_normal, residual)
+    corr = Correspondences(run[ia], local[ia], run[ib], local[ib], mean_normal, residual,
+                           _mix(key[ia].astype(np.uint64) ^ _mix(
+                               key[ib].astype(np.uint64) ^ _mix(run[ia] * 1024 + run[ib]))))
+    return corr.thinned(cfg.max_correspondences, rng_seed) if thin else corr
+
+
+def _mix(x: NDArray[np.int64]) -> NDArray[np.uint64]:
+    """The splitmix64 finaliser: well-spread 64-bit hashes of integers, vectorised."""
+    z = x.astype(np.uint64) + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
 
 
 def _empty() -> Correspondences:
