@@ -34,6 +34,7 @@ from graphcal.result import (
     AngleObservability,
     CalibrationResult,
     IterationStats,
+    NoiseModel,
     RunCorrection,
     ScannerResult,
 )
@@ -174,8 +175,13 @@ def node_priors(local: LocalTrajectory, accuracy: TrajectoryAccuracy | None, nod
     _, R = local.interpolate(np.clip(node_times, local.time[0], local.time[-1]), source="nodes")
     cov = np.zeros((len(node_times), 6, 6))
     cov[:, :3, :3] = np.einsum("nij,nj,nkj->nik", R, att**2, R)
-    cov[:, 3, 3], cov[:, 4, 4], cov[:, 5, 5] = pos[:, 1] ** 2, pos[:, 0] ** 2, pos[:, 2] ** 2
-    return NodePrior(cov)
+    sigma_enu = pos[:, [1, 0, 2]]
+    cov[:, 3:, 3:] = np.einsum("nj,jk->njk", sigma_enu**2, np.eye(3))
+    # Whitened channels roll, pitch, heading (body axes) and east, north, up: W cov W^T = I.
+    whitening = np.zeros_like(cov)
+    whitening[:, :3, :3] = np.swapaxes(R, 1, 2) / att[:, :, None]
+    whitening[:, 3:, 3:] = np.einsum("nj,jk->njk", 1.0 / sigma_enu, np.eye(3))
+    return NodePrior(cov, whitening)
 
 
 def node_groups(spans: list[tuple[float, float]]) -> tuple[list[int], list[tuple[float, float]]]:
@@ -303,13 +309,26 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float) -
         for o in obs:
             if o.verdict != "determined":
                 warnings.append(f"{sc.name} {o.angle}: {o.verdict} ({o.note})")
+    warnings.extend(sol.warnings)
     if mode == "boresight-only":
         warnings.append("boresight-only: the trajectory is held as given, so the sigmas ignore "
                         "the navigation errors and are far too optimistic")
     history = [IterationStats(h.iteration, h.rms_m, h.n_correspondences,
                               {sc.name: np.degrees(h.boresight_rpy[s]).tolist()
-                               for s, sc in enumerate(problem.scanners)}, h.sigma0, h.runtime_s)
+                               for s, sc in enumerate(problem.scanners)}, h.sigma0, h.runtime_s,
+                              h.stage, h.gate_m, h.n_outliers,
+                              None if h.prior_variance is None else
+                              np.sqrt(np.median(h.prior_variance, axis=0)).tolist())
                for h in sol.history]
+    prior_scale = None
+    if sol.prior_variance is not None:
+        group_runs: dict[int, list[str]] = {}
+        for r in problem.runs:
+            group_runs.setdefault(r.group, []).append(r.name)
+        prior_scale = {"+".join(names): np.sqrt(sol.prior_variance[g]).tolist()
+                       for g, names in sorted(group_runs.items())}
+    noise_model = NoiseModel(sol.variance_factor, prior_scale, sol.predicted_std_m,
+                             sol.converged)
     corrections = [RunCorrection(r.name, r.node_times, sol.estimate.nodes[r.group][:, :3],
                                  sol.estimate.nodes[r.group][:, 3:]) for r in problem.runs]
     timings = dict(drive.timings)
@@ -335,7 +354,7 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float) -
         },
         residuals_before_m=sol.residuals_before, residuals_after_m=sol.residuals_after,
         normals=sol.correspondences.normal, history=history, corrections=corrections,
-        warnings=warnings,
+        warnings=warnings, noise_model=noise_model,
     )
 
 
@@ -394,9 +413,9 @@ def _calibrate_against_reference(project: Project, drive: Drive, mode: str, reco
 
     1. The reference scanner(s) alone, in ``mode``: their boresight and the trajectory
        corrections (the adjusted reference cloud).
-    2. Every other scanner's boresight against that cloud: trajectory and reference boresight
-       held at stage 1, correspondences between a calibrated scanner's run and any run other
-       than two reference runs.
+    2. Every other scanner's boresight against that cloud: the reference boresight held at
+       stage 1, the trajectory estimated again from stage 1's with every pair (the reference's
+       own pairs keep it where stage 1 put it).
     """
     cfg = project.config
     ref_runs = [i for i, r in enumerate(drive.runs) if cfg.scanner[r.scanner].reference]
@@ -407,11 +426,16 @@ def _calibrate_against_reference(project: Project, drive: Drive, mode: str, reco
     sol1 = Adjustment(stage1, progress=progress).solve()
     result1 = to_result(drive, stage1, sol1, time.perf_counter() - start)
 
-    stage2 = build_problem(drive, "boresight-only", boresight_deg, lever_arm)
-    stage2.estimate_trajectory = False
+    # Stage 2 frees the trajectory again (from stage 1's), with every pair, the reference's own
+    # too, so that the trajectory stays pinned by the reference while the other scanners'
+    # sigmas carry its uncertainty (held as known, they would be formal only).
+    stage2 = build_problem(drive, mode, boresight_deg, lever_arm)
+    stage2.run_pairs = None
     est = Adjustment(stage2).initial_estimate()
     for s, sc in enumerate(cfg.scanner):
         if sc.reference:
+            stage2.scanners[s].boresight_rpy = sol1.estimate.boresight_rpy[s].copy()
+            stage2.scanners[s].lever_arm = sol1.estimate.lever_arm[s].copy()
             est.boresight_rpy[s] = sol1.estimate.boresight_rpy[s]
             est.lever_arm[s] = sol1.estimate.lever_arm[s]
     t1 = np.concatenate(stage1.node_times)
@@ -419,18 +443,17 @@ def _calibrate_against_reference(project: Project, drive: Drive, mode: str, reco
     est.nodes = [np.stack([np.interp(times, t1, v1[:, k]) for k in range(6)], -1)
                  for times in stage2.node_times]
     stage2.initial = est
-    stage2.config.solver.mode = mode
     sol2 = Adjustment(stage2, progress=progress).solve()
     result = to_result(drive, stage2, sol2, time.perf_counter() - start)
     for s, sc in enumerate(cfg.scanner):
         if sc.reference:
             result.scanners[sc.name] = result1.scanners[sc.name]
-    result.warnings = [w for w in result.warnings if not w.startswith("boresight-only")]
     result.warnings.insert(0, "two stages: reference scanner(s) "
                            f"{[sc.name for sc in cfg.scanner if sc.reference]} calibrated with "
                            f"the trajectory ({result1.observations} observations), then the "
-                           "others against their adjusted cloud; their sigmas hold that "
-                           "trajectory as known, so they are formal only")
+                           "others with the trajectory again and the reference's boresight "
+                           "held; their sigmas carry the trajectory's uncertainty, not the "
+                           "reference boresight's")
     result.corrections = result1.corrections
     return Calibration(result, drive, stage2, sol2)
 

@@ -177,9 +177,21 @@ def result_json(result: CalibrationResult) -> dict[str, Any]:
                 "boresight_rpy_deg": {str(k): _floats(v) for k, v in h.boresight_rpy_deg.items()},
                 "sigma0": _f(h.sigma0),
                 "runtime_s": _f(h.runtime_s),
+                "stage": str(h.stage),
+                "gate_m": _f(h.gate_m),
+                "n_outliers": int(h.n_outliers),
+                "prior_scale": None if h.prior_scale is None else _floats(h.prior_scale),
             }
             for h in result.history
         ],
+        "noise_model": None if result.noise_model is None else {
+            "observation_variance_factor": _f(result.noise_model.observation_variance_factor),
+            "prior_components": ["tilt", "heading", "horizontal", "vertical"],
+            "prior_scale": None if result.noise_model.prior_scale is None else {
+                str(k): _floats(v) for k, v in result.noise_model.prior_scale.items()},
+            "predicted_residual_std_m": _f(result.noise_model.predicted_residual_std_m),
+            "converged": bool(result.noise_model.converged),
+        },
         "corrections": corrections,
         "warnings": [str(w) for w in result.warnings],
     }
@@ -433,14 +445,35 @@ def protocol_from_json(data: Mapping[str, Any]) -> str:
         rows = [
             (
                 _num(h.get("iteration"), "{:d}"),
+                str(h.get("stage", "")),
                 _num(_f(h.get("rms_m")), "{:.4f}"),
                 _num(h.get("n_correspondences"), "{:d}"),
+                _num(_f(h.get("gate_m")), "{:.3f}"),
+                _num(h.get("n_outliers"), "{:d}"),
                 _num(_f(h.get("sigma0")), "{:.3f}"),
+                " / ".join(f"{x:.2f}" for x in h["prior_scale"]) if h.get("prior_scale")
+                else "-",
                 _num(_f(h.get("runtime_s")), "{:.2f}"),
             )
             for h in history
         ]
-        lines += _table(("#", "RMS [m]", "Observations", "sigma0", "Time [s]"), rows, "rrrrr")
+        lines += _table(("#", "Stage", "RMS [m]", "Observations", "Gate [m]", "Outliers",
+                         "sigma0", "Prior scale t/h/hz/v", "Time [s]"), rows, "rlrrrrrrr")
+    noise = data.get("noise_model")
+    if isinstance(noise, dict):
+        lines += ["", "Noise model (variance components estimated from the data)"]
+        lines += _kv([
+            ("Observation variance factor", _num(_f(noise.get("observation_variance_factor")),
+                                                 "{:.4f}")),
+            ("Residual std the patch noise predicts [m]",
+             _num(_f(noise.get("predicted_residual_std_m")), "{:.4f}")),
+            ("Converged", str(noise.get("converged"))),
+        ])
+        scales = noise.get("prior_scale") or {}
+        if scales:
+            rows = [(str(k), *[_num(_f(x), "{:.2f}") for x in v]) for k, v in scales.items()]
+            lines += ["  Navigation prior: estimated sigma / smrmsg sigma per run"]
+            lines += _table(("Run", "Tilt", "Heading", "Horizontal", "Vertical"), rows, "lrrrr")
 
     timings = data.get("timings_s") or {}
     if timings:

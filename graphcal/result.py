@@ -50,6 +50,27 @@ class IterationStats:
     boresight_rpy_deg: dict[str, list[float]]
     sigma0: float
     runtime_s: float
+    stage: str = "joint"  # boresight (trajectory held), joint or strip
+    gate_m: float = 0.0  # largest residual admitted into the association
+    n_outliers: int = 0  # pairs beyond the gate after the solve
+    prior_scale: list[float] | None = None  # median over runs of the prior sigma scales
+
+
+@dataclass
+class NoiseModel:
+    """The noise model as estimated from the data (variance components).
+
+    observation_variance_factor : s^2 applied to the a-priori observation sigmas.
+    prior_scale : per run, the estimated scale of the navigation prior's sigmas (1 = as the
+    smrmsg says) for tilt, heading, horizontal and vertical; None when the trajectory is held.
+    predicted_residual_std_m : what the patch noise alone predicts for the residual std.
+    converged : whether every stage settled within its iterations.
+    """
+
+    observation_variance_factor: float
+    prior_scale: dict[str, list[float]] | None
+    predicted_residual_std_m: float
+    converged: bool
 
 
 @dataclass
@@ -90,3 +111,4 @@ class CalibrationResult:
     history: list[IterationStats] = field(default_factory=list)
     corrections: list[RunCorrection] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    noise_model: NoiseModel | None = None
