@@ -62,8 +62,8 @@ runs = [{runs("second")}]
         err = sc.boresight_rpy_deg - np.asarray(truth)
         print(name, err, sc.boresight_sigma_deg)
         assert np.all(np.abs(err[:2]) < 0.02) and abs(err[2]) < 0.06, (name, err)
-    # the reference's sigma is the joint one; the second scanner's holds the adjusted
-    # trajectory as known, so it is formal only, and the result says so
-    ref = result.scanners["ref"]
-    assert np.all(np.abs(ref.boresight_rpy_deg - true_ref) < 3 * ref.boresight_sigma_deg)
-    assert any("two stages" in w and "formal" in w for w in result.warnings)
+    # both sigmas are joint ones (stage 2 estimates the trajectory again): both cover
+    for name, truth in (("ref", true_ref), ("second", true_second)):
+        sc = result.scanners[name]
+        assert np.all(np.abs(sc.boresight_rpy_deg - truth) < 3 * sc.boresight_sigma_deg), name
+    assert any("two stages" in w and "trajectory's uncertainty" in w for w in result.warnings)
