@@ -521,6 +521,7 @@ class Adjustment:
         prev_log_var: Array | None = None
         prev_rpy = state.est.boresight_rpy.copy()
         first_stage = stage != self.stages()[-1]
+        stage_rms: list[float] = []  # the last stage stops only when its last three agree
         state.converged = False
         for it in range(budget):
             t_it = time.perf_counter()
@@ -603,7 +604,10 @@ class Adjustment:
             else:
                 settled = (prev_log_var is not None and float(
                     np.max(np.abs(log_var - prev_log_var))) < cfg.variance_tolerance)
-                if abs(prev_rms - rms) < cfg.min_change_m \
+                stage_rms.append(rms)
+                last3 = stage_rms[-3:]
+                steady = len(last3) == 3 and max(last3) <= 1.05 * min(last3)
+                if abs(prev_rms - rms) < cfg.min_change_m and steady \
                         and (settled or not cfg.estimate_variance):
                     state.converged = True
                     break

@@ -461,14 +461,7 @@ def protocol_from_json(data: Mapping[str, Any]) -> str:
                          "sigma0", "Prior scale t/h/hz/v", "Time [s]"), rows, "rlrrrrrrr")
     noise = data.get("noise_model")
     if isinstance(noise, dict):
-        lines += ["", "Noise model (variance components estimated from the data)"]
-        lines += _kv([
-            ("Observation variance factor", _num(_f(noise.get("observation_variance_factor")),
-                                                 "{:.4f}")),
-            ("Residual std the patch noise predicts [m]",
-             _num(_f(noise.get("predicted_residual_std_m")), "{:.4f}")),
-            ("Converged", str(noise.get("converged"))),
-        ])
+        lines += ["", NOISE_TITLE, *_kv(_noise_rows(noise))]
         scales = noise.get("prior_scale") or {}
         if scales:
             rows = [(str(k), *[_num(_f(x), "{:.2f}") for x in v]) for k, v in scales.items()]
@@ -499,6 +492,27 @@ def protocol_from_json(data: Mapping[str, Any]) -> str:
     return "\n".join(line.rstrip() for line in lines) + "\n"
 
 
+NOISE_TITLE = "Noise model (variance components estimated from the data)"
+
+
+def _noise_rows(noise: Mapping[str, Any]) -> list[tuple[str, str]]:
+    rows = [
+        ("Observation variance factor", _num(_f(noise.get("observation_variance_factor")),
+                                             "{:.4f}")),
+        ("Patch noise predicts [m]",
+         _num(_f(noise.get("predicted_residual_std_m")), "{:.4f}")),
+        ("Converged", str(noise.get("converged"))),
+    ]
+    scales = list((noise.get("prior_scale") or {}).values())
+    if scales:
+        a = np.array([[np.nan if x is None else x for x in v] for v in scales], float)
+        rows.append(("Prior / smrmsg, horizontal",
+                     f"{np.nanmin(a[:, 2]):.2f} - {np.nanmax(a[:, 2]):.2f}"))
+        rows.append(("Prior / smrmsg, vertical",
+                     f"{np.nanmin(a[:, 3]):.2f} - {np.nanmax(a[:, 3]):.2f}"))
+    return rows
+
+
 def protocol_text(result: CalibrationResult) -> str:
     """The adjustment protocol of a result as plain text (what protocol.txt holds)."""
     return protocol_from_json(result_json(result))
@@ -525,6 +539,8 @@ def render_protocol(result: CalibrationResult | Mapping[str, Any], console: Any)
     if other:
         console.print(kv_table("Other settings", other))
     console.print(kv_table("Calculation results", _results_rows(data)))
+    if isinstance(data.get("noise_model"), dict):
+        console.print(kv_table(NOISE_TITLE, _noise_rows(data["noise_model"])))
     for name, s in (data.get("scanners") or {}).items():
         state = "estimated" if s.get("estimated", True) else "held"
         table = Table(title=escape(f"Scanner {name} ({state})"), title_justify="left")

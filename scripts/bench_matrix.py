@@ -124,7 +124,7 @@ def child_calibrate(out_dir: Path) -> dict:
     cmp = compare_to_truth(calib, out_dir / "truth.json")
     (name, sc), = res.scanners.items()
     truth = json.loads((out_dir / "truth.json").read_text())
-    rms = [h.rms_m for h in res.history]
+    rms = [h.rms_m for h in res.history if h.stage == res.history[-1].stage]  # final stage
     return {
         "n_points": res.n_points, "observations": res.observations,
         "boresight_deg": sc.boresight_rpy_deg,
@@ -138,7 +138,7 @@ def child_calibrate(out_dir: Path) -> dict:
         "trajectory_rms_before_m": cmp.trajectory_rms_before_m,
         "trajectory_rms_after_m": cmp.trajectory_rms_after_m,
         "runs": [r._asdict() for r in cmp.runs],
-        "iterations": res.iterations, "rms_history_m": rms,
+        "iterations": res.iterations, "rms_history_m": rms,  # the final stage's iterations
         "residual_std_before_m": res.residual_std_before_m,
         "residual_std_after_m": res.residual_std_after_m,
         "warnings": res.warnings, "calibrate_s": wall, "code": code_identity(),

@@ -28,6 +28,7 @@ from graphcal.result import (
     AngleObservability,
     CalibrationResult,
     IterationStats,
+    NoiseModel,
     RunCorrection,
     ScannerResult,
 )
@@ -98,6 +99,7 @@ def make_result() -> CalibrationResult:
             RunCorrection("run_1", np.arange(5.0), np.full((5, 3), 1e-5), np.full((5, 3), 0.01))
         ],
         warnings=["yaw of VZ-400 is weakly determined"],
+        noise_model=NoiseModel(0.0144, {"run_1": [1.0, 1.0, 0.42, 0.17]}, 0.0011, True),
     )
 
 
@@ -281,3 +283,18 @@ def test_helpers() -> None:
     az, inc = normal_orientation(np.array([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
     assert inc == pytest.approx([0.0, 90.0, 90.0])
     assert np.degrees(az[1:]) == pytest.approx([90.0, 180.0])
+
+
+def test_protocol_and_json_state_the_estimated_noise_model(result: CalibrationResult) -> None:
+    data = result_json(result)
+    noise = data["noise_model"]
+    assert noise["prior_components"] == ["tilt", "heading", "horizontal", "vertical"]
+    assert noise["prior_scale"] == {"run_1": [1.0, 1.0, 0.42, 0.17]}
+    assert noise["converged"] is True
+    text = protocol_text(result)
+    assert "Noise model (variance components estimated from the data)" in text
+    assert re.search(r"run_1\s+1\.00\s+1\.00\s+0\.42\s+0\.17", text)
+    assert re.search(r"Patch noise predicts \[m\]:\s+0\.0011", text)
+    console = Console(file=io.StringIO(), width=120)
+    render_protocol(result, console)
+    assert "0.42 - 0.42" in console.file.getvalue()
