@@ -352,7 +352,13 @@ class Adjustment:
         patches = [extract_patches(georeference_run(r, est), r.t, self.cfg.patches, i)
                    for i, r in enumerate(self.p.runs)]
         t1 = time.perf_counter()
-        corr = match_patches(patches, self.cfg.matching, allowed=self.p.run_pairs, thin=False)
+        allowed = self.p.run_pairs
+        if not self.trajectory_free:  # a pair of two runs whose mounting is held has no unknown
+            free = np.array([self.p.scanners[r.scanner].estimate_boresight
+                             or self.p.scanners[r.scanner].estimate_lever_arm for r in self.p.runs])
+            pairs = free[:, None] | free[None, :]
+            allowed = pairs if allowed is None else allowed & pairs
+        corr = match_patches(patches, self.cfg.matching, allowed=allowed, thin=False)
         if gate_m is not None:
             limit = np.full(len(corr), gate_m)
             if prior_variance is not None:
@@ -522,23 +528,32 @@ class Adjustment:
         prev_rpy = state.est.boresight_rpy.copy()
         first_stage = stage != self.stages()[-1]
         stage_rms: list[float] = []  # the last stage stops only when its last three agree
+        associated_at: Estimate | None = None
         state.converged = False
         for it in range(budget):
             t_it = time.perf_counter()
             n = len(state.history) + 1
             self.progress(f"iteration {n} ({stage}): patches and correspondences",
                           min(n / (cfg.max_iterations + cfg.first_stage_iterations), 1.0))
-            patches, corr = self.associate(
-                state.est, gate, state.prior_variance if self.trajectory_free and it == 0
-                else None)
-            if len(corr) < 10:
-                raise SolverError(
-                    f"only {len(corr)} patch correspondences between the runs: the runs do not "
-                    "overlap on planar surfaces, or the thresholds in [patches]/[matching] are too "
-                    "strict (try a larger cell_size_m or max_rms_m)")
+            # Re-associate only when the estimate has moved enough to change the patches: pairs
+            # and normals made again at a state with a yaw error agree with it, and the
+            # re-association alone walks along the flat yaw / lateral ridge.
+            if associated_at is None or self._moved(associated_at, state.est) \
+                    > cfg.reassociate_m:
+                patches, corr = self.associate(
+                    state.est, gate, state.prior_variance if self.trajectory_free and it == 0
+                    else None)
+                if len(corr) < 10:
+                    raise SolverError(
+                        f"only {len(corr)} patch correspondences between the runs: the runs do "
+                        "not overlap on planar surfaces, or the thresholds in [patches]/"
+                        "[matching] are too strict (try a larger cell_size_m or max_rms_m)")
+                associated_at = state.est.copy()
+                t0 = time.perf_counter()
+                data = self.pair_sums(patches, corr)
+                base = self.base_sigmas(patches, corr)
+                self.timings["factors"] += time.perf_counter() - t0
             t0 = time.perf_counter()
-            data = self.pair_sums(patches, corr)
-            base = self.base_sigmas(patches, corr)
             sigmas = base * np.sqrt(state.obs_variance)
             if state.residuals_before is None:
                 state.residuals_before = self.residuals(data, state.est)
@@ -618,6 +633,16 @@ class Adjustment:
             state.warnings.append(
                 f"{stage} stage: not converged in {budget} iterations (RMS change or variance "
                 "components still moving); raise [solver] max_iterations")
+
+    def _moved(self, a: Estimate, b: Estimate) -> float:
+        """A bound on how far any point moved between two estimates, m (ranges up to 30 m)."""
+        reach = 30.0
+        move = reach * float(np.max(np.abs(a.boresight_rpy - b.boresight_rpy)))
+        move += float(np.max(np.abs(a.lever_arm - b.lever_arm)))
+        if self.trajectory_free:
+            dv = np.abs(np.concatenate(a.nodes) - np.concatenate(b.nodes))
+            move += float(np.max(dv[:, 3:])) + reach * float(np.max(dv[:, :3]))
+        return move
 
     def _optimise(self, graph: gtsam.NonlinearFactorGraph, est: Estimate, order: gtsam.Ordering,
                   polish: bool = False) -> gtsam.Values:

@@ -115,6 +115,7 @@ class SolverConfig(_Section):
     first_stage_tolerance_deg: float = Field(0.001, gt=0, description="The boresight-only first stage ends when no angle moves by more than this in an iteration, deg")
     first_stage_correspondences: int = Field(4000, ge=10, description="Most correspondences per iteration of the boresight-only first stage (three unknowns per scanner need far fewer than the joint)")
     first_stage_iterations: int = Field(6, ge=1, description="Most iterations of the boresight-only first stage of a joint solve")
+    reassociate_m: float = Field(0.05, gt=0, description="Re-associate when the estimate has moved some point by more than this since the last association, m (else the same pairs are solved again)")
     outlier_gate_k: float = Field(5.0, gt=1, description="After a stage's first iteration, pairs whose residual exceeds this many robust stds (1.4826 MAD) are mismatches, left out")
     nav_gate_k: float = Field(3.0, gt=0, description="When a stage frees the trajectory, its first association also admits pairs as far apart as this many sigmas of the navigation prior at their times")
     outlier_gate_min_m: float = Field(0.005, gt=0, description="The gate is never narrower than this, m")

@@ -99,9 +99,12 @@ def test_joint_trajectory_corrections_improve_positions(drive, joint):
 
 
 def test_isam2_and_lm_agree(joint, joint_lm):
+    """Two whole solves, each re-associating on its own path: roll and pitch agree to 0.5
+    mdeg; yaw, the weak angle, to a tenth of its sigma (the same graph: test_acceptance)."""
     diff = np.degrees(joint.estimate.boresight_rpy[0] - joint_lm.estimate.boresight_rpy[0])
-    print(f"isam2 - lm {diff} deg")
-    assert np.all(np.abs(diff) < 0.0005)
+    print(f"isam2 - lm {diff} deg, yaw sigma {_sigma_deg(joint)[2]:.4f}")
+    assert np.all(np.abs(diff[:2]) < 0.0005)
+    assert abs(diff[2]) < 0.1 * _sigma_deg(joint)[2]
     nodes = np.concatenate(joint.estimate.nodes) - np.concatenate(joint_lm.estimate.nodes)
     assert np.abs(nodes[:, 3:]).max() < 1e-3
 

@@ -121,8 +121,10 @@ def test_adjust_writes_corrected_points_keeping_every_attribute(drive, calibrate
     data = json.loads((out / "calibration.json").read_text())
     assert data["mode"] == "strip"
     calib = json.loads((calibrated / "calibration.json").read_text())
-    assert data["scanners"]["VZ-400"]["boresight_rpy_deg"] == \
-        calib["scanners"]["VZ-400"]["boresight_rpy_deg"]
+    # held as calibrated (to the last bits of a degree -> radian -> degree round trip)
+    np.testing.assert_allclose(data["scanners"]["VZ-400"]["boresight_rpy_deg"],
+                               calib["scanners"]["VZ-400"]["boresight_rpy_deg"], rtol=0,
+                               atol=1e-12)
     src = laspy.read(drive / "run_1.las")
     adj = laspy.read(out / "run_1_adjusted.las")
     assert len(adj.points) == len(src.points)

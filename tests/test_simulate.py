@@ -480,7 +480,7 @@ def test_bench_matrix_quick_runs_two_drives_and_reports_them(tmp_path):
     for name, drive in doc["drives"].items():
         c = drive["calibrate"]
         assert len(c["boresight_error_deg"]) == 3 and len(c["observability"]) == 3, name
-        assert c["peak_rss_mb"] > 50 and c["iterations"] == len(c["rms_history_m"]), name
+        assert c["peak_rss_mb"] > 50 and c["iterations"] >= len(c["rms_history_m"]) >= 3, name
         assert len(c["runs"]) == 6 and {r["kind"] for r in c["runs"]} == {"good"}, name
         assert isinstance(drive["pass"], bool) and "boresight" in drive["checks"], name
     assert doc["drives"]["quick_perfect_a"]["perfect_deviation_cm"] is not None
