@@ -4,17 +4,17 @@ Variables (graphcal.model): one 6-vector correction per trajectory node of each 
 yaw vector per scanner (and a lever arm when asked). Factors:
 
 - the navigation error process at the nodes of each run, as an exact first-order Gauss-Markov chain
-  in the navigation's own accuracy: the first node has the smrmsg covariance, each next node is
-  tied to its predecessor with correlation exp(-dt / tau) -- so every node's marginal is the
-  navigation accuracy (weak GNSS, weak prior) and consecutive nodes move together;
+  in the navigation's own accuracy, its whitened channels (roll, pitch, heading, east, north, up)
+  scaled by variance components estimated from the data (PriorRows);
 - a weak prior on each boresight around the nominal (and on each estimated lever arm);
 - one CustomFactor per patch correspondence (graphcal.factors) with a Huber or Cauchy kernel.
 
-The outer loop re-georeferences with the current estimate, re-extracts patches, re-associates,
-replaces the correspondence factors (iSAM2 removeFactorIndices, or a fresh batch
-Levenberg-Marquardt graph), and re-estimates the observations' variance component from the
-residuals (Foerstner's estimator with redundancy numbers from the dense information matrix), until
-the RMS changes by less than ``min_change``.
+The solve runs in stages (Adjustment.stages): in joint mode by default the boresight first with the
+trajectory held, then boresight and trajectory together. Each stage iterates: associate (patches
+under the current estimate, pairs within a residual gate), solve in iSAM2 (or batch LM), refit
+without outliers at a stage's first iteration, re-estimate the variance components on the
+linearised problem (Foerstner's iteration), and re-associate only when the estimate has moved
+enough to change the patches, until the RMS, the last three iterations and the components settle.
 """
 
 from __future__ import annotations
@@ -187,11 +187,6 @@ class PriorRows:
         nodes = np.stack([np.r_[0, k[:-1]], k], -1) + first_node
         return PriorRows(np.repeat(nodes, 6, axis=0), coef.reshape(K * 6, 12),
                          np.tile(_CHANNEL_COMPONENT, K))
-
-    def values(self, all_nodes: Array) -> Array:
-        """(L,) whitened prior residuals at the node values (G, 6)."""
-        v = np.concatenate([all_nodes[self.nodes[:, 0]], all_nodes[self.nodes[:, 1]]], axis=1)
-        return np.einsum("lc,lc->l", self.coef, v)
 
     def columns(self) -> NDArray[np.int64]:
         """(L, 12) columns of each coefficient in the ordering (nodes first, 6 each)."""
