@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench bench-matrix clean
+.PHONY: setup demo docs test bench bench-matrix clean
 
 $(STAMP): pyproject.toml
 	@bash scripts/install_system_deps.sh
@@ -17,6 +17,11 @@ setup: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/graphcal demo --out demo_out --force
+
+# The README's pictures: the demo's residuals.png and cross_section.png, copied under docs/.
+docs: demo
+	mkdir -p docs
+	cp demo_out/calibration/residuals.png demo_out/calibration/cross_section.png docs/
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import json
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -16,7 +15,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
 from graphcal import __version__
-from graphcal.errors import ConfigError, GraphcalError, OutputError
+from graphcal.errors import GraphcalError, OutputError
 
 app = typer.Typer(
     name="graphcal",
@@ -119,13 +118,17 @@ def prepare_out_dir(out: Path, force: bool, inputs: list[Path], into_input: bool
 
 
 def _recorder(out: Path, enabled: bool, spawn: bool, connect: Optional[str]):
-    from graphcal.rerun_bridge import Recorder
+    if not (enabled or spawn or connect):
+        from graphcal.recording import Recorder
+
+        return Recorder()  # records nothing, and rerun is never imported
+    from graphcal.rerun_bridge import RerunRecorder
 
     if spawn:
-        return Recorder.spawn()
+        return RerunRecorder.spawn()
     if connect:
-        return Recorder.connect(connect)
-    return Recorder.to_file(out / "graphcal.rrd") if enabled else Recorder.disabled()
+        return RerunRecorder.connect(connect)
+    return RerunRecorder.to_file(out / "graphcal.rrd")
 
 
 def _project_inputs(project) -> list[Path]:
@@ -146,10 +149,8 @@ def run_calibration(project_path: Path, out: Path, mode: Optional[str], ui: _Ui,
     mode, optimizer and rerun override the project's [solver] mode / optimizer and [output]
     rerun only when given (not None), so config_effective.json holds what was run.
     """
-    from graphcal.config import load_project
-    from graphcal.pipeline import calibrate, write_corrected_points, write_corrected_sbet
-    from graphcal.report import load_result_json, write_result
-    from graphcal.io.atomic import write_text_atomic
+    from graphcal.api import load_project, mounting_from_result, write_outputs
+    from graphcal.pipeline import calibrate
 
     solver = {k: v for k, v in (("mode", mode), ("optimizer", optimizer)) if v is not None}
     output = {} if rerun is None else {"rerun": rerun}
@@ -158,13 +159,7 @@ def run_calibration(project_path: Path, out: Path, mode: Optional[str], ui: _Ui,
     mode = project.config.solver.mode
     boresight = lever = None
     if calibration is not None:
-        data = load_result_json(calibration)
-        boresight = {n: s["boresight_rpy_deg"] for n, s in data["scanners"].items()}
-        lever = {n: s["lever_arm_m"] for n, s in data["scanners"].items() if "lever_arm_m" in s}
-        unknown = set(boresight) - {s.name for s in project.config.scanner}
-        if unknown:
-            raise ConfigError(f"{calibration}: scanner(s) {sorted(unknown)} are not in "
-                              f"{project_path}; use the calibration of this system")
+        boresight, lever = mounting_from_result(calibration, project)
     out = prepare_out_dir(out, force, _project_inputs(project), into_input)
     recorder = _recorder(out, project.config.output.rerun, spawn, connect)
     with recorder:
@@ -172,20 +167,14 @@ def run_calibration(project_path: Path, out: Path, mode: Optional[str], ui: _Ui,
             calib = calibrate(project, mode, recorder=recorder, progress=progress,
                               boresight_deg=boresight, lever_arm=lever)
             progress("writing outputs", 0.95)
-            paths = write_result(calib.result, out)
-            write_text_atomic(out / "config_effective.json",
-                              json.dumps(json.loads(project.config.model_dump_json()), indent=2))
-            sbet = write_corrected_sbet(calib, out)
-            las = write_corrected_points(calib, out, project.config.output.las_format) \
-                if export_points else []
-    written = [paths["result"], paths["protocol"], paths["residuals"], sbet, *las]
+            written = write_outputs(calib, out, export_points=export_points)
     if recorder.path is not None:
         written.append(recorder.path)
     return calib, written
 
 
 def _print_protocol(ui: _Ui, calib) -> None:
-    from graphcal.report import render_protocol
+    from graphcal.terminal import render_protocol
 
     if not ui.quiet:
         render_protocol(calib.result, ui.console)
@@ -284,7 +273,8 @@ def report_cmd(
     result_dir: Path = typer.Argument(..., help="Folder with calibration.json (or the file)."),
 ) -> None:
     """Print a stored adjustment protocol again."""
-    from graphcal.report import load_result_json, protocol_from_json
+    from graphcal.io.calibration_json import load_result_json
+    from graphcal.protocol import protocol_from_json
 
     typer.echo(protocol_from_json(load_result_json(result_dir)))
 

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graphcal.errors import InputError
-from graphcal.model import Estimate, RunGeometry, interpolate_nodes
+from graphcal.model import Estimate, RunGeometry, interpolate_nodes, node_segments
 from graphcal.pipeline import Calibration
 
 Array = NDArray[np.float64]
@@ -100,10 +100,7 @@ def _sample_times(run: RunGeometry) -> Array:
 
 def _correction_at(run: RunGeometry, est: Estimate, t: Array) -> Array:
     """The run's position correction d (N, 3) at times t inside its span, local ENU metres."""
-    seg = np.clip(np.searchsorted(run.node_times, t, side="right") - 1, 0,
-                  len(run.node_times) - 2)
-    alpha = (t - run.node_times[seg]) / (run.node_times[seg + 1] - run.node_times[seg])
-    return interpolate_nodes(est.nodes[run.group], seg, alpha)[1]
+    return interpolate_nodes(est.nodes[run.group], *node_segments(run.node_times, t))[1]
 
 
 def _rms(x: Array) -> float:

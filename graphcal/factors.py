@@ -24,9 +24,8 @@ model, not a rigid-patch shortcut. Analytic Jacobians; tests compare them with n
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np

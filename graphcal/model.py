@@ -73,10 +73,7 @@ class RunGeometry:
     alpha: Array = field(init=False)
 
     def __post_init__(self) -> None:
-        k = len(self.node_times)
-        self.seg = np.clip(np.searchsorted(self.node_times, self.t, side="right") - 1, 0, k - 2)
-        t0, t1 = self.node_times[self.seg], self.node_times[self.seg + 1]
-        self.alpha = np.clip((self.t - t0) / (t1 - t0), 0.0, 1.0)
+        self.seg, self.alpha = node_segments(self.node_times, self.t)
 
     def __len__(self) -> int:
         return len(self.t)
@@ -99,8 +96,21 @@ class Estimate:
                         [n.copy() for n in self.nodes])
 
 
+def node_segments(node_times: Array, t: Array) -> tuple[NDArray[np.int64], Array]:
+    """Where times fall between nodes: the index k of the node before each time and the fraction
+    alpha (0..1, clipped at the ends) of the way to node k + 1. node_times (K,) with K >= 2."""
+    k = len(node_times)
+    seg = np.clip(np.searchsorted(node_times, t, side="right") - 1, 0, k - 2)
+    t0, t1 = node_times[seg], node_times[seg + 1]
+    return seg, np.clip((t - t0) / (t1 - t0), 0.0, 1.0)
+
+
 def interpolate_nodes(nodes: Array, seg: NDArray[np.int64], alpha: Array) -> tuple[Array, Array]:
-    """theta (N, 3) and d (N, 3) at shots between nodes seg and seg + 1."""
+    """theta (N, 3) and d (N, 3) between nodes seg and seg + 1 (see :func:`node_segments`).
+
+    The one place node corrections are interpolated: the factors, the georeferencing, the
+    corrected trajectory and the comparison with truth all go through it.
+    """
     v = nodes[seg] * (1.0 - alpha)[:, None] + nodes[seg + 1] * alpha[:, None]
     return v[:, :3], v[:, 3:]
 

@@ -1,9 +1,10 @@
-"""The rerun bridge: pure ``log_*`` functions and the :class:`Recorder` the pipeline holds.
+"""The rerun bridge: pure ``log_*`` functions and the :class:`RerunRecorder` behind them.
 
 Everything here takes plain numpy arrays in the local ENU frame (metres) and a
-:class:`rerun.RecordingStream`; nothing here does any maths the pipeline depends on. The pipeline
-never calls ``rr.log`` itself: it holds a :class:`Recorder`, which is a no-op when recording is off
-(:meth:`Recorder.disabled`), so the hot paths pay nothing but a method call.
+:class:`rerun.RecordingStream`; nothing here does any maths the pipeline depends on (the section
+geometry is graphcal.sections). The pipeline never calls ``rr.log`` itself: it holds a
+:class:`graphcal.recording.Recorder`, whose base records nothing, and only a recording that is
+asked for imports this module (and rerun).
 
 Entity paths (``<run>`` and ``<scanner>`` are escaped entity-path parts):
 
@@ -35,15 +36,21 @@ import os
 import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from types import TracebackType
-from typing import NamedTuple
 
 import numpy as np
 import rerun as rr
 from numpy.typing import ArrayLike, NDArray
 
 from graphcal.errors import ConfigError, OutputError
+from graphcal.plots import RUN_PALETTE, residual_bin_edges
+from graphcal.recording import Recorder
 from graphcal.result import ANGLES, IterationStats
+from graphcal.sections import (
+    horizontal_unit,
+    section_coordinates,
+    select_cross_section,
+    thin_evenly,
+)
 
 Array = NDArray[np.float64]
 
@@ -53,25 +60,6 @@ TRAJECTORY_KINDS = ("navigation", "corrected")
 ITERATION_TIMELINE = "iteration"
 DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
 
-# A fixed qualitative palette (Okabe-Ito, then Tableau), indexed by run: the seed's Figure 6
-# colours the common cloud by run so that misaligned strips stand out.
-RUN_PALETTE = np.array(
-    [
-        [230, 159, 0],
-        [86, 180, 233],
-        [0, 158, 115],
-        [240, 228, 66],
-        [0, 114, 178],
-        [213, 94, 0],
-        [204, 121, 167],
-        [148, 103, 189],
-        [140, 86, 75],
-        [127, 127, 127],
-        [188, 189, 34],
-        [23, 190, 207],
-    ],
-    dtype=np.uint8,
-)
 NAVIGATION_COLOR = np.array([200, 200, 200], dtype=np.uint8)
 
 # Viridis at five stops; residuals are mapped linearly onto it over a fixed [0, scale] range so
@@ -80,20 +68,6 @@ _COLORMAP_STOPS = np.array(
     [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=np.float64
 )
 DEFAULT_RESIDUAL_SCALE_M = 0.05
-
-
-class SectionPlane(NamedTuple):
-    """A vertical cross-section plane chosen across a facade.
-
-    origin (3,) local ENU metres, a point on the plane (the facade area's centroid); normal (3,)
-    unit, horizontal, the plane's normal (along the facade); facade_normal (3,) unit, horizontal,
-    the facade's normal (the section's along axis); n_points the points of the facade area.
-    """
-
-    origin: Array
-    normal: Array
-    facade_normal: Array
-    n_points: int
 
 
 # --------------------------------------------------------------------------------------------
@@ -125,157 +99,6 @@ def residual_colors(
     x = np.arange(len(_COLORMAP_STOPS))
     rgb = np.stack([np.interp(t, x, _COLORMAP_STOPS[:, k]) for k in range(3)], axis=1)
     return np.round(rgb).astype(np.uint8)
-
-
-def thin_evenly(n: int, max_points: int) -> NDArray[np.intp]:
-    """Indices of at most ``max_points`` of ``n`` items, spread evenly (all of them when n fits)."""
-    if max_points <= 0 or n == 0:
-        return np.zeros(0, dtype=np.intp)
-    if n <= max_points:
-        return np.arange(n, dtype=np.intp)
-    return np.unique(np.linspace(0, n - 1, max_points).round().astype(np.intp))
-
-
-def _horizontal_unit(normal: ArrayLike) -> Array:
-    n = np.asarray(normal, dtype=np.float64).reshape(3).copy()
-    n[2] = 0.0
-    norm = float(np.linalg.norm(n))
-    if norm < 1e-9:
-        raise ValueError("the section normal must have a horizontal component")
-    return n / norm
-
-
-def section_coordinates(points: ArrayLike, origin: ArrayLike, normal: ArrayLike) -> Array:
-    """Coordinates in a vertical section plane: along-section horizontal distance and height.
-
-    The along axis is u = z x n (horizontal, in the plane); height is the local ENU up
-    coordinate itself, so heights in the section match heights in the 3D view.
-
-    Parameters
-    ----------
-    points : (N, 3) float64, local ENU metres.
-    origin : (3,) a point on the plane, local ENU metres.
-    normal : (3,) the plane's normal; only its horizontal part is used.
-
-    Returns
-    -------
-    (N, 2) float64: distance along u from origin (m), height (m).
-    """
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    n = _horizontal_unit(normal)
-    u = np.array([-n[1], n[0], 0.0])
-    d = p - np.asarray(origin, dtype=np.float64).reshape(3)
-    return np.column_stack([d @ u, p[:, 2]])
-
-
-def select_cross_section(
-    points: ArrayLike, origin: ArrayLike, normal: ArrayLike, width_m: float
-) -> NDArray[np.bool_]:
-    """Mask of the points within width_m / 2 of a vertical plane (the seed's 0.5 m section).
-
-    Parameters
-    ----------
-    points : (N, 3) float64, local ENU metres.
-    origin : (3,) a point on the plane, local ENU metres.
-    normal : (3,) the plane's normal; only its horizontal part is used (the plane is vertical).
-    width_m : full width of the slab, metres.
-
-    Returns
-    -------
-    (N,) bool.
-    """
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    n = _horizontal_unit(normal)
-    distance = (p - np.asarray(origin, dtype=np.float64).reshape(3)) @ n
-    return np.abs(distance) <= 0.5 * float(width_m)
-
-
-def densest_facade(
-    centroids: ArrayLike,
-    normals: ArrayLike,
-    point_counts: ArrayLike,
-    *,
-    max_tilt_deg: float = 10.0,
-    angle_tolerance_deg: float = 10.0,
-    plane_tolerance_m: float = 0.3,
-    radius_m: float = 5.0,
-    max_candidates: int = 256,
-) -> SectionPlane | None:
-    """Choose a cross-section across the vertical facade area with the most points.
-
-    Every vertical patch scores the points of the vertical patches that lie on its plane (normal
-    within angle_tolerance_deg, centroid within plane_tolerance_m of the plane) and within
-    radius_m of it horizontally; the best-scoring patch gives the section. The section plane is
-    vertical, through the area's point-weighted centroid, with its normal along the facade, so
-    the facade shows as a line profile in the section (the seed's Figure 8).
-
-    Parameters
-    ----------
-    centroids : (M, 3) float64, local ENU metres.
-    normals : (M, 3) float64, unit patch normals, local ENU.
-    point_counts : (M,) points per patch.
-    max_tilt_deg : largest angle of a vertical patch's normal from the horizontal.
-    angle_tolerance_deg, plane_tolerance_m, radius_m : what counts as the same facade area.
-    max_candidates : only this many of the most populated vertical patches are scored
-        (keeps the cost at max_candidates x M).
-
-    Returns
-    -------
-    SectionPlane, or None when there is no vertical patch.
-    """
-    c = np.asarray(centroids, dtype=np.float64).reshape(-1, 3)
-    n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
-    w = np.asarray(point_counts, dtype=np.float64).reshape(-1)
-    n_h = n.copy()
-    n_h[:, 2] = 0.0
-    horizontal_norm = np.linalg.norm(n_h, axis=1)
-    vertical = (np.abs(n[:, 2]) <= np.sin(np.radians(max_tilt_deg)) * np.linalg.norm(n, axis=1)) & (
-        horizontal_norm > 1e-9
-    )
-    if not np.any(vertical):
-        return None
-    c, w = c[vertical], w[vertical]
-    h = n_h[vertical] / horizontal_norm[vertical, None]
-    candidates = np.argsort(-w, kind="stable")[:max_candidates]
-
-    cos_tol = np.cos(np.radians(angle_tolerance_deg))
-
-    def members(rows: NDArray[np.intp]) -> NDArray[np.bool_]:
-        d = c[None, :, :] - c[rows, None, :]  # (k, M, 3)
-        same_direction = np.abs(h[rows] @ h.T) >= cos_tol
-        on_plane = np.abs(np.einsum("kmi,ki->km", d, h[rows])) <= plane_tolerance_m
-        near = np.hypot(d[..., 0], d[..., 1]) <= radius_m
-        return same_direction & on_plane & near
-
-    # Score the candidates in blocks so the (k, M, 3) differences stay a few MB.
-    block = max(1, 250_000 // max(len(c), 1))
-    score = np.concatenate(
-        [
-            members(candidates[start : start + block]).astype(np.float64) @ w
-            for start in range(0, len(candidates), block)
-        ]
-    )
-    best = int(np.argmax(score))
-    weights = members(candidates[best : best + 1])[0] * w
-    origin = (weights @ c) / max(weights.sum(), 1e-12)
-    facade_normal = h[candidates[best]]
-    section_normal = np.array([-facade_normal[1], facade_normal[0], 0.0])
-    return SectionPlane(origin, section_normal, facade_normal, int(round(score[best])))
-
-
-def residual_bin_edges(*residuals_m: ArrayLike, bins: int = 41, quantile: float = 0.99) -> Array:
-    """Common histogram edges (metres) for several residual sets, symmetric about zero.
-
-    The range is the given quantile of \\|r\\| over all sets, so that a few outliers do not
-    squash the histogram; pass the same edges for before and after to compare them.
-    """
-    values = [np.abs(np.asarray(r, dtype=np.float64).reshape(-1)) for r in residuals_m]
-    values = [v[np.isfinite(v)] for v in values]
-    stacked = np.concatenate(values) if values else np.zeros(0)
-    half = float(np.quantile(stacked, quantile)) if stacked.size else 0.0
-    if not half > 0.0:
-        half = 0.01
-    return np.linspace(-half, half, int(bins) + 1)
 
 
 def _part(name: str) -> str:
@@ -457,7 +280,7 @@ def log_cross_section(
     run_indices : run name -> palette index; the mapping's order when None.
     """
     _check_stage(stage)
-    n = _horizontal_unit(normal)
+    n = horizontal_unit(normal)
     o = np.asarray(origin, dtype=np.float64).reshape(3)
     extent = np.array([np.inf, -np.inf, np.inf, -np.inf])  # s_min, s_max, z_min, z_max
     for i, (run, points) in enumerate(points_by_run.items()):
@@ -582,10 +405,10 @@ def log_histogram(
 # --------------------------------------------------------------------------------------------
 
 
-class Recorder:
-    """What the pipeline logs through: each method is a thin call to a ``log_*`` function.
+class RerunRecorder(Recorder):
+    """The rerun recorder: each method of :class:`~graphcal.recording.Recorder` is a ``log_*`` call.
 
-    Make one with :meth:`disabled` (does nothing), :meth:`to_file` (an .rrd written whole or not
+    Make one with :meth:`to_file` (an .rrd written whole or not
     at all), :meth:`spawn` (a new viewer) or :meth:`connect` (a running viewer). Use it as a
     context manager, or call :meth:`close` (success) / :meth:`abort` (failure) at the end.
     """
@@ -607,14 +430,9 @@ class Recorder:
     # constructors -----------------------------------------------------------------------------
 
     @classmethod
-    def disabled(cls) -> Recorder:
-        """A recorder that does nothing at all."""
-        return cls(None)
-
-    @classmethod
     def to_file(
         cls, path: str | os.PathLike[str], application_id: str = APPLICATION_ID
-    ) -> Recorder:
+    ) -> RerunRecorder:
         """Record to an .rrd file: written to a temporary name beside it, renamed on close()."""
         path = Path(path)
         try:
@@ -635,14 +453,14 @@ class Recorder:
     @classmethod
     def spawn(
         cls, port: int = 9876, application_id: str = APPLICATION_ID, memory_limit: str = "75%"
-    ) -> Recorder:
+    ) -> RerunRecorder:
         """Spawn a rerun viewer (``--rerun-spawn``) and stream to it."""
         rec = _new_stream(application_id)
         rec.spawn(port=port, connect=True, memory_limit=memory_limit)
         return cls(rec, target=f"the spawned rerun viewer (port {port})")
 
     @classmethod
-    def connect(cls, url: str | None = None, application_id: str = APPLICATION_ID) -> Recorder:
+    def connect(cls, url: str | None = None, application_id: str = APPLICATION_ID) -> RerunRecorder:
         """Stream to a running viewer (``--rerun-connect URL``).
 
         url is a rerun 0.41 gRPC url: ``rerun+http://HOST:PORT/proxy`` (the default is
@@ -718,20 +536,6 @@ class Recorder:
         if self._tmp_path is not None:
             self._tmp_path.unlink(missing_ok=True)
             self._tmp_path = None
-
-    def __enter__(self) -> Recorder:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
 
     # logging ----------------------------------------------------------------------------------
 

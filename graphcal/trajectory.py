@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graphcal.errors import GeoreferenceError, InputError
-from graphcal.geodesy import LocalFrame, R_ENU_NED
+from graphcal.geodesy import R_ENU_NED, LocalFrame
 from graphcal.rotations import (
     matrix_to_quaternion,
     matrix_to_rpy,

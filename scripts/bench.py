@@ -233,20 +233,21 @@ class StageTimer:
 
     georeference: graphcal.adjustment.georeference_run (every outer iteration); patches:
     graphcal.adjustment.extract_patches; build_problem: graphcal.pipeline.build_problem
-    (trajectory interpolation at every shot); georeference_before: graphcal.pipeline's
+    (trajectory interpolation at every shot); georeference_before: graphcal.recording's
     georeference_run (the "before" clouds calibrate() computes for the rerun recording).
     """
 
     def __init__(self) -> None:
         import graphcal.adjustment as adj
         import graphcal.pipeline as pipe
+        import graphcal.recording as recording
 
         self.t = {"georeference": 0.0, "patches": 0.0, "build_problem": 0.0,
                   "georeference_before": 0.0}
         for module, attr, key in ((adj, "georeference_run", "georeference"),
                                   (adj, "extract_patches", "patches"),
                                   (pipe, "build_problem", "build_problem"),
-                                  (pipe, "georeference_run", "georeference_before")):
+                                  (recording, "georeference_run", "georeference_before")):
             setattr(module, attr, self._wrap(getattr(module, attr), key))
 
     def _wrap(self, fn, key):
@@ -328,7 +329,8 @@ def run_icp(sim_dir: Path) -> dict:
     from graphcal.adjustment import Adjustment
     from graphcal.config import load_project
     from graphcal.model import georeference_run
-    from graphcal.pipeline import build_problem, load_drive
+    from graphcal.drive import load_drive
+    from graphcal.problem import build_problem
 
     reg = o3d.pipelines.registration
     project = load_project(sim_dir / "project.toml", {"output": {"rerun": False}})
@@ -419,7 +421,8 @@ def run_micro(sim_dir: Path) -> dict:
     from graphcal.config import load_project
     from graphcal.model import georeference_run
     from graphcal.patches import extract_patches
-    from graphcal.pipeline import build_problem, load_drive
+    from graphcal.drive import load_drive
+    from graphcal.problem import build_problem
 
     project = load_project(sim_dir / "project.toml", {
         "output": {"rerun": False},

@@ -10,7 +10,7 @@ import pytest
 from graphcal.adjustment import Adjustment, NodePrior, Problem, ScannerSetup
 from graphcal.config import parse_config
 from graphcal.errors import SolverError
-from graphcal.pipeline import observability
+from graphcal.observability import observability
 
 from scene import LEVER, make_drive
 

@@ -12,18 +12,11 @@ import pytest
 from rich.console import Console
 
 from graphcal.errors import InputError
-from graphcal.report import (
-    calculation_mode,
-    format_duration,
-    load_result_json,
-    normal_orientation,
-    plot_residuals,
-    protocol_from_json,
-    protocol_text,
-    render_protocol,
-    result_json,
-    write_result,
-)
+from graphcal.export import write_result
+from graphcal.io.calibration_json import load_result_json, result_json
+from graphcal.plots import normal_orientation, plot_residuals
+from graphcal.protocol import calculation_mode, format_duration, protocol_from_json, protocol_text
+from graphcal.terminal import render_protocol
 from graphcal.result import (
     AngleObservability,
     CalibrationResult,

@@ -10,12 +10,11 @@ import numpy as np
 import pytest
 
 from graphcal.errors import ConfigError
-from graphcal.rerun_bridge import (
-    RUN_PALETTE,
-    Recorder,
+from graphcal.plots import residual_bin_edges
+from graphcal.recording import Recorder
+from graphcal.rerun_bridge import RUN_PALETTE, RerunRecorder, residual_colors
+from graphcal.sections import (
     densest_facade,
-    residual_bin_edges,
-    residual_colors,
     section_coordinates,
     select_cross_section,
     thin_evenly,
@@ -82,7 +81,7 @@ def _entity(summary_line: str) -> str:
 @pytest.fixture(scope="module")
 def rrd(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("rrd") / "graphcal.rrd"
-    with Recorder.to_file(path) as rec:
+    with RerunRecorder.to_file(path) as rec:
         record_session(rec)
         assert not path.exists(), "the .rrd appears only when the recording is complete"
     return path
@@ -143,7 +142,7 @@ def test_recording_contents(rrd: Path) -> None:
 def test_disabled_recorder_writes_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(tmp_path)
     rec = Recorder.disabled()
-    assert not rec.enabled and rec.stream is None
+    assert not rec.enabled and rec.path is None
     record_session(rec)
     rec.close()
     assert list(tmp_path.iterdir()) == []
@@ -152,7 +151,7 @@ def test_disabled_recorder_writes_nothing(tmp_path: Path, monkeypatch: pytest.Mo
 def test_exception_in_the_block_leaves_no_rrd(tmp_path: Path) -> None:
     path = tmp_path / "graphcal.rrd"
     with pytest.raises(RuntimeError, match="boom"):
-        with Recorder.to_file(path) as rec:
+        with RerunRecorder.to_file(path) as rec:
             rec.world_axes()
             rec.cloud("before", "r", 0, np.zeros((10, 3)), 10)
             raise RuntimeError("boom")
@@ -162,7 +161,7 @@ def test_exception_in_the_block_leaves_no_rrd(tmp_path: Path) -> None:
 def test_abort_keeps_an_older_recording(tmp_path: Path) -> None:
     path = tmp_path / "graphcal.rrd"
     path.write_bytes(b"old")
-    rec = Recorder.to_file(path)
+    rec = RerunRecorder.to_file(path)
     rec.world_axes()
     rec.abort()
     assert path.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["graphcal.rrd"]
@@ -170,7 +169,7 @@ def test_abort_keeps_an_older_recording(tmp_path: Path) -> None:
 
 def test_connect_rejects_a_bad_url() -> None:
     with pytest.raises(ConfigError, match="--rerun-connect"):
-        Recorder.connect("http://localhost:9876")
+        RerunRecorder.connect("http://localhost:9876")
 
 
 def test_select_cross_section_and_section_coordinates() -> None:

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from graphcal.config import load_project
-from graphcal.pipeline import calibrate, node_groups
+from graphcal.pipeline import calibrate
+from graphcal.problem import node_groups
 from graphcal.simulate.config import parse_simulation_config
 from graphcal.simulate.run import simulate
 

@@ -1,0 +1,134 @@
+"""Reading a drive: the trajectory, its accuracy and every run, brought into the scanner frame.
+
+    drive = load_drive(project)   # Drive: local frame, trajectory, mountings, runs (SOCS points)
+
+Points exported georeferenced (points_frame = "world") are un-georeferenced with the navigation
+and the nominal mounting, so that every later stage works on scanner-frame points and shot times.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from graphcal.config import Project
+from graphcal.errors import ConfigError, InputError
+from graphcal.geodesy import LocalFrame
+from graphcal.georeference import Mounting, ungeoreference
+from graphcal.io.csv_trajectory import read_trajectory
+from graphcal.io.las import PointCloud, read_points, split_by_point_source_id
+from graphcal.io.sbet import read_smrmsg
+from graphcal.trajectory import LocalTrajectory, Trajectory, TrajectoryAccuracy
+
+Array = NDArray[np.float64]
+Progress = Callable[[str, float], None]
+
+
+def no_progress(_: str, __: float) -> None:
+    """A progress callback that reports nothing."""
+    return None
+
+
+@dataclass
+class Run:
+    """One run (strip) in the scanner frame, with what is needed to write it back corrected."""
+
+    name: str
+    scanner: int
+    path: Path
+    x_scanner: Array  # (N, 3) SOCS metres
+    t: Array  # (N,) GPS seconds of week
+    cloud: PointCloud
+    file_index: NDArray[np.int64] | None = None  # indices in the file when split by source id
+
+
+@dataclass
+class Drive:
+    project: Project
+    frame: LocalFrame
+    trajectory: Trajectory
+    local: LocalTrajectory
+    accuracy: TrajectoryAccuracy | None
+    mountings: list[Mounting]
+    runs: list[Run]
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def load_drive(project: Project, progress: Progress = no_progress) -> Drive:
+    """Read the trajectory, its accuracy and every run, and bring the runs into the scanner frame."""
+    cfg = project.config
+    t0 = time.perf_counter()
+    progress("reading the trajectory", 0.0)
+    trajectory = read_trajectory(project.resolve(cfg.trajectory.path), cfg.trajectory)
+    accuracy = (read_smrmsg(project.resolve(cfg.trajectory.accuracy))
+                if cfg.trajectory.accuracy else None)
+    f = cfg.frame
+    if None in (f.origin_lat_deg, f.origin_lon_deg, f.origin_height_m) and any(
+            v is not None for v in (f.origin_lat_deg, f.origin_lon_deg, f.origin_height_m)):
+        raise ConfigError(f"{project.path}: give all of [frame] origin_lat_deg, origin_lon_deg "
+                          "and origin_height_m, or none")
+    if f.origin_lat_deg is not None:
+        frame = LocalFrame(np.radians(f.origin_lat_deg), np.radians(f.origin_lon_deg),
+                           float(f.origin_height_m))
+    else:
+        mid = len(trajectory) // 2
+        frame = LocalFrame(float(trajectory.lat[mid]), float(trajectory.lon[mid]),
+                           float(trajectory.height[mid]))
+    local = trajectory.in_frame(frame, cfg.trajectory.gap_factor)
+    timings = {"read_trajectory": time.perf_counter() - t0}
+
+    mountings, runs = [], []
+    n_files = sum(len(s.runs) for s in cfg.scanner)
+    done = 0
+    t_read = t_georef = 0.0
+    for s, sc in enumerate(cfg.scanner):
+        mounting = Mounting.from_degrees(sc.lever_arm_m, sc.rotation, sc.boresight_rpy_deg,
+                                         name=sc.name)
+        mountings.append(mounting)
+        for rel in sc.runs:
+            path = project.resolve(rel)
+            progress(f"reading {path.name}", done / max(n_files, 1))
+            ta = time.perf_counter()
+            # Scanner-frame files carry their own (engineering) CRS record: [frame] crs is for
+            # georeferenced files only.
+            crs = None if sc.points_frame == "scanner" else cfg.frame.crs
+            cloud = read_points(path, crs=crs, gps_week=cfg.trajectory.gps_week)
+            _check_week(cloud, trajectory, path)
+            t_read += time.perf_counter() - ta
+            parts = (split_by_point_source_id(cloud) if sc.split_by_point_source_id
+                     else [(None, cloud)])
+            for source_id, part in parts:
+                tb = time.perf_counter()
+                name = path.stem if source_id is None else f"{path.stem}_{source_id}"
+                if sc.points_frame == "scanner":
+                    x_scanner = part.xyz
+                else:
+                    p_local = frame.ecef_to_local(part.crs.to_ecef(*part.xyz.T, source=str(path)))
+                    x_scanner = ungeoreference(p_local, part.gps_time, local, mounting,
+                                               source=str(path))
+                index = (np.flatnonzero(cloud.point_source_id == source_id)
+                         if source_id is not None else None)
+                runs.append(Run(name, s, path, x_scanner, part.gps_time, part, index))
+                t_georef += time.perf_counter() - tb
+            done += 1
+    if len({r.name for r in runs}) != len(runs):  # e.g. run_1.las of two scanners
+        for r in runs:
+            r.name = f"{cfg.scanner[r.scanner].name}_{r.name}"
+    if len({r.name for r in runs}) != len(runs):
+        raise ConfigError(f"{project.path}: a run file is listed twice; list each file once")
+    timings["read_points"] = t_read
+    timings["ungeoreference"] = t_georef
+    return Drive(project, frame, trajectory, local, accuracy, mountings, runs, timings)
+
+
+def _check_week(cloud: PointCloud, trajectory: Trajectory, path: Path) -> None:
+    if cloud.time_encoding == "adjusted" and trajectory.gps_week is not None \
+            and cloud.gps_week is not None and cloud.gps_week != trajectory.gps_week:
+        raise InputError(f"{path}: points are from GPS week {cloud.gps_week}, the trajectory "
+                         f"from week {trajectory.gps_week}; check [trajectory] gps_week")
+

@@ -1,0 +1,153 @@
+"""Everything a calibration writes: calibration.json, protocol.txt, residuals.png, the corrected
+SBET and the corrected LAS/LAZ of every run. Each file is written whole or not at all.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from graphcal.adjustment import Adjustment, Problem
+from graphcal.drive import Drive
+from graphcal.errors import ConfigError
+from graphcal.io.atomic import write_text_atomic
+from graphcal.io.calibration_json import RESULT_FILE, result_json
+from graphcal.io.las import write_like
+from graphcal.io.sbet import write_sbet
+from graphcal.model import (
+    Estimate,
+    georeference_run,
+    interpolate_nodes,
+    node_segments,
+    rotate_vectors,
+)
+from graphcal.plots import CROSS_SECTION_FILE, RESIDUALS_FILE, plot_cross_section, plot_residuals
+from graphcal.protocol import PROTOCOL_FILE, protocol_from_json
+from graphcal.result import CalibrationResult
+from graphcal.sections import SectionPlane, facade_of, select_cross_section
+from graphcal.trajectory import LocalTrajectory, Trajectory
+
+if TYPE_CHECKING:
+    from graphcal.pipeline import Calibration
+
+Array = np.ndarray
+
+
+def write_result(result: CalibrationResult, out_dir: str | os.PathLike[str]) -> dict[str, Path]:
+    """Write calibration.json, protocol.txt and residuals.png into out_dir, each atomically.
+
+    Returns
+    -------
+    dict with keys "result", "protocol", "residuals" and the paths written.
+    """
+    out = Path(out_dir)
+    data = result_json(result)
+    paths = {
+        "result": out / RESULT_FILE,
+        "protocol": out / PROTOCOL_FILE,
+        "residuals": out / RESIDUALS_FILE,
+    }
+    write_text_atomic(paths["result"], json.dumps(data, indent=2, allow_nan=False) + "\n")
+    write_text_atomic(paths["protocol"], protocol_from_json(data))
+    plot_residuals(result, paths["residuals"])
+    return paths
+
+
+
+def corrected_trajectory(drive: Drive, problem: Problem, est: Estimate) -> Trajectory:
+    """The navigation solution with the estimated corrections applied inside every run's span.
+
+    Outside the runs the solution is kept as it was (no data there to correct it).
+    """
+    local = drive.local
+    p = local.p_local.copy()
+    R = local.R_local_body.copy()
+    for i, nt in enumerate(problem.node_times):
+        sel = np.flatnonzero((local.time >= nt[0]) & (local.time <= nt[-1]))
+        if len(sel) == 0:
+            continue
+        theta, d = interpolate_nodes(est.nodes[i], *node_segments(nt, local.time[sel]))
+        p[sel] += d
+        for col in range(3):
+            R[sel, :, col] = rotate_vectors(theta, R[sel, :, col])
+    fixed = LocalTrajectory(local.time, p, R, source=local.source, gap_factor=local.gap_factor)
+    return fixed.to_trajectory(drive.frame, drive.trajectory)
+
+
+def write_corrected_points(calib: Calibration, out_dir: Path, fmt: str = "same") -> list[Path]:
+    """Corrected LAS/LAZ per input file: every attribute kept, coordinates replaced.
+
+    Written as ``<file stem>_adjusted.<las|laz>`` (the scanner's name in front when two scanners'
+    files share a stem).
+    """
+    drive, problem, est = calib.drive, calib.problem, calib.solution.estimate
+    cfg = drive.project.config
+    by_file: dict[Path, list[int]] = {}
+    for i, run in enumerate(drive.runs):
+        if cfg.scanner[run.scanner].points_frame == "scanner":
+            raise ConfigError(f"{run.path}: corrected export of scanner-frame runs is not "
+                              "supported; export the world-frame runs instead")
+        by_file.setdefault(run.path, []).append(i)
+    stems = [p.stem for p in by_file]
+    written = []
+    for path, members in by_file.items():
+        xyz = np.empty((sum(len(drive.runs[i].t) for i in members), 3))
+        for i in members:
+            run = drive.runs[i]
+            p_local = georeference_run(problem.runs[i], est)
+            new = run.cloud.crs.from_ecef(drive.frame.local_to_ecef(p_local))
+            xyz[slice(None) if run.file_index is None else run.file_index] = new
+        stem = path.stem
+        if stems.count(stem) > 1:
+            stem = f"{cfg.scanner[drive.runs[members[0]].scanner].name}_{stem}"
+        suffix = path.suffix if fmt == "same" else f".{fmt}"
+        out = out_dir / f"{stem}_adjusted{suffix}"
+        write_like(path, out, xyz)
+        written.append(out)
+    return written
+
+
+def write_corrected_sbet(calib: Calibration, out_dir: Path) -> Path:
+    """The corrected navigation as out_dir/sbet_adjusted.out (see :func:`corrected_trajectory`)."""
+    out = out_dir / "sbet_adjusted.out"
+    write_sbet(out, corrected_trajectory(calib.drive, calib.problem, calib.solution.estimate))
+    return out
+
+
+
+def section_clouds(calib: Calibration, width_m: float
+                   ) -> tuple[SectionPlane, dict[str, Array], dict[str, Array]] | None:
+    """The points of every run in a width_m slab through the densest facade, before and after.
+
+    The same plane and slab as the recording's cross-section; None when no patch is vertical.
+    """
+    problem, sol = calib.problem, calib.solution
+    plane = facade_of(sol.patches)
+    if plane is None:
+        return None
+    initial = Adjustment(problem).initial_estimate()
+    before, after = {}, {}
+    for run in problem.runs:
+        p = georeference_run(run, initial)
+        inside = np.flatnonzero(select_cross_section(p, plane.origin, plane.normal, width_m))
+        before[run.name] = p[inside]
+        after[run.name] = georeference_run(run, sol.estimate, inside)
+    return plane, before, after
+
+
+def write_cross_section(calib: Calibration, out_dir: Path) -> Path | None:
+    """out_dir/cross_section.png, the seed's Figure 8; None when the drive has no facade."""
+    width = calib.drive.project.config.output.cross_section_width_m
+    section = section_clouds(calib, width)
+    if section is None:
+        return None
+    plane, before, after = section
+    out = out_dir / CROSS_SECTION_FILE
+    plot_cross_section(before, after, plane, out,
+                       f"{width:g} m cross-section through the densest facade "
+                       f"({plane.n_points:,} patch points)")
+    return out

@@ -1,0 +1,111 @@
+"""Setting up the adjustment problem: run geometry, node groups and the navigation's priors.
+
+    problem = build_problem(drive, mode)   # RunGeometry per run, NodePrior per node group, scanners
+
+The priors are the navigation's own accuracy (smrmsg) at every trajectory node, as covariances of
+the node correction [theta, d] and as whitening rows per channel (roll, pitch, heading, E, N, U)
+for the variance components the adjustment estimates.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from graphcal.adjustment import NodePrior, Problem, ScannerSetup
+from graphcal.drive import Drive
+from graphcal.model import RunGeometry, node_times_for
+from graphcal.trajectory import LocalTrajectory, TrajectoryAccuracy
+
+Array = NDArray[np.float64]
+
+
+def node_priors(local: LocalTrajectory, accuracy: TrajectoryAccuracy | None, node_times: Array,
+                default_pos_m: list[float], default_att_deg: list[float]) -> NodePrior:
+    """Covariance of [theta, d] at each node from the navigation's own accuracy.
+
+    Position RMS is north/east/down, reordered to east/north/up. Roll and pitch RMS are about the
+    body's x and y axes and heading RMS about the vertical: the rotation-vector covariance in the
+    local frame is R_local_body diag(roll^2, pitch^2, heading^2) R_local_body^T.
+    """
+    if accuracy is not None:
+        pos, att = accuracy.at(node_times)
+    else:
+        pos = np.tile(np.asarray(default_pos_m, float), (len(node_times), 1))
+        att = np.tile(np.radians(np.asarray(default_att_deg, float)), (len(node_times), 1))
+    pos = np.maximum(pos, 1e-4)
+    att = np.maximum(att, np.radians(1e-4))
+    _, R = local.interpolate(np.clip(node_times, local.time[0], local.time[-1]), source="nodes")
+    cov = np.zeros((len(node_times), 6, 6))
+    cov[:, :3, :3] = np.einsum("nij,nj,nkj->nik", R, att**2, R)
+    sigma_enu = pos[:, [1, 0, 2]]
+    cov[:, 3:, 3:] = np.einsum("nj,jk->njk", sigma_enu**2, np.eye(3))
+    # Whitened channels roll, pitch, heading (body axes) and east, north, up: W cov W^T = I.
+    whitening = np.zeros_like(cov)
+    whitening[:, :3, :3] = np.swapaxes(R, 1, 2) / att[:, :, None]
+    whitening[:, 3:, 3:] = np.einsum("nj,jk->njk", 1.0 / sigma_enu, np.eye(3))
+    return NodePrior(cov, whitening)
+
+
+def node_groups(spans: list[tuple[float, float]]) -> tuple[list[int], list[tuple[float, float]]]:
+    """Runs whose time spans overlap share one group of trajectory nodes (one trajectory).
+
+    Returns the group of each run and each group's time span, groups in time order.
+    """
+    order = sorted(range(len(spans)), key=lambda i: spans[i][0])
+    group_of = [0] * len(spans)
+    merged: list[list[float]] = []
+    for i in order:
+        t0, t1 = spans[i]
+        if merged and t0 <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], t1)
+        else:
+            merged.append([t0, t1])
+        group_of[i] = len(merged) - 1
+    return group_of, [(a, b) for a, b in merged]
+
+
+def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | None = None,
+                  lever_arm: dict[str, Array] | None = None, only: list[int] | None = None
+                  ) -> Problem:
+    """The adjustment problem for a mode: joint, boresight-only or strip.
+
+    ``boresight_deg`` / ``lever_arm`` replace the project's mounting per scanner name (strip
+    adjustment with a calibration); ``only`` restricts the problem to some of the drive's runs.
+    """
+    cfg = drive.project.config
+    solver = cfg.solver
+    chosen = [drive.runs[i] for i in (only if only is not None else range(len(drive.runs)))]
+    group_of, spans = node_groups([(float(r.t.min()), float(r.t.max())) for r in chosen])
+    group_times = [node_times_for(t0, t1, solver.node_interval_s) for t0, t1 in spans]
+    priors = [node_priors(drive.local, drive.accuracy, times, solver.default_position_sigma_m,
+                          solver.default_attitude_sigma_deg) for times in group_times]
+    runs = []
+    for i, run in enumerate(chosen):
+        p_nav, R_nav = drive.local.interpolate(run.t, source=str(run.path))
+        C = drive.mountings[run.scanner].C
+        g = group_of[i]
+        runs.append(RunGeometry(run.name, g, run.scanner, run.t, run.x_scanner @ C.T, p_nav,
+                                R_nav, group_times[g]))
+    scanners = []
+    for s, sc in enumerate(cfg.scanner):
+        m = drive.mountings[s]
+        rpy = m.boresight_rpy
+        if boresight_deg and sc.name in boresight_deg:
+            rpy = np.radians(np.asarray(boresight_deg[sc.name], float))
+        arm = m.lever_arm if not (lever_arm and sc.name in lever_arm) else \
+            np.asarray(lever_arm[sc.name], float)
+        estimate = mode != "strip" and not sc.reference
+        scanners.append(ScannerSetup(sc.name, rpy, arm, estimate_boresight=estimate,
+                                     estimate_lever_arm=estimate and solver.estimate_lever_arm))
+    run_pairs = None
+    chosen_ref = [cfg.scanner[r.scanner].reference for r in chosen]
+    if any(chosen_ref) and not all(chosen_ref):
+        # Reference scanners' runs only anchor the others: no pair of two reference runs.
+        ref = np.array([cfg.scanner[r.scanner].reference for r in chosen])
+        run_pairs = ~(ref[:, None] & ref[None, :])
+    cfg_mode = cfg.model_copy(deep=True)
+    cfg_mode.solver.mode = mode
+    return Problem(runs, scanners, priors, cfg_mode, estimate_trajectory=mode != "boresight-only",
+                   run_pairs=run_pairs)
+

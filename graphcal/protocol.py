@@ -1,0 +1,292 @@
+"""The adjustment protocol (the seed's Table 3) as plain text: what protocol.txt holds.
+
+The protocol is rendered from the result file's dict, never from the live result, so
+``graphcal report DIR`` prints exactly what ``graphcal calibrate`` printed, from calibration.json
+alone: ``protocol_text(result) == protocol_from_json(result_json(result))``. The rows are shared
+with the terminal's rich tables (graphcal.terminal).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from graphcal.io.calibration_json import json_float, result_json
+from graphcal.result import ANGLES, CalibrationResult
+
+PROTOCOL_FILE = "protocol.txt"
+
+_MODE_TEXT = {
+    "joint": "joint boresight + trajectory",
+    "boresight-only": "boresight only",
+    "strip": "strip adjustment (trajectory, boresight held)",
+}
+_OPTIMIZER_TEXT = {"isam2": "iSAM2", "lm": "Levenberg-Marquardt"}
+
+# The matching thresholds, each on its own line, as (key, label, format). Where the seed's
+# Table 3 has "Search active" and "Quadtree cells", the protocol says what graphcal does: a voxel
+# grid of cell_size_m (patches.py), candidates in the same cell or the two cells beside it along
+# the patch normal (matching.py), at most max_correspondences pairs per iteration.
+_SETTING_LINES = (
+    ("search_radius_m", "Search radius [m]", "{:.3f}"),
+    ("angle_tolerance_deg", "Angle tolerance [deg]", "{:.3f}"),
+    ("max_normal_distance_m", "Max. normal dist. [m]", "{:.3f}"),
+)
+_CANDIDATE_SEARCH = "same cell + the two neighbours along the normal"
+# Named above, or not graphcal's behaviour (older result files carry "search_active": true).
+_SHOWN_SETTINGS = {key for key, _, _ in _SETTING_LINES} | {
+    "min_change_m", "cell_size_m", "max_correspondences", "search_active", "quadtree_active"}
+_LABEL_WIDTH = 34
+
+
+def _num(value: Any, fmt: str, missing: str = "-") -> str:
+    if value is None:
+        return missing
+    try:
+        return fmt.format(value)
+    except (ValueError, TypeError):
+        return str(value)
+
+
+def format_duration(seconds: float | None) -> str:
+    """A duration as the seed's protocol writes it: "8 secs, 79 msec" (minutes first when long)."""
+    if seconds is None or not math.isfinite(seconds) or seconds < 0:
+        return "-"
+    total_ms = int(round(seconds * 1000.0))
+    minutes, rest_ms = divmod(total_ms, 60_000)
+    secs, ms = divmod(rest_ms, 1000)
+    text = f"{secs} secs, {ms} msec"
+    return f"{minutes} min, {text}" if minutes else text
+
+
+def calculation_mode(mode: str | None, optimizer: str | None) -> str:
+    """The protocol's Calculation mode line, e.g. "Adjustment (least square fitting), joint ..."."""
+    parts = ["Adjustment (least square fitting)"]
+    if mode:
+        parts.append(_MODE_TEXT.get(mode, str(mode)))
+    if optimizer:
+        parts.append(_OPTIMIZER_TEXT.get(optimizer, str(optimizer)))
+    return ", ".join(parts)
+
+
+def header_rows(data: Mapping[str, Any]) -> list[tuple[str, str]]:
+    settings = data.get("settings") or {}
+    rows = [
+        ("Calculation mode", calculation_mode(data.get("mode"), data.get("optimizer"))),
+        ("Calculation time", format_duration(json_float(data.get("runtime_s")))),
+        ("Min. change of error [m]", _num(settings.get("min_change_m"), "{:.6f}")),
+        ("Voxel cells [m]", _num(settings.get("cell_size_m"), "{:.3f}")),
+        ("Plane patches", _patches(data)),
+        ("Candidate search", _CANDIDATE_SEARCH),
+    ]
+    for key, label, fmt in _SETTING_LINES:
+        rows.append((label, _num(settings.get(key), fmt)))
+    cap = settings.get("max_correspondences")
+    rows.append(("Max. correspondences", "-" if cap is None else
+                 f"{_num(cap, '{:d}')} per iteration (a uniform random subset when more)"))
+    return rows
+
+
+def _patches(data: Mapping[str, Any]) -> str:
+    """The patches of all runs, e.g. "629 (of 6 runs)" (one correction entry per run)."""
+    text = _num(data.get("n_patches"), "{:d}")
+    runs = len(data.get("corrections") or [])
+    if runs:
+        text += f" (of {runs} run{'s' if runs != 1 else ''})"
+    return text
+
+
+def other_settings_rows(data: Mapping[str, Any]) -> list[tuple[str, str]]:
+    settings = data.get("settings") or {}
+    return [(str(k), _num(v, "{}")) for k, v in sorted(settings.items())
+            if k not in _SHOWN_SETTINGS]
+
+
+def results_rows(data: Mapping[str, Any]) -> list[tuple[str, str]]:
+    std = data.get("residual_std_m") or {}
+    before, after = json_float(std.get("before")), json_float(std.get("after"))
+    rows = [
+        ("Number of observations", _num(data.get("observations"), "{:d}")),
+        ("Number of points", _num(data.get("n_points"), "{:d}")),
+        ("Iterations", _num(data.get("iterations"), "{:d}")),
+        ("Error (Std. deviation) [m]", _num(after, "{:.4f}")),
+        ("Error before adjustment [m]", _num(before, "{:.4f}")),
+    ]
+    if before and after is not None:
+        rows.append(("Error reduction [%]", f"{100.0 * (1.0 - after / before):.1f}"))
+    rows += [
+        ("Std. deviation of unit weight", _num(json_float(data.get("sigma0")), "{:.3f}")),
+        ("Observation sigma [m]", _num(json_float(data.get("observation_sigma_m")), "{:.4f}")),
+    ]
+    return rows
+
+
+def scanner_rows(s: Mapping[str, Any]) -> list[tuple[str, str, str, str, str, str]]:
+    """(angle, value, 1-sigma, nominal, prior sigma, observability) per angle."""
+    rpy = s.get("boresight_rpy_deg") or [None] * 3
+    sig = s.get("boresight_sigma_deg") or [None] * 3
+    nominal = s.get("nominal_boresight_rpy_deg") or [None] * 3
+    obs = s.get("observability") or {}
+    rows = []
+    for k, angle in enumerate(ANGLES):
+        o = obs.get(angle) or {}
+        verdict = str(o.get("verdict", "-"))
+        rows.append(
+            (
+                angle.capitalize(),
+                _num(json_float(rpy[k]), "{:+.4f}"),
+                _num(json_float(sig[k]), "{:.4f}"),
+                _num(json_float(nominal[k]), "{:+.4f}"),
+                _num(json_float(o.get("prior_sigma_deg")), "{:.3f}"),
+                verdict,
+            )
+        )
+    return rows
+
+
+def format_vector(values: Any, fmt: str) -> str:
+    if not values:
+        return "-"
+    return ", ".join(_num(json_float(v), fmt) for v in values)
+
+
+def _table(header: tuple[str, ...], rows: list[tuple[str, ...]], align: str) -> list[str]:
+    """Plain-text columns, indented two spaces; align has one "l" or "r" per column."""
+    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
+
+    def line(row: tuple[str, ...]) -> str:
+        cells = [
+            str(cell).ljust(w) if a == "l" else str(cell).rjust(w)
+            for cell, w, a in zip(row, widths, align)
+        ]
+        return ("  " + "  ".join(cells)).rstrip()
+
+    return [line(header), "  " + "  ".join("-" * w for w in widths), *map(line, rows)]
+
+
+def _kv(rows: list[tuple[str, str]]) -> list[str]:
+    return [f"{label + ':':<{_LABEL_WIDTH}}{value}" for label, value in rows]
+
+
+def protocol_from_json(data: Mapping[str, Any]) -> str:
+    """The adjustment protocol (seed Table 3 and more) as plain text, from a result file dict.
+
+    Works on any dict with CONVENTIONS.md's keys; graphcal's extra keys are shown when present.
+    """
+    title = f"graphcal {data.get('graphcal_version', '')} scan data adjustment protocol".replace(
+        "  ", " "
+    )
+    lines = [title, "=" * len(title), *_kv(header_rows(data))]
+    other = other_settings_rows(data)
+    if other:
+        lines += ["", "Other settings", *_kv(other)]
+
+    lines += ["", "Calculation results", *_kv(results_rows(data))]
+
+    scanners = data.get("scanners") or {}
+    if scanners:
+        lines += ["", "Boresight [deg]"]
+        summary = []
+        for name, s in scanners.items():
+            rpy = (s.get("boresight_rpy_deg") or [None] * 3)[:3]
+            summary.append((str(name), *(_num(json_float(v), "{:+.4f}") for v in rpy)))
+        lines += _table(("Name", "Roll", "Pitch", "Yaw"), summary, "lrrr")
+
+    for name, s in scanners.items():
+        state = "estimated" if s.get("estimated", True) else "held, not estimated"
+        lines += ["", f"Scanner {name} ({state})"]
+        lines += _table(
+            ("Angle", "Value [deg]", "1-sigma [deg]", "Nominal [deg]", "Prior [deg]",
+             "Observability"),  # fmt: skip
+            scanner_rows(s),
+            "lrrrrl",
+        )
+        obs = s.get("observability") or {}
+        notes = [f"{a}: {obs[a]['note']}" for a in ANGLES if (obs.get(a) or {}).get("note")]
+        lines += [f"  note  {n}" for n in notes]
+        lever = f"  Lever arm [m]:  {format_vector(s.get('lever_arm_m'), '{:+.4f}')}"
+        if s.get("lever_arm_sigma_m"):
+            lever += f"   (1-sigma {format_vector(s.get('lever_arm_sigma_m'), '{:.4f}')})"
+        lines.append(lever)
+
+    history = data.get("history") or []
+    if history:
+        lines += ["", "Iterations"]
+        rows = [
+            (
+                _num(h.get("iteration"), "{:d}"),
+                str(h.get("stage", "")),
+                _num(json_float(h.get("rms_m")), "{:.4f}"),
+                _num(h.get("n_correspondences"), "{:d}"),
+                _num(json_float(h.get("gate_m")), "{:.3f}"),
+                _num(h.get("n_outliers"), "{:d}"),
+                _num(json_float(h.get("sigma0")), "{:.3f}"),
+                " / ".join(f"{x:.2f}" for x in h["prior_scale"]) if h.get("prior_scale")
+                else "-",
+                _num(json_float(h.get("runtime_s")), "{:.2f}"),
+            )
+            for h in history
+        ]
+        lines += _table(("#", "Stage", "RMS [m]", "Observations", "Gate [m]", "Outliers",
+                         "sigma0", "Prior scale t/h/hz/v", "Time [s]"), rows, "rlrrrrrrr")
+    noise = data.get("noise_model")
+    if isinstance(noise, dict):
+        lines += ["", NOISE_TITLE, *_kv(noise_rows(noise))]
+        scales = noise.get("prior_scale") or {}
+        if scales:
+            rows = [(str(k), *[_num(json_float(x), "{:.2f}") for x in v]) for k, v in scales.items()]
+            lines += ["  Navigation prior: estimated sigma / smrmsg sigma per run"]
+            lines += _table(("Run", "Tilt", "Heading", "Horizontal", "Vertical"), rows, "lrrrr")
+
+    timings = data.get("timings_s") or {}
+    if timings:
+        rows = [(str(k), _num(json_float(v), "{:.2f}")) for k, v in timings.items()]
+        lines += ["", "Timings [s]", *_kv(rows)]
+
+    corrections = data.get("corrections") or []
+    if corrections:
+        lines += ["", "Trajectory corrections"]
+        rows = [
+            (
+                str(c.get("name", "")),
+                _num(c.get("n_nodes"), "{:d}"),
+                _num(json_float(c.get("max_rotation_deg")), "{:.4f}"),
+                _num(json_float(c.get("max_translation_m")), "{:.4f}"),
+            )
+            for c in corrections
+        ]
+        lines += _table(("Run", "Nodes", "Max rot. [deg]", "Max shift [m]"), rows, "lrrr")
+
+    warnings = data.get("warnings") or []
+    lines += ["", "Warnings", *([f"  - {w}" for w in warnings] or ["  none"])]
+    return "\n".join(line.rstrip() for line in lines) + "\n"
+
+
+NOISE_TITLE = "Noise model (variance components estimated from the data)"
+
+
+def noise_rows(noise: Mapping[str, Any]) -> list[tuple[str, str]]:
+    rows = [
+        ("Observation variance factor", _num(json_float(noise.get("observation_variance_factor")),
+                                             "{:.4f}")),
+        ("Patch noise predicts [m]",
+         _num(json_float(noise.get("predicted_residual_std_m")), "{:.4f}")),
+        ("Converged", str(noise.get("converged"))),
+    ]
+    scales = list((noise.get("prior_scale") or {}).values())
+    if scales:
+        a = np.array([[np.nan if x is None else x for x in v] for v in scales], float)
+        rows.append(("Prior / smrmsg, horizontal",
+                     f"{np.nanmin(a[:, 2]):.2f} - {np.nanmax(a[:, 2]):.2f}"))
+        rows.append(("Prior / smrmsg, vertical",
+                     f"{np.nanmin(a[:, 3]):.2f} - {np.nanmax(a[:, 3]):.2f}"))
+    return rows
+
+
+def protocol_text(result: CalibrationResult) -> str:
+    """The adjustment protocol of a result as plain text (what protocol.txt holds)."""
+    return protocol_from_json(result_json(result))
+

@@ -1,0 +1,95 @@
+"""From a solution to the result a surveyor reads: sigmas, verdicts, noise model and history.
+
+    result = to_result(drive, problem, solution, runtime_s)   # CalibrationResult
+
+Angles leave the adjustment in radians and enter the result in degrees; everything here is
+bookkeeping, no estimation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from graphcal.adjustment import Problem, Solution
+from graphcal.drive import Drive
+from graphcal.observability import boresight_verdicts
+from graphcal.result import (
+    CalibrationResult,
+    IterationStats,
+    NoiseModel,
+    RunCorrection,
+    ScannerResult,
+)
+
+
+def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float) -> CalibrationResult:
+    """The CalibrationResult of a solution: values, sigmas, verdicts, noise model and history."""
+    cfg = problem.config
+    mode = cfg.solver.mode
+    scanners: dict[str, ScannerResult] = {}
+    warnings: list[str] = []
+    for s, sc in enumerate(problem.scanners):
+        sigma = np.degrees(np.sqrt(np.clip(np.diag(sol.boresight_cov[s]), 0, None)))
+        cond = np.degrees(sol.boresight_cond_sigma[s])
+        obs = boresight_verdicts(sigma, cond, cfg.solver.boresight_prior_sigma_deg, mode,
+                                 [r for r in problem.runs if r.scanner == s]) \
+            if sc.estimate_boresight else []
+        lever_sigma = (np.sqrt(np.clip(np.diag(sol.lever_cov[s]), 0, None))
+                       if sol.lever_cov[s] is not None else None)
+        scanners[sc.name] = ScannerResult(
+            name=sc.name, boresight_rpy_deg=np.degrees(sol.estimate.boresight_rpy[s]),
+            boresight_sigma_deg=sigma if sc.estimate_boresight else np.full(3, np.nan),
+            lever_arm_m=sol.estimate.lever_arm[s].copy(), lever_arm_sigma_m=lever_sigma,
+            nominal_boresight_rpy_deg=np.degrees(sc.boresight_rpy),
+            estimated=sc.estimate_boresight, observability=obs)
+        for o in obs:
+            if o.verdict != "determined":
+                warnings.append(f"{sc.name} {o.angle}: {o.verdict} ({o.note})")
+    warnings.extend(sol.warnings)
+    if mode == "boresight-only":
+        warnings.append("boresight-only: the trajectory is held as given, so the sigmas ignore "
+                        "the navigation errors and are far too optimistic")
+    history = [IterationStats(h.iteration, h.rms_m, h.n_correspondences,
+                              {sc.name: np.degrees(h.boresight_rpy[s]).tolist()
+                               for s, sc in enumerate(problem.scanners)}, h.sigma0, h.runtime_s,
+                              h.stage, h.gate_m, h.n_outliers,
+                              None if h.prior_variance is None else
+                              np.sqrt(np.median(h.prior_variance, axis=0)).tolist())
+               for h in sol.history]
+    prior_scale = None
+    if sol.prior_variance is not None:
+        group_runs: dict[int, list[str]] = {}
+        for r in problem.runs:
+            group_runs.setdefault(r.group, []).append(r.name)
+        prior_scale = {"+".join(names): np.sqrt(sol.prior_variance[g]).tolist()
+                       for g, names in sorted(group_runs.items())}
+    noise_model = NoiseModel(sol.variance_factor, prior_scale, sol.predicted_std_m,
+                             sol.converged)
+    corrections = [RunCorrection(r.name, r.node_times, sol.estimate.nodes[r.group][:, :3],
+                                 sol.estimate.nodes[r.group][:, 3:]) for r in problem.runs]
+    timings = dict(drive.timings)
+    timings.update({k: v for k, v in sol.timings.items() if k != "total"})
+    return CalibrationResult(
+        mode=mode, optimizer=cfg.solver.optimizer, scanners=scanners,
+        observations=len(sol.correspondences),
+        residual_std_before_m=float(np.sqrt(np.mean(sol.residuals_before ** 2))),
+        residual_std_after_m=float(np.sqrt(np.mean(sol.residuals_after ** 2))),
+        sigma0=sol.sigma0, observation_sigma_m=float(np.median(sol.observation_sigma)),
+        iterations=sol.iterations, runtime_s=runtime_s, timings_s=timings,
+        n_patches=int(sum(len(p) for p in sol.patches)),
+        n_points=int(sum(len(r) for r in problem.runs)),
+        settings={
+            "min_change_m": cfg.solver.min_change_m,
+            "search_radius_m": cfg.matching.search_radius_m,
+            "angle_tolerance_deg": cfg.matching.angle_tolerance_deg,
+            "max_normal_distance_m": cfg.matching.max_normal_distance_m,
+            "max_correspondences": cfg.matching.max_correspondences,
+            "cell_size_m": cfg.patches.cell_size_m, "node_interval_s": cfg.solver.node_interval_s,
+            "correlation_time_s": cfg.solver.correlation_time_s,
+            "robust_kernel": cfg.solver.robust_kernel,
+        },
+        residuals_before_m=sol.residuals_before, residuals_after_m=sol.residuals_after,
+        normals=sol.correspondences.normal, history=history, corrections=corrections,
+        warnings=warnings, noise_model=noise_model,
+    )
+
