@@ -21,9 +21,8 @@ from graphcal.io.las import (
     write_points,
 )
 
-LEEWARD = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "leeward"
-if not LEEWARD.is_dir():
-    LEEWARD = Path("/work/shared/data/real/leeward")
+from data_paths import LEEWARD
+
 POINTS = LEEWARD / "points.las"
 POINTS_ECEF = LEEWARD / "points_ecef.las"
 

@@ -15,9 +15,10 @@ from graphcal.io.sbet import read_sbet, read_smrmsg, write_sbet, write_smrmsg
 from graphcal.rotations import matrix_to_quaternion, rpy_to_matrix
 from graphcal.trajectory import TrajectoryAccuracy
 
-REAL = Path("/work/shared/data/real")
-SBET = REAL / "leeward" / "sbet.out"
-LEO_POSES = REAL / "leo_vlp16" / "poses_ecef_rpy.csv"
+from data_paths import LEEWARD, LEO_VLP16, require
+
+SBET = LEEWARD / "sbet.out"
+LEO_POSES = LEO_VLP16 / "poses_ecef_rpy.csv"
 
 LEO_CFG = CsvTrajectoryConfig(
     time_column="t_ns", time_scale=1e-9, position="ecef",
@@ -94,6 +95,7 @@ def test_smrmsg_round_trip_converts_arc_minutes(tmp_path: Path) -> None:
 def test_read_trajectory_dispatches_on_format() -> None:
     sbet = read_trajectory(SBET, TrajectoryConfig(path=str(SBET), gps_week=2100))
     assert len(sbet) == 200 and sbet.gps_week == 2100
+    require(LEO_POSES)
     csv = read_trajectory(LEO_POSES, TrajectoryConfig(path=str(LEO_POSES), format="csv",
                                                       csv=LEO_CFG))
     assert len(csv) == 14330
@@ -104,7 +106,7 @@ def test_read_trajectory_dispatches_on_format() -> None:
 
 @pytest.fixture(scope="module")
 def leo():
-    return read_csv_trajectory(LEO_POSES, LEO_CFG)
+    return read_csv_trajectory(require(LEO_POSES), LEO_CFG)
 
 
 def test_leo_csv_epochs_and_position(leo) -> None:
