@@ -114,8 +114,15 @@ def test_oblique_plane_near_a_face_is_not_dropped():
 def test_match_pairs_different_runs_in_the_same_cell():
     rng = np.random.default_rng(5)
     cfg = PatchConfig()
-    runs = [tilted(rng, x=(0, 4), y=(0, 2), n=3200)[0], tilted(rng, x=(0, 4), y=(0, 2), n=3200)[0],
-            tilted(rng, x=(2, 6), y=(0, 2), n=3200, z0=0.6)[0]]
+    noise = 0.003
+    # runs 0 and 1 scan the same plane; run 2 the plane lifted by 2 cm (z0 0.6 at x = 2 would
+    # continue it exactly), i.e. 2 cm x n_z along the true normal
+    lift = 0.02
+    runs = [tilted(rng, noise, x=(0, 4), y=(0, 2), n=3200)[0],
+            tilted(rng, noise, x=(0, 4), y=(0, 2), n=3200)[0],
+            tilted(rng, noise, x=(2, 6), y=(0, 2), n=3200, z0=0.6 + lift)[0]]
+    n_true = tilted(rng, n=1)[1]
+    offset = np.array([0.0, 0.0, lift * n_true[2]])  # each run's plane along n_true
     patches = [extract_patches(p, np.zeros(len(p)), cfg, run=i) for i, p in enumerate(runs)]
     assert [len(p) for p in patches] == [8, 8, 8]
     corr = match_patches(patches, MatchingConfig())
@@ -127,12 +134,13 @@ def test_match_pairs_different_runs_in_the_same_cell():
     for ra, pa, rb, pb in zip(corr.run_a, corr.patch_a, corr.run_b, corr.patch_b):
         assert patches[ra].key[pa] == patches[rb].key[pb]
     np.testing.assert_allclose(np.linalg.norm(corr.normal, axis=1), 1.0, atol=1e-3)
-    # the stored residual is the symmetric distance of the centroids
-    for c in range(len(corr)):
-        A, B = patches[corr.run_a[c]], patches[corr.run_b[c]]
-        expect = symmetric_distance(A.centroid[[corr.patch_a[c]]], A.normal[[corr.patch_a[c]]],
-                                    B.centroid[[corr.patch_b[c]]], B.normal[[corr.patch_b[c]]])
-        assert corr.residual[c] == pytest.approx(expect[0], abs=1e-12)
+    # the residual is the planes' separation along the normal, from b to a, signed by n_a: here
+    # known from the geometry. Centroid noise along the normal: 3 mm / sqrt(~400) per patch.
+    sign = np.sign(corr.normal @ n_true)
+    expect = (offset[corr.run_b] - offset[corr.run_a]) * sign
+    sigma = noise * np.sqrt(2.0 / 400)
+    np.testing.assert_allclose(corr.residual, expect, atol=5 * sigma + 2e-4)
+    assert np.abs(expect).max() > 20 * sigma  # the lifted run is told apart from the noise
     # a pair of runs excluded by ``allowed`` is not matched
     allowed = np.ones((3, 3), bool)
     allowed[0, 1] = allowed[1, 0] = False
