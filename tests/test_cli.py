@@ -131,9 +131,42 @@ def test_adjust_writes_corrected_points_keeping_every_attribute(drive, calibrate
     for dim in src.point_format.dimension_names:
         if dim not in ("X", "Y", "Z"):
             assert np.array_equal(src[dim], adj[dim]), dim
-    shift = np.hypot(adj.x - src.x, adj.y - src.y)
-    assert 0 < np.median(shift) < 0.5
     assert (out / "sbet_adjusted.out").stat().st_size == (drive / "sbet.out").stat().st_size
+    # the adjusted points lie on the simulator's true surfaces, the exported ones do not
+    for name in sorted(p.name for p in drive.glob("run_*.las")):
+        before, after = plane_distances(drive, drive / name, out / name.replace(".las",
+                                                                                "_adjusted.las"))
+        rms_before, rms_after = np.sqrt(np.mean(before**2)), np.sqrt(np.mean(after**2))
+        print(f"{name}: distance to the true planes {1000 * rms_before:.1f} -> "
+              f"{1000 * rms_after:.1f} mm RMS")
+        # measured 19-38 -> 4.5-4.9 mm (ratio 0.13-0.24) with 5 mm range noise
+        assert rms_after < 0.4 * rms_before, name
+        assert rms_after < 0.0075, name
+
+
+def plane_distances(drive: Path, *clouds: Path) -> list[np.ndarray]:
+    """Distances of the same shots in each cloud to the simulated world's true planes.
+
+    Only shots whose closest true surface is the same plane in every cloud (not clutter) count.
+    """
+    from graphcal.geodesy import LocalFrame
+    from graphcal.io.las import read_points
+    from graphcal.simulate.config import parse_simulation_config
+    from graphcal.simulate.run import make_world
+
+    truth = json.loads((drive / "truth.json").read_text())
+    lf = truth["local_frame"]
+    frame = LocalFrame(np.radians(lf["lat_deg"]), np.radians(lf["lon_deg"]), lf["height_m"])
+    world = make_world(parse_simulation_config(truth["simulation_config"]))
+    distances, planes = [], []
+    for path in clouds:
+        cloud = read_points(path)
+        d, plane = world.plane_distance(frame.ecef_to_local(cloud.crs.to_ecef(*cloud.xyz.T)))
+        distances.append(d)
+        planes.append(plane)
+    same = np.all([p == planes[0] for p in planes], axis=0) & (planes[0] >= 0)
+    assert same.mean() > 0.6, "most shots should lie on the world's planes"
+    return [d[same] for d in distances]
 
 
 def test_truncated_sbet_is_one_line_exit_1(drive, tmp_path):
