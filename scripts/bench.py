@@ -2,7 +2,8 @@
 the seed's protocol, runtime split, throughput, peak memory and scaling, with PASS/MISS targets.
 
     .venv/bin/python scripts/bench.py                  # the full matrix -> bench/results.json, .md
-    .venv/bin/python scripts/bench.py --quick --out DIR   # a tiny matrix (< 60 s), the smoke test
+    .venv/bin/python scripts/bench.py --quick --out DIR   # a tiny matrix (< 60 s)
+    .venv/bin/python scripts/bench.py --quick --only quick --out DIR  # its 40 m street (smoke test)
     .venv/bin/python scripts/bench.py --scenario demo --method joint --json OUT   # one child
 
 Every (scenario, method) runs in its own child process (``--scenario NAME --method M --json
@@ -712,7 +713,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a tiny matrix (< 60 s), for the smoke test")
     ap.add_argument("--out", default=str(ROOT / "bench"), help="folder for results.json/.md")
-    ap.add_argument("--only", nargs="*", help="run only these scenarios of the full matrix")
+    ap.add_argument("--only", nargs="*", help="run only these scenarios of the matrix (with "
+                    "--quick: quick, quick_long)")
     ap.add_argument("--scenario", help="(child) scenario name")
     ap.add_argument("--method", help="(child) simulate, joint, boresight-only, strip, icp, micro")
     ap.add_argument("--config", help="(child) simulation config")
@@ -741,6 +743,7 @@ def main() -> None:
         large.write_text(QUICK_TOML.format(seed=2, length=80.0))
         matrix = {"quick": (small, ["joint", "boresight-only", "strip", "icp", "micro"]),
                   "quick_long": (large, ["joint"])}
+        matrix = {k: v for k, v in matrix.items() if not args.only or k in args.only}
         names = ("quick", "quick_long", "quick", "quick")
     else:
         matrix = {k: v for k, v in FULL.items() if not args.only or k in args.only}
