@@ -482,7 +482,33 @@ def test_bench_matrix_quick_runs_two_drives_and_reports_them(tmp_path):
         assert len(c["boresight_error_deg"]) == 3 and len(c["observability"]) == 3, name
         assert c["peak_rss_mb"] > 50 and c["iterations"] >= len(c["rms_history_m"]) >= 3, name
         assert len(c["runs"]) == 6 and {r["kind"] for r in c["runs"]} == {"good"}, name
-        assert isinstance(drive["pass"], bool) and "boresight" in drive["checks"], name
+        assert "boresight" in drive["checks"], name
+        # the verdict follows from the figures, and flips when a figure is wrong
+        judge = bench_matrix().judge
+        assert drive["pass"] is all(drive["checks"].values()), name
+        err = np.abs(c["boresight_error_deg"])
+        assert drive["checks"]["boresight"] is bool(np.all(err <= [0.005, 0.005, 0.02])), name
+        assert drive["checks"]["within 3 sigma"] is bool(np.all(np.asarray(
+            c["error_over_sigma"]) <= 3.0)), name
+        right = dict(c, boresight_error_deg=[0.001, -0.001, 0.004],
+                     error_over_sigma=[0.5, 0.5, 0.5], rms_history_m=[0.002, 0.002, 0.002])
+        assert judge(right, drive["config"])["checks"]["boresight"] is True, name
+        assert judge(right, drive["config"])["checks"]["converged"] is True, name
+        wrong = dict(right, boresight_error_deg=[0.001, -0.001, 0.025])
+        assert judge(wrong, drive["config"])["pass"] is False, name
+        assert "boresight" in judge(wrong, drive["config"])["failed"], name
+        wobbly = dict(right, rms_history_m=[0.002, 0.0025, 0.002])
+        assert "converged" in judge(wobbly, drive["config"])["failed"], name
     assert doc["drives"]["quick_perfect_a"]["perfect_deviation_cm"] is not None
     assert (tmp_path / "out" / "matrix" / "quick_good_gm2" / "truth.json").is_file()
     assert "| quick_perfect_a |" in (tmp_path / "matrix_quick.md").read_text()
+
+
+def bench_matrix():
+    """scripts/bench_matrix.py as a module (it imports scripts/bench.py as ``bench``)."""
+    import importlib
+
+    scripts = str(Path(__file__).resolve().parents[1] / "scripts")
+    if scripts not in sys.path:
+        sys.path.insert(0, scripts)
+    return importlib.import_module("bench_matrix")
