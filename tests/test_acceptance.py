@@ -13,19 +13,26 @@ import pytest
 from graphcal.adjustment import Adjustment
 from graphcal.config import load_project
 from graphcal.evaluation import compare_to_truth
-from graphcal.pipeline import calibrate
+from graphcal.pipeline import calibrate, observability
 from graphcal.simulate.config import load_simulation_config
 from graphcal.simulate.run import simulate
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 
+_CALIBRATED: dict[tuple[Path, str, str], tuple] = {}
+
+
 def run(config: str, tmp: Path, mode: str = "joint"):
-    data = tmp / config
-    if not (data / "project.toml").exists():
-        simulate(load_simulation_config(CONFIGS / f"{config}.toml"), data)
-    calib = calibrate(load_project(data / "project.toml"), mode)
-    return calib, compare_to_truth(calib, data / "truth.json")
+    """Simulate ``config`` once and calibrate it once per mode (several tests share the result)."""
+    key = (tmp, config, mode)
+    if key not in _CALIBRATED:
+        data = tmp / config
+        if not (data / "project.toml").exists():
+            simulate(load_simulation_config(CONFIGS / f"{config}.toml"), data)
+        calib = calibrate(load_project(data / "project.toml"), mode)
+        _CALIBRATED[key] = calib, compare_to_truth(calib, data / "truth.json")
+    return _CALIBRATED[key]
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +69,36 @@ def test_degenerate_geometry_is_flagged(sims):
     roll = calib.result.scanners["VZ-400"].observability[0]
     assert roll.angle == "roll" and roll.verdict == "not determined", roll
     assert any("roll" in w for w in calib.result.warnings)
+
+
+def test_degenerate_roll_sigma_grows_against_both_directions(sims):
+    """The covariance does see the geometry, if far too little: the one-direction drive's roll
+    sigma against the two-direction demo's (measured 0.0106 vs 0.0019 deg, 5.5x)."""
+    one_way, _ = run("degenerate", sims)
+    both, _ = run("demo", sims)
+    roll = [np.degrees(np.sqrt(c.solution.boresight_cov[0][0, 0])) for c in (one_way, both)]
+    print("roll sigma one direction / both directions [deg]", roll)
+    assert roll[0] > 3 * roll[1]
+
+
+@pytest.mark.xfail(strict=True, reason="the covariance does not show the one-direction roll "
+                   "degeneracy: measured roll error 1.53 deg against a reported sigma of 0.011 deg "
+                   "(pitch 0.0045, yaw 0.0099; 144 sigma); the verdict comes from the geometry "
+                   "rule (pipeline.one_driving_direction) alone")
+def test_degenerate_roll_shows_in_the_covariance(sims):
+    """What the verdict should follow from: the reported roll sigma covers the roll error, is
+    large against the well-determined pitch, and alone gives "not determined"."""
+    calib, cmp = run("degenerate", sims)
+    sol = calib.solution
+    sigma = np.degrees(np.sqrt(np.diag(sol.boresight_cov[0])))
+    cond = np.degrees(sol.boresight_cond_sigma[0])
+    prior = calib.problem.config.solver.boresight_prior_sigma_deg
+    alone = observability(sigma, cond, prior, "joint")[0]
+    print("degenerate roll error", cmp.boresight_error_deg["VZ-400"][0], "sigma", sigma,
+          "sigma with the trajectory held", cond, "covariance-only roll verdict", alone.verdict)
+    assert cmp.sigma_ratio["VZ-400"][0] <= 3.0
+    assert sigma[0] > 10 * sigma[1]
+    assert alone.verdict == "not determined"
 
 
 def test_weak_gnss_joint_beats_the_seeds_boresight_only(sims):
