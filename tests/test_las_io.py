@@ -10,6 +10,7 @@ import laspy
 import laspy.vlrs.vlrlist
 import numpy as np
 import pytest
+from data_paths import LEEWARD
 
 from graphcal.errors import GeoreferenceError, InputError, OutputError
 from graphcal.geodesy import PointCrs, parse_crs
@@ -20,8 +21,6 @@ from graphcal.io.las import (
     write_like,
     write_points,
 )
-
-from data_paths import LEEWARD
 
 POINTS = LEEWARD / "points.las"
 POINTS_ECEF = LEEWARD / "points_ecef.las"

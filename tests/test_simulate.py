@@ -35,7 +35,7 @@ from graphcal.simulate.variety import (
     SMRMSG_SCALES,
     random_drive_config,
 )
-from graphcal.simulate.world import Surface, R_local_street
+from graphcal.simulate.world import R_local_street, Surface
 from graphcal.trajectory import Trajectory
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from data_paths import LEEWARD, LEO_VLP16, require
 
 from graphcal.config import CsvTrajectoryConfig, TrajectoryConfig
 from graphcal.errors import ConfigError, GeoreferenceError, InputError
@@ -14,8 +15,6 @@ from graphcal.io.csv_trajectory import read_csv_trajectory, read_trajectory
 from graphcal.io.sbet import read_sbet, read_smrmsg, write_sbet, write_smrmsg
 from graphcal.rotations import matrix_to_quaternion, rpy_to_matrix
 from graphcal.trajectory import TrajectoryAccuracy
-
-from data_paths import LEEWARD, LEO_VLP16, require
 
 SBET = LEEWARD / "sbet.out"
 LEO_POSES = LEO_VLP16 / "poses_ecef_rpy.csv"
