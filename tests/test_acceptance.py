@@ -87,7 +87,12 @@ def test_degenerate_roll_sigma_grows_against_both_directions(sims):
                    "rule (pipeline.one_driving_direction) alone")
 def test_degenerate_roll_shows_in_the_covariance(sims):
     """What the verdict should follow from: the reported roll sigma covers the roll error, is
-    large against the well-determined pitch, and alone gives "not determined"."""
+    large against the well-determined pitch, and alone gives "not determined".
+
+    Measured: the 1.53 deg come from the coarse-to-fine first stage (trajectory held); with
+    [solver] coarse_to_fine = false roll stays near the nominal (error -0.052 deg) with the same
+    0.011 deg sigma: the data cannot tell the two apart, the covariance says they can.
+    """
     calib, cmp = run("degenerate", sims)
     sol = calib.solution
     sigma = np.degrees(np.sqrt(np.diag(sol.boresight_cov[0])))
