@@ -10,6 +10,7 @@ import laspy
 import laspy.vlrs.vlrlist
 import numpy as np
 import pytest
+from data_paths import LEEWARD
 
 from graphcal.errors import GeoreferenceError, InputError, OutputError
 from graphcal.geodesy import PointCrs, parse_crs
@@ -21,9 +22,6 @@ from graphcal.io.las import (
     write_points,
 )
 
-LEEWARD = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "leeward"
-if not LEEWARD.is_dir():
-    LEEWARD = Path("/work/shared/data/real/leeward")
 POINTS = LEEWARD / "points.las"
 POINTS_ECEF = LEEWARD / "points_ecef.las"
 
