@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from graphcal.errors import ConfigError
 
@@ -55,16 +55,33 @@ class TrajectoryConfig(_Section):
 class ScannerConfig(_Section):
     name: str = Field(..., min_length=1, description="Scanner name, the key of its result")
     lever_arm_m: list[float] = Field(..., min_length=3, max_length=3, description="IMU origin to scanner origin, body frame, m")
-    rotation: list[list[float]] = Field([[1, 0, 0], [0, -1, 0], [0, 0, -1]], description="Nominal rotation C scanner -> body")
+    rotation: list[list[float]] | None = Field([[1, 0, 0], [0, -1, 0], [0, 0, -1]], description="Nominal rotation C scanner -> body; a spinning lidar (scans) without it has an unknown mounting, found by hand-eye")
     boresight_rpy_deg: list[float] = Field([0.0, 0.0, 0.0], min_length=3, max_length=3, description="Boresight the points were georeferenced with, deg")
     points_frame: Literal["world", "scanner"] = Field("world", description="world: georeferenced as exported; scanner: SOCS coordinates")
-    runs: list[str] = Field(..., min_length=1, description="LAS/LAZ files, one run each, relative to the project file")
+    runs: list[str] | None = Field(None, min_length=1, description="LAS/LAZ files, one run each, relative to the project file (exactly one of runs and scans)")
+    scans: str | None = Field(None, min_length=1, description="Spinning lidar: folder of per-scan PCD/PLY/.bin files, or a ROS bag / MCAP file, relative to the project file")
+    time_field: str | None = Field(None, min_length=1, description="Per-point time field of the scans; default: the first of time, t, timestamp")
+    time_base: Literal["auto", "relative", "unix", "gps"] = Field("auto", description="Scans' point times: auto (by magnitude), relative to the scan stamp, Unix time, or GPS seconds of week")
+    revolution_s: float = Field(0.1, gt=0, description="Duration of one revolution, s (rebuilds constant per-point times of organised scans)")
+    topic: str | None = Field(None, min_length=1, description="PointCloud2 topic of a bag; default: its only PointCloud2 topic")
     split_by_point_source_id: bool = Field(False, description="Split each file into runs by point_source_id")
     reference: bool = Field(False, description="Hold this scanner's boresight fixed: its cloud is the reference for the others")
 
+    @model_validator(mode="after")
+    def _runs_or_scans(self) -> ScannerConfig:
+        if (self.runs is None) == (self.scans is None):
+            raise ValueError("give exactly one of runs (LAS/LAZ files) and scans (spinning lidar)")
+        if self.scans is None and self.rotation is None:
+            raise ValueError("rotation is required for a scanner with runs")
+        if self.scans is not None and "rotation" not in self.model_fields_set:
+            object.__setattr__(self, "rotation", None)  # unknown mounting: hand-eye finds it
+        return self
+
     @field_validator("rotation")
     @classmethod
-    def _rotation_is_orthonormal(cls, value: list[list[float]]) -> list[list[float]]:
+    def _rotation_is_orthonormal(cls, value: list[list[float]] | None) -> list[list[float]] | None:
+        if value is None:
+            return value
         C = np.asarray(value, dtype=float)
         if C.shape != (3, 3):
             raise ValueError("must be a 3x3 matrix")
@@ -103,6 +120,7 @@ class SolverConfig(_Section):
     boresight_prior_sigma_deg: float = Field(1.0, gt=0, description="Weak prior of the boresight around the nominal, deg")
     estimate_lever_arm: bool = Field(False, description="Also estimate the lever arm")
     lever_arm_prior_sigma_m: float = Field(0.05, gt=0, description="Prior of the lever arm when estimated, m")
+    estimate_time_offset: bool = Field(False, description="Also estimate each spinning lidar's clock offset (a point stamped t was measured at t - time_offset_s)")
     observation_sigma_floor_m: float = Field(0.01, ge=0, description="Initial floor for unmodelled error in each observation, m (then estimated)")
     estimate_variance: bool = Field(True, description="Estimate the observation variance component from the residuals")
     estimate_prior_variance: bool = Field(True, description="Estimate variance components of the navigation prior per node group (tilt, heading, horizontal, vertical): smrmsg and correlation time are inputs, not truth")
