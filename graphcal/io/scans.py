@@ -33,7 +33,8 @@ Constant time (the Leo recorder bug)
     When every point of a scan has the same time and the cloud is organised (the reader knows each
     point's firing column: the Leo ``.bin`` is column-major with ``rings`` points a column, an
     organised PCD or PointCloud2 is ring-major with one row per ring), the time is rebuilt as
-    ``time + column * revolution_s / columns`` (``rebuild_time = "auto"``). An unorganised cloud
+    ``time + column * revolution_s / columns`` (``rebuild_time = "auto"``; ``columns``: the scan's
+    own column count unless given). An unorganised cloud
     with constant times is refused unless ``rebuild_time = "never"``.
 
 All times end in GPS seconds of week (the trajectory's time, CONVENTIONS "Time"); the one
@@ -114,6 +115,10 @@ class ScanOptions:
     rebuild_time : "auto" (when constant within an organised scan), "always" or "never".
     revolution_s : duration of one revolution, for a rebuilt time, s.
     rings : points per firing column of the Leo ``.bin`` layout.
+    columns : firing columns of a full revolution, for a rebuilt time (a column is
+        ``revolution_s / columns`` after the previous one); None: the scan's own column count
+        (a scan short of a few columns then spreads them over the revolution: 0.1 % of it
+        for the Leo scans of 1822 instead of 1824 columns).
     topic : PointCloud2 topic of a bag; None: the only PointCloud2 topic.
     """
 
@@ -123,6 +128,7 @@ class ScanOptions:
     revolution_s: float = 0.1
     rings: int = 16
     topic: str | None = None
+    columns: int | None = None
 
 
 @dataclass
@@ -315,7 +321,7 @@ def cloud_to_scan(cloud: RawCloud, options: ScanOptions = ScanOptions()) -> Scan
             raise InputError(f"{source}: the time field '{time_name}' is constant within the scan"
                              " and the cloud is not organised, so per-point times cannot be "
                              "rebuilt; export per-point times or set rebuild_time = \"never\"")
-        t = t + cloud.column[valid] * (options.revolution_s / cloud.n_columns)
+        t = t + cloud.column[valid] * (options.revolution_s / (options.columns or cloud.n_columns))
     ring = f["ring"][valid].astype(np.int16) if "ring" in f else None
     intensity = f["intensity"][valid].astype(np.float32) if "intensity" in f else None
     if stamp is None:
@@ -368,13 +374,16 @@ def _point_count(path: Path) -> int | None:
 
 @dataclass
 class FolderReader:
-    """A folder of per-scan files of one format (PCD, PLY or Leo .bin), in stamp or name order."""
+    """A folder of per-scan files of one format (PCD, PLY or Leo .bin), in stamp or name order
+    (or one such file)."""
 
     path: Path
     options: ScanOptions = field(default_factory=ScanOptions)
 
     def files(self) -> list[Path]:
         readers = _file_readers()
+        if self.path.is_file():
+            return [self.path]
         files = [p for p in self.path.iterdir() if p.is_file() and p.suffix.lower() in readers]
         if not files:
             raise InputError(f"{self.path}: no scan files (.pcd, .ply, .bin) in the folder; "
@@ -418,21 +427,22 @@ def open_scans(path: str | Path, options: ScanOptions = ScanOptions()) -> ScanRe
         from graphcal.io.rosbag import BagReader
 
         return BagReader(path, options)
-    if path.is_dir():
+    if path.is_dir() or path.suffix.lower() in _file_readers():
         return FolderReader(path, options)
     raise InputError(f"{path}: not a folder of scans nor a ROS bag (.bag, .mcap, bag folder)")
 
 
 def read_scans(path: str | Path, *, time_field: str | None = None, time_base: TimeBase = "auto",
                rebuild_time: RebuildTime = "auto", revolution_s: float = 0.1, rings: int = 16,
-               topic: str | None = None) -> Iterator[Scan]:
+               topic: str | None = None, columns: int | None = None) -> Iterator[Scan]:
     """The scans of a folder or bag, lazily, in time order.
 
     Parameters
     ----------
-    path : a folder of per-scan PCD / PLY / Leo .bin files, a ROS 1 .bag, a ROS 2 bag folder or an
-        .mcap file.
-    time_field, time_base, rebuild_time, revolution_s, rings, topic : see :class:`ScanOptions`.
+    path : a folder of per-scan PCD / PLY / Leo .bin files (or one such file), a ROS 1 .bag, a
+        ROS 2 bag folder or an .mcap file.
+    time_field, time_base, rebuild_time, revolution_s, rings, topic, columns : see
+        :class:`ScanOptions`.
 
     Yields
     ------
@@ -444,7 +454,7 @@ def read_scans(path: str | Path, *, time_field: str | None = None, time_base: Ti
     InputError
         A missing path, an unreadable, empty or inconsistent scan (one line naming it).
     """
-    options = ScanOptions(time_field, time_base, rebuild_time, revolution_s, rings, topic)
+    options = ScanOptions(time_field, time_base, rebuild_time, revolution_s, rings, topic, columns)
     reader = open_scans(path, options)
     for cloud in reader.clouds():
         yield cloud_to_scan(cloud, options)

@@ -84,6 +84,8 @@ class DriveConfig(_Section):
     gps_week: int = Field(2300, ge=0, description="GPS week of the survey")
     suspension_deg: list[float] = Field([0.15, 0.10], min_length=2, max_length=2, description="Amplitude of the suspension's roll and pitch motion, deg")
     wander_angle_deg: float = Field(0.0, description="Wander angle at the site origin, deg; non-zero follows a wander-azimuth mechanisation")
+    lane_changes: int = Field(0, ge=0, le=10, description="Lane changes per pass over the built-up street (to the other lane and back, alternately), evenly spaced")
+    lane_change_length_m: float = Field(25.0, gt=2, description="Length of one lane change along the street, m")
 
 
 class RunWindow(_Section):
@@ -156,6 +158,33 @@ class ScannerSimConfig(_Section):
         return self
 
 
+class SpinningLidarSimConfig(_Section):
+    """A spinning lidar (Velodyne / Ouster-like) scanning the whole drive, written as PCD scans."""
+
+    name: str = Field("VLP-16", min_length=1, description="Lidar name in the project file")
+    rings: Literal[16, 32, 64, 128] = Field(16, description="Laser rings (beams), evenly spread over vertical_fov_deg")
+    vertical_fov_deg: Range = Field([-15.0, 15.0], description="Elevation of the lowest and highest ring, deg")
+    rate_hz: Literal[10, 20] = Field(10, description="Revolutions per second")
+    columns: int = Field(1800, ge=36, le=4096, description="Firing columns per revolution (azimuth steps); all rings of a column fire together")
+    range_noise_m: float = Field(0.02, ge=0, le=0.1, description="Gaussian range noise along the beam (1 sigma), m")
+    min_range_m: float = Field(1.0, ge=0, description="Shortest range measured, m")
+    max_range_m: float = Field(100.0, gt=0, description="Longest range measured, m")
+    scan_stride: int = Field(1, ge=1, description="Write every n-th revolution (keeps a long drive small)")
+    rotation: list[list[float]] = Field([[1, 0, 0], [0, -1, 0], [0, 0, -1]], description="Axis rotation C lidar -> body (x forward, y left, z up on an x forward, y right, z down IMU)")
+    true_boresight_rpy_deg: list[float] = Field([1.5, -1.2, 2.4], min_length=3, max_length=3, description="True R_body_lidar = Rbore(roll, pitch, yaw) C: how far the mounting is off the nominal C, deg")
+    lever_arm_m: list[float] = Field([0.45, -0.1, -0.6], min_length=3, max_length=3, description="True lever arm IMU -> lidar origin, body frame, m")
+    nominal_lever_arm_error_m: list[float] = Field([0.025, -0.02, 0.03], min_length=3, max_length=3, description="Nominal lever arm in the project file = true + this, m")
+    time_offset_s: float = Field(0.007, ge=-0.1, le=0.1, description="Lidar clock offset: a point stamped t was measured at t - time_offset_s")
+    write_rotation: bool = Field(True, description="Write the nominal rotation C into the project file (false: omitted, unknown mounting)")
+
+    @model_validator(mode="after")
+    def _lidar(self) -> SpinningLidarSimConfig:
+        _check_range(self.vertical_fov_deg, "vertical_fov_deg")
+        if self.max_range_m <= self.min_range_m:
+            raise ValueError("max_range_m must be larger than min_range_m")
+        return self
+
+
 class RunConfig(_Section):
     direction: Literal["forward", "reverse"] = Field(..., description="forward: towards street_azimuth_deg; reverse: the opposite way")
     frame_angle_deg: float = Field(..., ge=0, lt=360, description="Frame angle of the 2D line scan: 90 looks left, 270 right, 60 left-forward")
@@ -185,6 +214,7 @@ class SimulationConfig(_Section):
     scanner: ScannerSimConfig = Field(default_factory=ScannerSimConfig, description="The VZ-400 in 2D line mode")
     runs: list[RunConfig] = Field(default_factory=_default_runs, min_length=1, description="Runs in driving order")
     output: OutputSimConfig = Field(default_factory=OutputSimConfig, description="Output files")
+    lidar: SpinningLidarSimConfig | None = Field(None, description="A spinning lidar instead of the line scanner: PCD scans of the whole drive (graphcal.simulate.spinning)")
 
     @model_validator(mode="after")
     def _weak_runs(self) -> SimulationConfig:

@@ -128,7 +128,7 @@ def _path(directions: list[int], half_length: float, cfg: DriveConfig
         u0 = -U if k == 0 else -(U + s_len)
         n = int(np.ceil((U - u0) / _PATH_STEP_M)) + 1
         u = np.linspace(u0, U, n)
-        seg = np.stack([u, np.full(n, -lane)], -1)   # canonical forward pass
+        seg = np.stack([u, -lane + _lane_changes(u, half_length, cfg)], -1)  # canonical forward
         parts = [seg]
         run_part = [np.abs(u) <= half_length]
         if k < len(directions) - 1:
@@ -145,6 +145,21 @@ def _path(directions: list[int], half_length: float, cfg: DriveConfig
         pass_id.append(np.full(len(piece), k))
         on_run.append(np.concatenate(run_part))
     return np.concatenate(pieces), np.concatenate(pass_id), np.concatenate(on_run)
+
+
+def _lane_changes(u: Array, half_length: float, cfg: DriveConfig) -> Array:
+    """Lateral offset (towards +v) of a pass with ``cfg.lane_changes`` lane changes, metres.
+
+    The changes are evenly spaced over the built-up street, alternately to the other lane
+    (2 x lane_offset_m to the left) and back, each a raised cosine over lane_change_length_m.
+    """
+    offset = np.zeros_like(u)
+    n = cfg.lane_changes
+    for k in range(n):
+        u_k = -half_length + (k + 1) * 2.0 * half_length / (n + 1)
+        step = _smooth_step((u - u_k) / cfg.lane_change_length_m + 0.5)
+        offset += (1.0 if k % 2 == 0 else -1.0) * 2.0 * cfg.lane_offset_m * step
+    return offset
 
 
 def _smooth_step(x: Array) -> Array:

@@ -143,6 +143,10 @@ def simulate(config: SimulationConfig, out_dir: str | Path) -> SimulationOutput:
     SimulationOutput
         Paths written, point counts and timings.
     """
+    if config.lidar is not None:  # a spinning lidar instead of the line scanner
+        from graphcal.simulate.spinning import simulate_spinning
+
+        return simulate_spinning(config, out_dir)
     out_dir = Path(out_dir)
     timings: dict[str, float] = {}
     clock = _time.perf_counter()

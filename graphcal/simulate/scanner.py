@@ -63,6 +63,14 @@ def point_spacing(speed_mps: float, line_rate_hz: float, angular_step_deg: float
     return float(along), float(across)
 
 
+def return_intensity(world: World, triangle: NDArray[np.int64], cos_incidence: Array,
+                     range_m: Array) -> NDArray[np.uint16]:
+    """Simulated intensity (N,) uint16 from the surface's reflectance, incidence and range."""
+    refl = REFLECTANCE[world.triangle_kind[triangle]]
+    level = refl * cos_incidence * np.minimum(1.0, (20.0 / range_m) ** 2) ** 0.5
+    return np.clip(np.round(level * 60000.0), 0, 65535).astype(np.uint16)
+
+
 @dataclass
 class Scan:
     """The returns of one run.
@@ -126,8 +134,6 @@ def scan_run(world: World, trajectory: LocalTrajectory, mounting: Mounting,
         out_t.append(t[keep])
         out_x.append(r[:, None] * d_s[j[keep]])
         out_tri.append(tri[keep])
-        refl = REFLECTANCE[world.triangle_kind[tri[keep]]]
-        level = refl * cos_inc[keep] * np.minimum(1.0, (20.0 / r) ** 2) ** 0.5
-        out_i.append(np.clip(np.round(level * 60000.0), 0, 65535).astype(np.uint16))
+        out_i.append(return_intensity(world, tri[keep], cos_inc[keep], r))
     return Scan(np.concatenate(out_t), np.concatenate(out_x), np.concatenate(out_i),
                 np.concatenate(out_tri), n_lines * n_shots)
