@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +24,8 @@ SOW0 = 388800.25      # a GPS second of week used as a stamp
 
 def _gps_reference(unix_s: float) -> tuple[int, float]:
     """GPS week and second of week by date arithmetic (18 leap seconds: dates after 2017)."""
-    gps = (datetime.fromtimestamp(unix_s, timezone.utc)
-           - datetime(1980, 1, 6, tzinfo=timezone.utc)).total_seconds() + 18
+    gps = (datetime.fromtimestamp(unix_s, UTC)
+           - datetime(1980, 1, 6, tzinfo=UTC)).total_seconds() + 18
     return int(gps // 604800), gps % 604800
 
 

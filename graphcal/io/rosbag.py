@@ -66,7 +66,10 @@ class BagReader:
     options: ScanOptions = field(default_factory=ScanOptions)
 
     def _messages(self) -> Iterator[tuple[str, object]]:
-        from rosbags.highlevel import AnyReader
+        from rosbags.highlevel import AnyReader, AnyReaderError
+        from rosbags.rosbag1 import ReaderError as Ros1Error
+        from rosbags.rosbag2 import ReaderError as Ros2Error
+        from rosbags.serde import SerdeError
         from rosbags.typesys import Stores, get_typestore
 
         try:
@@ -86,7 +89,8 @@ class BagReader:
                     yield f"{self.path}:{topic}#{k}", r.deserialize(raw, conn.msgtype)
         except InputError:
             raise
-        except Exception as exc:  # rosbags' reader and deserialiser errors: a damaged bag
+        except (AnyReaderError, Ros1Error, Ros2Error, SerdeError, OSError, ValueError,
+                MemoryError) as exc:  # MemoryError: a damaged record length
             raise InputError(f"{self.path}: not a readable ROS bag / MCAP file "
                              f"({type(exc).__name__}: {exc})") from None
 

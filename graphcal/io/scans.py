@@ -47,7 +47,7 @@ from __future__ import annotations
 import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Literal, Protocol
 
@@ -64,7 +64,7 @@ GPS_EPOCH_UNIX_S = 315964800
 _LEAP_DATES = ("1981-07-01", "1982-07-01", "1983-07-01", "1985-07-01", "1988-01-01", "1990-01-01",
                "1991-01-01", "1992-07-01", "1993-07-01", "1994-07-01", "1996-01-01", "1997-07-01",
                "1999-01-01", "2006-01-01", "2009-01-01", "2012-07-01", "2015-07-01", "2017-01-01")
-_LEAP_UNIX_S = np.array([int(datetime.fromisoformat(d).replace(tzinfo=timezone.utc).timestamp())
+_LEAP_UNIX_S = np.array([int(datetime.fromisoformat(d).replace(tzinfo=UTC).timestamp())
                          for d in _LEAP_DATES], np.int64)
 
 RELATIVE_LIMIT_S = 10.0     # |median time| below this: relative to the stamp
@@ -209,7 +209,7 @@ def unix_to_gps(t_unix: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.int6
     return (t - GPS_EPOCH_UNIX_S + leap) - week * SECONDS_PER_WEEK, week
 
 
-def stamp_to_gps(stamp: int | float, *, source: str) -> tuple[float, int | None]:
+def stamp_to_gps(stamp: float, *, source: str) -> tuple[float, int | None]:
     """A stamp (int: Unix ns; float: seconds, Unix above 1e8 else GPS seconds of week)."""
     if isinstance(stamp, (int, np.integer)):
         sow, week = unix_to_gps(np.int64(stamp))

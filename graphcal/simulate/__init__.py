@@ -6,7 +6,11 @@ navigation error models are described in :mod:`graphcal.simulate.navigation`, an
 ``random_drive_config(seed)`` (:mod:`graphcal.simulate.variety`) draws varied drives.
 """
 
-from graphcal.simulate.config import SimulationConfig, load_simulation_config, parse_simulation_config
+from graphcal.simulate.config import (
+           SimulationConfig,
+           load_simulation_config,
+           parse_simulation_config,
+)
 from graphcal.simulate.run import SimulationOutput, simulate
 
 __all__ = ["SimulationConfig", "SimulationOutput", "load_simulation_config",

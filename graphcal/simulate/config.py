@@ -173,7 +173,7 @@ class SpinningLidarSimConfig(_Section):
     rotation: list[list[float]] = Field([[1, 0, 0], [0, -1, 0], [0, 0, -1]], description="Axis rotation C lidar -> body (x forward, y left, z up on an x forward, y right, z down IMU)")
     true_boresight_rpy_deg: list[float] = Field([1.5, -1.2, 2.4], min_length=3, max_length=3, description="True R_body_lidar = Rbore(roll, pitch, yaw) C: how far the mounting is off the nominal C, deg")
     lever_arm_m: list[float] = Field([0.45, -0.1, -0.6], min_length=3, max_length=3, description="True lever arm IMU -> lidar origin, body frame, m")
-    nominal_lever_arm_error_m: list[float] = Field([0.025, -0.02, 0.03], min_length=3, max_length=3, description="Nominal lever arm in the project file = true + this, m")
+    nominal_lever_arm_error_m: list[float] = Field([0.02, -0.015, 0.025], min_length=3, max_length=3, description="Nominal lever arm in the project file = true + this, m")
     time_offset_s: float = Field(0.007, ge=-0.1, le=0.1, description="Lidar clock offset: a point stamped t was measured at t - time_offset_s")
     write_rotation: bool = Field(True, description="Write the nominal rotation C into the project file (false: omitted, unknown mounting)")
 

@@ -26,6 +26,7 @@ import io
 import json
 import time as _time
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -130,6 +131,20 @@ def make_world(config: SimulationConfig) -> World:
     return build_world(config.world, config.site.street_azimuth_deg, _rngs(config.seed, 0)[0])
 
 
+def stopwatch() -> tuple[dict[str, float], Callable[[str], None]]:
+    """(timings, lap): ``lap(name)`` adds the seconds since the previous lap to timings[name]."""
+    timings: dict[str, float] = {}
+    clock = _time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = _time.perf_counter()
+        timings[name] = timings.get(name, 0.0) + now - clock
+        clock = now
+
+    return timings, lap
+
+
 def simulate(config: SimulationConfig, out_dir: str | Path) -> SimulationOutput:
     """Simulate a six-run (or as configured) VZ-400 survey and write it like a real export.
 
@@ -148,15 +163,7 @@ def simulate(config: SimulationConfig, out_dir: str | Path) -> SimulationOutput:
 
         return simulate_spinning(config, out_dir)
     out_dir = Path(out_dir)
-    timings: dict[str, float] = {}
-    clock = _time.perf_counter()
-
-    def lap(name: str) -> None:
-        nonlocal clock
-        now = _time.perf_counter()
-        timings[name] = timings.get(name, 0.0) + now - clock
-        clock = now
-
+    timings, lap = stopwatch()
     rng_world, rng_drive, rng_nav, *rng_runs = _rngs(config.seed, len(config.runs))
     frame = site_frame(config)
     crs_name = config.site.crs or utm_crs(config.site.lat_deg, config.site.lon_deg)
@@ -339,7 +346,7 @@ def write_truth(json_path: Path, npz_path: Path, config: SimulationConfig, crs: 
             "start_time_s": float(t0), "end_time_s": float(t1),
             "frame_angle_deg": run.frame_angle_deg, "direction": run.direction,
             "heading_deg": float(drive.run_heading_deg[k - 1]),
-            "looking": looking, "street_side": side, "points": int(len(scan.time)),
+            "looking": looking, "street_side": side, "points": len(scan.time),
         })
     truth = {
         "format": "graphcal-simulation-truth/1",
@@ -374,7 +381,7 @@ def write_truth(json_path: Path, npz_path: Path, config: SimulationConfig, crs: 
             "file": npz_path.name,
             "rate_hz": config.drive.rate_hz,
             "start_time_s": float(t.time[0]), "end_time_s": float(t.time[-1]),
-            "epochs": int(len(t.time)),
+            "epochs": len(t.time),
         },
         "runs": runs,
         "simulation_config": config.model_dump(mode="json"),

@@ -25,7 +25,6 @@ NOMINAL rotation C and lever arm), ``truth.json`` (key ``lidar``: the truth) and
 from __future__ import annotations
 
 import json
-import time as _time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,6 +43,7 @@ from graphcal.simulate.run import (
     _toml_list,
     _toml_value,
     site_frame,
+    stopwatch,
     utm_crs,
     write_truth,
 )
@@ -186,15 +186,7 @@ def simulate_spinning(config: SimulationConfig, out_dir: str | Path) -> Simulati
     if config.lidar is None:
         raise ValueError("simulate_spinning needs a config with a [lidar] section")
     cfg, out_dir = config.lidar, Path(out_dir)
-    timings: dict[str, float] = {}
-    clock = _time.perf_counter()
-
-    def lap(name: str) -> None:
-        nonlocal clock
-        now = _time.perf_counter()
-        timings[name] = timings.get(name, 0.0) + now - clock
-        clock = now
-
+    timings, lap = stopwatch()
     _, _, rng_nav, *rng_runs = _rngs(config.seed, len(config.runs))
     world, drive = true_drive(config)
     frame = site_frame(config)
