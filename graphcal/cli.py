@@ -275,8 +275,9 @@ def simulate_cmd(
     with ui.progress("graphcal simulate") as progress:
         progress(f"simulating {config.name}", 0.1)
         result = simulate(cfg, out)
+    unit = "scans" if cfg.lidar is not None else "runs"
     ui.say(f"[green]simulated {sum(result.points_per_run):,} points in "
-           f"{len(result.runs)} runs[/green] -> {result.project}")
+           f"{len(result.runs)} {unit}[/green] -> {result.project}")
 
 
 @app.command("report")

@@ -102,6 +102,36 @@ def test_lzf_fuzz_never_fails_other_than_input_error(data: bytes, size: int) -> 
     assert len(out) == size
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000), st.integers(0, 255), st.booleans())
+def test_damaged_compressed_pcd_is_an_input_error_or_a_cloud(tmp_path_factory, position: int,
+                                                              value: int, cut: bool) -> None:
+    path = tmp_path_factory.mktemp("fuzz") / "a.pcd"
+    if not _COMPRESSED:
+        pc = o3d.t.geometry.PointCloud()
+        fields = _cloud(400)
+        pc.point.positions = o3d.core.Tensor(np.stack([fields["x"], fields["y"], fields["z"]], 1))
+        pc.point["time"] = o3d.core.Tensor(fields["time"][:, None])
+        o3d.t.io.write_point_cloud(str(path), pc, compressed=True)
+        _COMPRESSED.append(path.read_bytes())
+    blob = bytearray(_COMPRESSED[0])
+    position %= len(blob)
+    if cut:
+        blob = blob[:position]
+    else:
+        blob[position] = value
+    path.write_bytes(bytes(blob))
+    try:
+        raw = read_pcd(path)
+    except InputError as exc:
+        assert str(path) in str(exc)
+        return
+    assert all(len(v) == 400 for v in raw.fields.values())
+
+
+_COMPRESSED: list[bytes] = []
+
+
 def test_truncated_and_foreign_pcd_are_named(tmp_path: Path) -> None:
     write_pcd(tmp_path / "a.pcd", _cloud())
     blob = (tmp_path / "a.pcd").read_bytes()
@@ -122,6 +152,7 @@ def test_ply_binary_from_open3d_and_ascii(tmp_path: Path) -> None:
     o3d.t.io.write_point_cloud(str(tmp_path / "b.ply"), pc, write_ascii=False)
     raw = read_ply(tmp_path / "b.ply")
     np.testing.assert_array_equal(raw.fields["y"], fields["y"])
+    assert [i.n_points for i in scan_index(tmp_path)] == [800]
     (scan,) = read_scans(tmp_path)               # absolute GPS seconds of week in 't'
     np.testing.assert_allclose(scan.t, SOW0 + fields["time"].astype(np.float64), atol=1e-9)
     assert scan.stamp == pytest.approx(SOW0)

@@ -4,15 +4,24 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pytest
 
 from graphcal.config import load_project
-from graphcal.io.scans import read_scans
+from graphcal.io.scans import Scan, read_scanner_scans, read_scans
 from graphcal.rotations import matrix_to_rpy
-from graphcal.simulate import load_simulation_config, parse_simulation_config, simulate
+from graphcal.simulate import (
+    SimulationConfig,
+    SimulationOutput,
+    load_simulation_config,
+    parse_simulation_config,
+    simulate,
+)
 from graphcal.simulate.spinning import lidar_truth, spinning_project_toml, true_drive
+from graphcal.simulate.world import World
+from graphcal.trajectory import LocalTrajectory
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -30,17 +39,26 @@ def _config(range_noise_m: float, **lidar) -> dict:
     }
 
 
-_DRIVES: dict[float, tuple] = {}
+class SimulatedDrive(NamedTuple):
+    cfg: SimulationConfig
+    out: SimulationOutput
+    world: World
+    trajectory: LocalTrajectory
+    scans: list[Scan]
 
 
-def _drive(range_noise_m: float, tmp_path_factory) -> tuple:
-    """(config, output, world, true trajectory, scans read back) of the small drive, once each."""
+_DRIVES: dict[float, SimulatedDrive] = {}
+
+
+def _drive(range_noise_m: float, tmp_path_factory) -> SimulatedDrive:
+    """The small drive simulated and read back, once per range noise."""
     if range_noise_m not in _DRIVES:
         cfg = parse_simulation_config(_config(range_noise_m))
         out = simulate(cfg, tmp_path_factory.mktemp("spinning"))
         world, truth_drive = true_drive(cfg)
         scans = list(read_scans(out.out_dir / "scans"))
-        _DRIVES[range_noise_m] = cfg, out, world, truth_drive.local_trajectory(), scans
+        _DRIVES[range_noise_m] = SimulatedDrive(cfg, out, world, truth_drive.local_trajectory(),
+                                                scans)
     return _DRIVES[range_noise_m]
 
 
@@ -65,7 +83,7 @@ def _georeference(scans, trajectory, R_body_lidar, lever_arm, time_offset_s):
 
 
 def test_true_mounting_and_clock_put_points_on_the_planes(drive) -> None:
-    cfg, out, world, trajectory, scans = drive
+    cfg, _out, world, trajectory, scans = drive
     truth = lidar_truth(cfg.lidar)
     sigma = cfg.lidar.range_noise_m
     p, beam = _georeference(scans, trajectory, truth.R_body_lidar, truth.lever_arm,
@@ -92,7 +110,7 @@ def test_true_mounting_and_clock_put_points_on_the_planes(drive) -> None:
 
 
 def test_time_offset_has_its_convention(noise_free) -> None:
-    cfg, out, world, trajectory, scans = noise_free
+    cfg, _out, world, trajectory, scans = noise_free
     truth = lidar_truth(cfg.lidar)
     spread = {}
     for sign in (+1, -1):
@@ -100,11 +118,12 @@ def test_time_offset_has_its_convention(noise_free) -> None:
                              sign * truth.time_offset_s)
         spread[sign] = np.nanpercentile(np.abs(world.plane_distance(p)[0]), 99)
     # a point stamped t was measured at t - time_offset_s; the other sign is 2 x 8 ms x 5 m/s off
-    assert spread[+1] < 1e-4 < 0.01 < spread[-1]
+    assert spread[+1] < 1e-4
+    assert spread[-1] > 0.01
 
 
 def test_per_point_times_follow_the_azimuth(drive) -> None:
-    cfg, out, world, trajectory, scans = drive
+    cfg, _out, _world, _trajectory, scans = drive
     period = 1.0 / cfg.lidar.rate_hz
     for scan in scans[::5]:
         rel = scan.t - scan.stamp
@@ -118,12 +137,14 @@ def test_per_point_times_follow_the_azimuth(drive) -> None:
 
 
 def test_outputs_project_and_truth(drive) -> None:
-    cfg, out, world, trajectory, scans = drive
+    cfg, out, _world, _trajectory, scans = drive
     assert len(scans) == len(out.runs) == len(list((out.out_dir / "scans").glob("*.pcd")))
     assert [len(s) for s in scans] == out.points_per_run
     project = load_project(out.project)
     (scanner,) = project.config.scanner
     assert project.resolve(scanner.scans) == out.out_dir / "scans"
+    from_project = list(read_scanner_scans(project, scanner))
+    assert [s.stamp for s in from_project] == [s.stamp for s in scans]
     truth = json.loads(out.truth_json.read_text())["lidar"]
     np.testing.assert_allclose(scanner.rotation, truth["rotation_nominal"])
     np.testing.assert_allclose(scanner.lever_arm_m, truth["nominal_lever_arm_m"])
@@ -135,7 +156,7 @@ def test_outputs_project_and_truth(drive) -> None:
 
 
 def test_drive_turns_once_and_changes_lanes(drive) -> None:
-    cfg, out, world, trajectory, scans = drive
+    cfg, out, world, _trajectory, _scans = drive
     passes = json.loads(out.truth_json.read_text())["passes"]
     assert len(passes) == 2
     assert (passes[1]["heading_deg"] - passes[0]["heading_deg"]) % 360 == pytest.approx(180)

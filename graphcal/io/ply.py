@@ -52,6 +52,17 @@ def _parse_header(blob: bytes, path: Path) -> tuple[str, list[tuple[str, int, np
     return fmt, out, offset
 
 
+def read_ply_vertex_count(path: str | Path) -> int:
+    """Number of vertices of a PLY file, from its header (reads at most 64 KiB)."""
+    path = Path(path)
+    with open(path, "rb") as fh:
+        head = fh.read(_MAX_HEADER_BYTES)
+    counts = {name: count for name, count, _ in _parse_header(head, path)[1]}
+    if "vertex" not in counts:
+        raise InputError(f"{path}: PLY without a 'vertex' element")
+    return counts["vertex"]
+
+
 def read_ply(path: str | Path) -> RawCloud:
     """One PLY scan: the scalar properties of its ``vertex`` element, by name.
 

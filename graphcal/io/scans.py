@@ -49,12 +49,15 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from graphcal.errors import InputError
+
+if TYPE_CHECKING:
+    from graphcal.config import Project, ScannerConfig
 
 TIME_FIELDS = ("time", "t", "timestamp")
 SECONDS_PER_WEEK = 604800
@@ -369,7 +372,9 @@ def _point_count(path: Path) -> int | None:
         from graphcal.io.pcd import read_pcd_header
 
         return read_pcd_header(path).points
-    return None
+    from graphcal.io.ply import read_ply_vertex_count
+
+    return read_ply_vertex_count(path)
 
 
 @dataclass
@@ -458,6 +463,21 @@ def read_scans(path: str | Path, *, time_field: str | None = None, time_base: Ti
     reader = open_scans(path, options)
     for cloud in reader.clouds():
         yield cloud_to_scan(cloud, options)
+
+
+def read_scanner_scans(project: Project, scanner: ScannerConfig) -> Iterator[Scan]:
+    """The scans of a ``[[scanner]]`` with a ``scans`` key, read with its time settings.
+
+    Raises
+    ------
+    InputError
+        As :func:`read_scans`; also when the scanner has runs instead of scans.
+    """
+    if scanner.scans is None:
+        raise InputError(f"{project.path}: scanner {scanner.name!r} has runs, not scans")
+    return read_scans(project.resolve(scanner.scans), time_field=scanner.time_field,
+                      time_base=scanner.time_base, revolution_s=scanner.revolution_s,
+                      topic=scanner.topic)
 
 
 def scan_index(path: str | Path, *, topic: str | None = None) -> list[ScanInfo]:
