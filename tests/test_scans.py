@@ -88,7 +88,7 @@ def test_pcd_written_by_open3d_reads_with_its_time_field(tmp_path: Path, mode: s
 def test_lzf_rejects_corrupt_and_short_data() -> None:
     with pytest.raises(InputError, match="corrupt LZF"):
         lzf_decompress(bytes([0x20 | 0x1F, 0xFF]), 100)       # back-reference before the start
-    with pytest.raises(InputError, match="gives 2 bytes"):
+    with pytest.raises(InputError, match="gives 2 bytes, the header promises 10"):
         lzf_decompress(bytes([1, 65, 66]), 10)
 
 

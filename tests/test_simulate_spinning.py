@@ -188,3 +188,18 @@ def test_demo_config_is_the_issue_drive() -> None:
     assert lidar.rings == 16 and lidar.rate_hz == 10 and 0.01 <= lidar.range_noise_m <= 0.03
     assert cfg.drive.lane_changes >= 1 and [r.direction for r in cfg.runs] == ["forward",
                                                                                "reverse"]
+
+
+def test_128_rings_at_20_hz(tmp_path: Path) -> None:
+    cfg = parse_simulation_config(_config(0.01, rings=128, rate_hz=20, columns=128,
+                                          vertical_fov_deg=[-22.5, 22.5], scan_stride=60))
+    out = simulate(cfg, tmp_path)
+    scans = list(read_scans(out.out_dir / "scans"))
+    assert len(scans) >= 4
+    assert np.diff([s.stamp for s in scans]) == pytest.approx(60 * 0.05, abs=1e-6)
+    assert all(np.ptp(s.t) < 0.05 for s in scans)
+    rings = np.unique(np.concatenate([s.ring for s in scans]))
+    assert len(rings) > 100 and rings.max() < 128
+    elevation = np.degrees(np.arcsin(scans[0].x_lidar[:, 2] / np.linalg.norm(scans[0].x_lidar,
+                                                                              axis=1)))
+    np.testing.assert_allclose(elevation, -22.5 + 45.0 / 127 * scans[0].ring, atol=1e-4)

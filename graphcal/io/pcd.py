@@ -112,45 +112,38 @@ def lzf_decompress(data: bytes, size: int, *, source: str = "LZF data") -> bytes
     A control byte below 32 starts a run of ``ctrl + 1`` literal bytes; otherwise its top three
     bits are a back-reference length - 2 (7: one more length byte follows) and its low five bits
     with the next byte the distance - 1. Back-references may overlap their output (a repeated
-    pattern). One Python step per token, each a slice copy.
+    pattern). One Python step per token, each a slice append (about 10 MB/s here).
     """
-    out = bytearray(size)
-    src = memoryview(data)
-    i = o = 0
-    n = len(data)
+    out = bytearray()
+    i, n = 0, len(data)
     try:
         while i < n:
-            ctrl = src[i]
+            ctrl = data[i]
             i += 1
             if ctrl < 32:
-                length = ctrl + 1
-                if i + length > n or o + length > size:
-                    raise IndexError
-                out[o:o + length] = src[i:i + length]
-                i += length
-                o += length
+                out += data[i:i + ctrl + 1]
+                i += ctrl + 1
                 continue
             length = ctrl >> 5
             if length == 7:
-                length += src[i]
+                length += data[i]
                 i += 1
-            ref = o - ((ctrl & 0x1F) << 8) - src[i] - 1
+            o = len(out)
+            ref = o - ((ctrl & 0x1F) << 8) - data[i] - 1
             i += 1
             length += 2
-            if ref < 0 or o + length > size:
+            if ref < 0 or o > size:
                 raise IndexError
-            dist = o - ref
-            if dist >= length:
-                out[o:o + length] = out[ref:ref + length]
+            if o - ref >= length:
+                out += out[ref:ref + length]
             else:
-                out[o:o + length] = (bytes(out[ref:o]) * (length // dist + 1))[:length]
-            o += length
+                out += (out[ref:o] * (length // (o - ref) + 1))[:length]
     except IndexError:
         raise InputError(f"{source}: corrupt LZF data at byte {i}; the scan is damaged, "
                          "re-export it") from None
-    if o != size:
-        raise InputError(f"{source}: LZF data gives {o} bytes, the header promises {size}; the "
-                         "scan is truncated or damaged")
+    if len(out) != size or i != n:
+        raise InputError(f"{source}: LZF data gives {len(out)} bytes, the header promises {size};"
+                         " the scan is truncated or damaged")
     return bytes(out)
 
 
