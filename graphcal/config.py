@@ -62,6 +62,7 @@ class ScannerConfig(_Section):
     scans: str | None = Field(None, min_length=1, description="Spinning lidar: folder of per-scan PCD/PLY/.bin files, or a ROS bag / MCAP file, relative to the project file")
     time_field: str | None = Field(None, min_length=1, description="Per-point time field of the scans; default: the first of time, t, timestamp")
     time_base: Literal["auto", "relative", "unix", "gps"] = Field("auto", description="Scans' point times: auto (by magnitude), relative to the scan stamp, Unix time, or GPS seconds of week")
+    rebuild_time: Literal["auto", "always", "never"] = Field("auto", description="Rebuild per-point times from the firing column: auto when a scan's times are constant (organised scans only), always, or never")
     revolution_s: float = Field(0.1, gt=0, description="Duration of one revolution, s (rebuilds constant per-point times of organised scans)")
     topic: str | None = Field(None, min_length=1, description="PointCloud2 topic of a bag; default: its only PointCloud2 topic")
     split_by_point_source_id: bool = Field(False, description="Split each file into runs by point_source_id")

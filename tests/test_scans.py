@@ -193,6 +193,12 @@ def test_time_relative_to_a_sec_nsec_name_and_absolute_unix(tmp_path: Path) -> N
     (scan_abs,) = read_scans(tmp_path)
     np.testing.assert_allclose(scan_abs.t, scan.t, atol=1e-6)
 
+    ns = stamp_ns + np.round(fields["time"].astype(np.float64) * 1e9).astype(np.uint64)
+    write_pcd(tmp_path / "1766566979_57446656.pcd", dict(fields, time=ns))  # uint64 Unix ns
+    (scan_ns,) = read_scans(tmp_path)
+    np.testing.assert_allclose(scan_ns.t, scan.t, atol=1e-8)
+    assert scan_ns.gps_week == week
+
 
 def test_time_rules_refuse_inconsistent_scans(tmp_path: Path) -> None:
     fields = _cloud(100)

@@ -203,3 +203,25 @@ def test_128_rings_at_20_hz(tmp_path: Path) -> None:
     elevation = np.degrees(np.arcsin(scans[0].x_lidar[:, 2] / np.linalg.norm(scans[0].x_lidar,
                                                                               axis=1)))
     np.testing.assert_allclose(elevation, -22.5 + 45.0 / 127 * scans[0].ring, atol=1e-4)
+
+
+def test_cli_simulates_a_spinning_lidar(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+    import tomllib
+
+    config = _config(0.01, scan_stride=40)
+    lines = [f"seed = {config['seed']}"]
+    for section in ("world", "drive", "lidar"):
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in config[section].items()]
+    for run in config["runs"]:
+        lines += ["[[runs]]"] + [f"{k} = {json.dumps(v)}" for k, v in run.items()]
+    (tmp_path / "sim.toml").write_text("\n".join(lines) + "\n")
+    assert tomllib.loads((tmp_path / "sim.toml").read_text())["lidar"]["scan_stride"] == 40
+    res = subprocess.run([sys.executable, "-m", "graphcal.cli", "simulate", tmp_path / "sim.toml",
+                          tmp_path / "out"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    n_files = len(list((tmp_path / "out" / "scans").glob("*.pcd")))
+    assert n_files > 0 and f"in {n_files} scans" in res.stdout
+    assert len(list(read_scans(tmp_path / "out" / "scans"))) == n_files

@@ -142,8 +142,8 @@ class RawCloud:
     ----------
     fields : name -> (N,) array in the stored dtype (x, y, z, and whatever else the file holds).
     source : file (and message) name for error messages.
-    stamp : (seconds, unit-free magnitude rule applies) of the file name or header, or None;
-        an int is nanoseconds of Unix time (exact), a float is seconds.
+    stamp : the stamp of the file name or message header, or None: an int is Unix time in
+        nanoseconds (exact), a float is seconds (Unix above 1e8, else GPS seconds of week).
     column : (N,) int64 firing column of each point when the cloud is organised, else None.
     n_columns : number of firing columns when ``column`` is given.
     """
@@ -257,17 +257,13 @@ def _time_seconds(values: np.ndarray) -> np.ndarray:
 def _absolute_times(values: np.ndarray, stamp: float | None, base: TimeBase,
                     source: str) -> tuple[np.ndarray, int | None]:
     """Per-point GPS seconds of week (and week, when from Unix) from a time field."""
-    week = None
-    if base in ("unix", "auto") and np.issubdtype(values.dtype, np.integer) and \
-            values.dtype.itemsize == 8 and len(values) and int(np.median(values)) > UNIX_MIN_S * 1e9:
-        sow, weeks = unix_to_gps(values.astype(np.int64))   # exact for int64 ns since 1970
-        return sow, int(weeks[0])
     t = _time_seconds(values)
-    median = float(np.median(t)) if len(t) else 0.0
+    median = float(np.median(t))
     if base == "auto":
         base = ("relative" if abs(median) < RELATIVE_LIMIT_S else
                 "unix" if median > UNIX_MIN_S else
                 "gps" if 0.0 <= median < SECONDS_PER_WEEK else "bad")  # type: ignore[assignment]
+    week = None
     if base == "relative":
         if stamp is None:
             raise InputError(f"{source}: the point times are relative (median {median:.3f} s) "
@@ -275,12 +271,13 @@ def _absolute_times(values: np.ndarray, stamp: float | None, base: TimeBase,
                              "seconds of week, or store absolute times")
         return stamp + t, None
     if base == "unix":
-        sow, weeks = unix_to_gps(t)
-        t, week = sow, int(weeks[0]) if len(weeks) else None
+        exact_ns = np.issubdtype(values.dtype, np.integer) and values.dtype.itemsize == 8
+        t, weeks = unix_to_gps(values.astype(np.int64) if exact_ns else t)
+        week = int(weeks[0])
     elif base != "gps":
         raise InputError(f"{source}: point times (median {median:.1f} s) are neither relative, "
                          "Unix time nor GPS seconds of week; set time_base in [[scanner]]")
-    if stamp is not None and len(t) and abs(float(np.median(t)) - stamp) > RELATIVE_LIMIT_S:
+    if stamp is not None and abs(float(np.median(t)) - stamp) > RELATIVE_LIMIT_S:
         raise InputError(f"{source}: the point times (GPS {float(np.median(t)):.3f} s of week) "
                          f"are {float(np.median(t)) - stamp:+.1f} s from the stamp "
                          f"({stamp:.3f}); set time_base in [[scanner]] or fix the file names")
@@ -323,7 +320,8 @@ def cloud_to_scan(cloud: RawCloud, options: ScanOptions = ScanOptions()) -> Scan
         if cloud.column is None or cloud.n_columns <= 0:
             raise InputError(f"{source}: the time field '{time_name}' is constant within the scan"
                              " and the cloud is not organised, so per-point times cannot be "
-                             "rebuilt; export per-point times or set rebuild_time = \"never\"")
+                             "rebuilt; export per-point times or set rebuild_time = \"never\" "
+                             "in [[scanner]]")
         t = t + cloud.column[valid] * (options.revolution_s / (options.columns or cloud.n_columns))
     ring = f["ring"][valid].astype(np.int16) if "ring" in f else None
     intensity = f["intensity"][valid].astype(np.float32) if "intensity" in f else None
@@ -415,7 +413,12 @@ class FolderReader:
     def clouds(self) -> Iterator[RawCloud]:
         readers = _file_readers()
         for p in self.files():
-            yield readers[p.suffix.lower()](p, self.options)
+            try:
+                cloud = readers[p.suffix.lower()](p, self.options)
+            except OSError as exc:
+                raise InputError(f"{p}: cannot read the scan ({exc.strerror or exc}); check the "
+                                 "file and its permissions") from None
+            yield cloud
 
 
 _BAG_SUFFIXES = (".bag", ".mcap", ".db3")
@@ -476,8 +479,8 @@ def read_scanner_scans(project: Project, scanner: ScannerConfig) -> Iterator[Sca
     if scanner.scans is None:
         raise InputError(f"{project.path}: scanner {scanner.name!r} has runs, not scans")
     return read_scans(project.resolve(scanner.scans), time_field=scanner.time_field,
-                      time_base=scanner.time_base, revolution_s=scanner.revolution_s,
-                      topic=scanner.topic)
+                      time_base=scanner.time_base, rebuild_time=scanner.rebuild_time,
+                      revolution_s=scanner.revolution_s, topic=scanner.topic)
 
 
 def scan_index(path: str | Path, *, topic: str | None = None) -> list[ScanInfo]:
