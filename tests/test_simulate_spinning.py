@@ -220,7 +220,8 @@ def test_cli_simulates_a_spinning_lidar(tmp_path: Path) -> None:
     (tmp_path / "sim.toml").write_text("\n".join(lines) + "\n")
     assert tomllib.loads((tmp_path / "sim.toml").read_text())["lidar"]["scan_stride"] == 40
     res = subprocess.run([sys.executable, "-m", "graphcal.cli", "simulate", tmp_path / "sim.toml",
-                          tmp_path / "out"], capture_output=True, text=True, timeout=300)
+                          tmp_path / "out"], check=False, capture_output=True, text=True,
+                         timeout=300)
     assert res.returncode == 0, res.stderr
     n_files = len(list((tmp_path / "out" / "scans").glob("*.pcd")))
     assert n_files > 0 and f"in {n_files} scans" in res.stdout
