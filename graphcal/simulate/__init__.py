@@ -3,14 +3,12 @@
 ``simulate(config, out_dir)`` writes what a real export holds (SBET, smrmsg, one LAS/LAZ per run,
 a project file) plus the truth (truth.json, truth.npz). See :mod:`graphcal.simulate.run`; the
 navigation error models are described in :mod:`graphcal.simulate.navigation`, and
-``random_drive_config(seed)`` (:mod:`graphcal.simulate.variety`) draws varied drives.
+``random_drive_config(seed)`` (:mod:`graphcal.simulate.variety`) draws varied drives. A config with a
+``[lidar]`` section simulates a spinning lidar instead, written as PCD scans
+(:mod:`graphcal.simulate.spinning`).
 """
 
-from graphcal.simulate.config import (
-           SimulationConfig,
-           load_simulation_config,
-           parse_simulation_config,
-)
+from graphcal.simulate.config import SimulationConfig, load_simulation_config, parse_simulation_config
 from graphcal.simulate.run import SimulationOutput, simulate
 
 __all__ = ["SimulationConfig", "SimulationOutput", "load_simulation_config",
