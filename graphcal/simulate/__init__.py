@@ -3,8 +3,8 @@
 ``simulate(config, out_dir)`` writes what a real export holds (SBET, smrmsg, one LAS/LAZ per run,
 a project file) plus the truth (truth.json, truth.npz). See :mod:`graphcal.simulate.run`; the
 navigation error models are described in :mod:`graphcal.simulate.navigation`, and
-``random_drive_config(seed)`` (:mod:`graphcal.simulate.variety`) draws varied drives. A config with a
-``[lidar]`` section simulates a spinning lidar instead, written as PCD scans
+``random_drive_config(seed)`` (:mod:`graphcal.simulate.variety`) draws varied drives.
+A config with a ``[lidar]`` section simulates a spinning lidar instead, written as PCD scans
 (:mod:`graphcal.simulate.spinning`).
 """
 
