@@ -1,4 +1,4 @@
-"""Scan readers: PCD / PLY / Leo .bin / ROS bags and MCAP, the time rules, Unix -> GPS, the Leo drive."""
+"""Scan readers (PCD, PLY, Leo .bin, ROS bags, MCAP), the time rules, Unix -> GPS, the Leo drive."""
 
 from __future__ import annotations
 

@@ -225,7 +225,8 @@ def write_pcd(path: str | Path, fields: dict[str, np.ndarray], *, ascii: bool = 
     arrays = [np.ascontiguousarray(fields[n]) for n in names]
     n = len(arrays[0])
     if any(a.ndim != 1 or len(a) != n for a in arrays) or n % height:
-        raise ValueError("write_pcd: fields must be (N,) arrays of one length, N divisible by height")
+        raise ValueError("write_pcd: fields must be (N,) arrays of one length, N divisible by "
+                         "height")
     kinds = {"f": "F", "i": "I", "u": "U"}
     header = "\n".join([
         "# .PCD v0.7 - Point Cloud Data file format (written by graphcal)",

@@ -26,9 +26,9 @@ Absolute or relative (``time_base = "auto"``)
 Stamps
     File names that are stamps: ``SEC_NSEC`` (Unix; NSEC is an integer of nanoseconds, not
     always zero-padded: ``1766566979_57446656`` is .057446656 s, as the Leo scans and ROS
-    tools write them), 16 or more digits (Unix ns), or a decimal number of seconds (Unix above 1e8, else GPS seconds of week). Other names
-    (``000123.pcd``) carry no stamp; the scan's stamp is then its first point's time. Header stamps
-    of ROS messages follow the same magnitude rule (Unix in practice).
+    tools write them), 16 or more digits (Unix ns), or a decimal number of seconds (Unix above
+    1e8, else GPS seconds of week). Other names (``000123.pcd``) carry no stamp; the scan's stamp
+    is then its first point's time. Header stamps of ROS messages are Unix time.
 Constant time (the Leo recorder bug)
     When every point of a scan has the same time and the cloud is organised (the reader knows each
     point's firing column: the Leo ``.bin`` is column-major with ``rings`` points a column, an
@@ -71,7 +71,7 @@ _LEAP_UNIX_S = np.array([int(datetime.fromisoformat(d).replace(tzinfo=UTC).times
                          for d in _LEAP_DATES], np.int64)
 
 RELATIVE_LIMIT_S = 10.0     # |median time| below this: relative to the stamp
-UNIX_MIN_S = 1e8            # above this: Unix seconds (1973 on); below one week: GPS seconds of week
+UNIX_MIN_S = 1e8            # above: Unix seconds (1973 on); below one week: GPS seconds of week
 FLOAT_NS_MIN = 1e12         # a float time field larger than this is in nanoseconds
 
 TimeBase = Literal["auto", "relative", "unix", "gps"]
@@ -232,7 +232,7 @@ _SECONDS = re.compile(r"^\d+\.\d+$")
 
 
 def stamp_from_name(path: Path) -> int | float | None:
-    """The stamp a file name carries (int Unix ns, float seconds), or None (see module docstring)."""
+    """The stamp a file name carries (int: Unix ns, float: seconds), or None (module docstring)."""
     stem = path.stem
     if m := _SEC_NSEC.match(stem):
         return int(m.group(1)) * 1_000_000_000 + int(m.group(2))
