@@ -16,7 +16,7 @@ from graphcal.config import parse_config
 from graphcal.errors import ConfigError, InputError
 from graphcal.io.pcd import lzf_decompress, read_pcd, write_pcd
 from graphcal.io.ply import read_ply
-from graphcal.io.scans import read_scans, scan_index, unix_to_gps
+from graphcal.io.scans import read_scans, scan_index, unix_to_gps, unix_to_gps_offset_s
 
 LEO = Path(__file__).resolve().parents[2] / "shared/data/real/leo_vlp16"
 SOW0 = 388800.25      # a GPS second of week used as a stamp
@@ -55,6 +55,14 @@ def test_unix_ns_to_gps_is_exact_and_agrees_with_date_arithmetic() -> None:
     ref_week, ref_sow = _gps_reference(ns // 1_000_000_000)
     assert int(week) == ref_week
     assert float(sow) == pytest.approx(ref_sow + 0.057446656, abs=1e-9)
+
+
+def test_unix_offset_for_a_csv_trajectory_in_unix_time() -> None:
+    t_unix = 1766566967.56
+    offset = unix_to_gps_offset_s(t_unix)
+    assert offset == round(offset)
+    _, sow = _gps_reference(t_unix)
+    assert t_unix + offset == pytest.approx(sow, abs=1e-6)
 
 
 # ------------------------------------------------------------------------------------ PCD

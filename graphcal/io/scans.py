@@ -212,6 +212,16 @@ def unix_to_gps(t_unix: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.int6
     return (t - GPS_EPOCH_UNIX_S + leap) - week * SECONDS_PER_WEEK, week
 
 
+def unix_to_gps_offset_s(t_unix_s: float) -> float:
+    """What to add to Unix seconds near ``t_unix_s`` to get GPS seconds of its week.
+
+    The ``[trajectory.csv] time_offset_s`` of a trajectory stamped in Unix time (as the Leo
+    drive's): valid within that GPS week and while no leap second intervenes.
+    """
+    sow, _ = unix_to_gps(np.float64(t_unix_s))
+    return float(np.round(float(sow) - t_unix_s))
+
+
 def stamp_to_gps(stamp: float, *, source: str) -> tuple[float, int | None]:
     """A stamp (int: Unix ns; float: seconds, Unix above 1e8 else GPS seconds of week)."""
     if isinstance(stamp, (int, np.integer)):
