@@ -12,8 +12,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from graphcal.config import parse_config
+from graphcal.config import CsvTrajectoryConfig, parse_config
 from graphcal.errors import ConfigError, InputError
+from graphcal.io.csv_trajectory import read_csv_trajectory
 from graphcal.io.pcd import lzf_decompress, read_pcd, write_pcd
 from graphcal.io.ply import read_ply
 from graphcal.io.scans import read_scans, scan_index, unix_to_gps, unix_to_gps_offset_s
@@ -415,6 +416,14 @@ def test_leo_scans_counts_stamps_and_rebuilt_time(leo_index) -> None:
     assert {s.gps_week for s in scans} == {_gps_reference(1766566967)[0]}
     stamps = np.array([s.stamp for s in scans])
     assert np.all(np.diff(stamps) > 0)
+    poses = read_csv_trajectory(LEO / "poses_ecef_rpy.csv", CsvTrajectoryConfig(
+        time_column="t_ns", time_scale=1e-9, time_offset_s=unix_to_gps_offset_s(1766566967.0),
+        position="ecef", position_columns=["ecef_x", "ecef_y", "ecef_z"], angle_unit="rad",
+        attitude="rpy_ecef", attitude_columns=["roll_rad", "pitch_rad", "yaw_rad"]))
+    # one time base (GPS seconds of week): the recording starts the trajectory 0.06 s into the
+    # first revolution, and ends it after the last
+    assert poses.time[0] - 0.1 < scans[0].t.min() < poses.time[0]
+    assert scans[-1].t.max() < poses.time[-1]
     info = scan_index(LEO / "scans")
     assert [i.stamp for i in info] == pytest.approx(stamps.tolist(), abs=1e-9)
     assert [i.n_points for i in info] == [by_name[Path(i.source).name]["n_points"] for i in info]
