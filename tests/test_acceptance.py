@@ -13,7 +13,8 @@ import pytest
 from graphcal.adjustment import Adjustment
 from graphcal.config import load_project
 from graphcal.evaluation import compare_to_truth
-from graphcal.pipeline import calibrate, observability
+from graphcal.observability import observability
+from graphcal.pipeline import calibrate
 from graphcal.simulate.config import load_simulation_config
 from graphcal.simulate.run import simulate
 

@@ -10,16 +10,16 @@ import numpy as np
 import pytest
 
 from graphcal.errors import ConfigError
-from graphcal.plots import residual_bin_edges
+from graphcal.plots import RUN_PALETTE, residual_bin_edges
 from graphcal.recording import Recorder
-from graphcal.rerun_bridge import RUN_PALETTE, RerunRecorder, residual_colors
+from graphcal.rerun_bridge import RerunRecorder, residual_colors
+from graphcal.result import IterationStats
 from graphcal.sections import (
     densest_facade,
     section_coordinates,
     select_cross_section,
     thin_evenly,
 )
-from graphcal.result import IterationStats
 
 RERUN_CLI = Path(sys.executable).with_name("rerun")
 RUNS = ("run_1", "run 2")  # a space: entity path parts are escaped
