@@ -135,7 +135,9 @@ def _project_inputs(project) -> list[Path]:
     cfg = project.config
     paths = [project.path, project.resolve(cfg.trajectory.path)]
     for sc in cfg.scanner:
-        paths += [project.resolve(r) for r in sc.runs]
+        paths += [project.resolve(r) for r in sc.runs or []]
+        if sc.scans is not None:
+            paths.append(project.resolve(sc.scans))
     return paths
 
 

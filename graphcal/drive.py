@@ -62,6 +62,11 @@ class Drive:
 def load_drive(project: Project, progress: Progress = no_progress) -> Drive:
     """Read the trajectory, its accuracy and every run, and bring the runs into the scanner frame."""
     cfg = project.config
+    for sc in cfg.scanner:
+        if sc.scans is not None:
+            raise ConfigError(f"{project.path}: scanner {sc.name!r} gives scans (a spinning "
+                              "lidar); this graphcal version calibrates line scanners' runs "
+                              "only, so give runs = [LAS/LAZ files] instead")
     t0 = time.perf_counter()
     progress("reading the trajectory", 0.0)
     trajectory = read_trajectory(project.resolve(cfg.trajectory.path), cfg.trajectory)

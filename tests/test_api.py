@@ -94,3 +94,12 @@ def test_bad_input_is_one_graphcal_error(tmp_path):
     (tmp_path / "p.toml").write_text('[trajectory]\npath = "x.out"\n')
     with pytest.raises(graphcal.GraphcalError, match="p.toml"):
         graphcal.load_project(tmp_path / "p.toml")
+
+
+def test_a_spinning_lidar_project_is_refused_in_one_line(tmp_path):
+    (tmp_path / "scans").mkdir()
+    (tmp_path / "p.toml").write_text('[trajectory]\npath = "sbet.out"\n[[scanner]]\nname = "VLP-16"\n'
+                                     'lever_arm_m = [0, 0, 0]\nscans = "scans"\n')
+    with pytest.raises(graphcal.GraphcalError, match="spinning") as info:
+        graphcal.calibrate(tmp_path / "p.toml")
+    assert "\n" not in str(info.value) and "p.toml" in str(info.value)
