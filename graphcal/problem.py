@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 from graphcal.adjustment import NodePrior, Problem, ScannerSetup
 from graphcal.drive import Drive
 from graphcal.model import RunGeometry, node_times_for
+from graphcal.observability import one_driving_direction
 from graphcal.trajectory import LocalTrajectory, TrajectoryAccuracy
 
 Array = NDArray[np.float64]
@@ -106,6 +107,13 @@ def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | Non
         run_pairs = ~(ref[:, None] & ref[None, :])
     cfg_mode = cfg.model_copy(deep=True)
     cfg_mode.solver.mode = mode
+    if mode == "joint" and any(
+            sc.estimate_boresight and one_driving_direction([r for r in runs if r.scanner == s])
+            for s, sc in enumerate(scanners)):
+        # With the trajectory held, lateral navigation errors between runs driven one way look
+        # like a roll boresight: the first stage walked 1.53 deg off (configs/degenerate.toml,
+        # a worse fixed point than the joint's own: RMS 0.695 against 0.675 mm).
+        cfg_mode.solver.coarse_to_fine = False
     return Problem(runs, scanners, priors, cfg_mode, estimate_trajectory=mode != "boresight-only",
                    run_pairs=run_pairs)
 

@@ -72,6 +72,16 @@ def test_degenerate_geometry_is_flagged(sims):
     assert any("roll" in w for w in calib.result.warnings)
 
 
+def test_degenerate_geometry_skips_the_held_first_stage(sims):
+    """With the trajectory held, lateral navigation errors between one-way runs pass for a roll
+    boresight: that first stage took roll 1.53 deg off. Started from the nominal, the joint stays
+    near it (measured -0.052 deg), though the data cannot pin it (see the xfail below)."""
+    calib, cmp = run("degenerate", sims)
+    assert calib.problem.config.solver.coarse_to_fine is False
+    assert [h.stage for h in calib.solution.history] == ["joint"] * len(calib.solution.history)
+    assert abs(cmp.boresight_error_deg["VZ-400"][0]) < 0.2, cmp.boresight_error_deg
+
+
 def test_degenerate_roll_sigma_grows_against_both_directions(sims):
     """The covariance does see the geometry, if far too little: the one-direction drive's roll
     sigma against the two-direction demo's (measured 0.0106 vs 0.0019 deg, 5.5x)."""
@@ -82,17 +92,17 @@ def test_degenerate_roll_sigma_grows_against_both_directions(sims):
     assert roll[0] > 3 * roll[1]
 
 
-@pytest.mark.xfail(strict=True, reason="the covariance does not show the one-direction roll "
-                   "degeneracy: measured roll error 1.53 deg against a reported sigma of 0.011 deg "
-                   "(pitch 0.0045, yaw 0.0099; 144 sigma); the verdict comes from the geometry "
-                   "rule (pipeline.one_driving_direction) alone")
+@pytest.mark.xfail(strict=True, reason="issue 9, honest sigmas: the covariance does not show "
+                   "the one-direction roll degeneracy: measured roll error -0.052 deg against a "
+                   "reported sigma of 0.011 deg (pitch 0.0045, yaw 0.0102; 4.7 sigma); the "
+                   "verdict comes from the geometry rule (observability.one_driving_direction)")
 def test_degenerate_roll_shows_in_the_covariance(sims):
     """What the verdict should follow from: the reported roll sigma covers the roll error, is
     large against the well-determined pitch, and alone gives "not determined".
 
-    Measured: the 1.53 deg come from the coarse-to-fine first stage (trajectory held); with
-    [solver] coarse_to_fine = false roll stays near the nominal (error -0.052 deg) with the same
-    0.011 deg sigma: the data cannot tell the two apart, the covariance says they can.
+    Measured: from the coarse-to-fine first stage (trajectory held, no longer used on such
+    drives) roll ended 1.53 deg off with the same 0.011 deg sigma and an RMS only 3 % higher
+    (0.695 against 0.675 mm): the data barely tell the two apart, the covariance says they can.
     """
     calib, cmp = run("degenerate", sims)
     sol = calib.solution
