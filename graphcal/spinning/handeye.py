@@ -59,6 +59,7 @@ class HandEyeConfig(BaseModel):
     prior_lever_arm_sigma_m: float = Field(10.0, gt=0, description="Weak prior on the lever arm around zero")
     max_lag_s: float = Field(0.5, gt=0, description="Clock offsets searched within +/- this")
     lag_step_s: float = Field(0.002, gt=0, description="Grid step of the clock-offset search")
+    max_gap_s: float = Field(0.2, gt=0, description="The clock-offset search interpolates the INS across dropouts up to this long")
 
 
 @dataclass
@@ -200,11 +201,6 @@ def relative_motions(time: Array, T_odom_lidar: Array, trajectory: LocalTrajecto
     R_body = np.full((len(time), 3, 3), np.nan)
     if usable.any():
         p_body[usable], R_body[usable] = trajectory.interpolate(t_body[usable])
-    # A gap of the trajectory inside an interval breaks it as much as one at its ends.
-    seg = np.searchsorted(trajectory.time, t_body, side="right") - 1
-    gaps_before = np.concatenate([[0], np.cumsum(trajectory.gap_after)])
-    gap_count = gaps_before[np.clip(seg, 0, len(trajectory.time) - 1)]
-
     starts, ends = [], []
     i, K = 0, len(time)
     while i < K - 1:
@@ -212,7 +208,7 @@ def relative_motions(time: Array, T_odom_lidar: Array, trajectory: LocalTrajecto
             i += 1
             continue
         j, found = i + 1, False
-        while j < K and usable[j] and gap_count[j] == gap_count[i]:
+        while j < K and usable[j]:
             R_rel, t_rel = _inverse_motion(R_body[i:i + 1], p_body[i:i + 1],
                                            R_body[j:j + 1], p_body[j:j + 1])
             if (np.degrees(_angle(R_rel)[0]) >= config.min_rotation_deg
@@ -430,14 +426,12 @@ def estimate_time_offset(time: Array, T_odom_lidar: Array, trajectory: LocalTraj
                      config.lag_step_s)
     i = np.flatnonzero(ok[:-1] & ok[1:])
     t0, t1 = time[i], time[i + 1]
-    # Keep the intervals the trajectory serves at every lag, without a gap inside.
+    # Only the interval ends are interpolated: short dropouts of the INS do not matter here.
+    trajectory = LocalTrajectory(
+        trajectory.time, trajectory.p_local, trajectory.R_local_body, source=trajectory.source,
+        gap_factor=max(trajectory.gap_factor, config.max_gap_s / trajectory.sample_interval))
     ends = np.concatenate([t0[:, None] - lags, t1[:, None] - lags], axis=1)
-    seg0 = np.searchsorted(trajectory.time, t0 - lags.max(), side="right") - 1
-    seg1 = np.searchsorted(trajectory.time, t1 - lags.min(), side="right") - 1
-    gaps = np.concatenate([[0], np.cumsum(trajectory.gap_after)])
-    n = len(trajectory.time)
-    same_piece = gaps[np.clip(seg0, 0, n - 1)] == gaps[np.clip(seg1, 0, n - 1)]
-    served = trajectory.coverage(ends.ravel()).inside.reshape(ends.shape).all(axis=1) & same_piece
+    served = trajectory.coverage(ends.ravel()).inside.reshape(ends.shape).all(axis=1)
     i, t0, t1 = i[served], t0[served], t1[served]
     nan = TimeOffsetEstimate(0.0, float("inf"), float("nan"), False, "", lags,
                              np.full(len(lags), np.nan), len(i))

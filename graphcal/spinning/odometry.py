@@ -46,7 +46,8 @@ class OdometryConfig(BaseModel):
     max_points_per_voxel: int = Field(20, gt=0, description="Map points kept per voxel")
     deskew: bool = Field(True, description="Remove the motion within each revolution from the per-point times")
     max_threads: int = Field(0, ge=0, description="Registration threads (0: all cores)")
-    min_fitness: float = Field(0.5, ge=0, le=1, description="A registration with fewer keypoints near the previous scan is not ok")
+    fitness_distance_m: float = Field(0.5, gt=0, description="A registered keypoint this near the previous scan's points counts as fitting")
+    min_fitness: float = Field(0.3, ge=0, le=1, description="A registration with a smaller fraction of fitting keypoints is not ok")
     min_keypoints: int = Field(100, ge=0, description="A registration with fewer keypoints is not ok")
 
     def kiss_config(self) -> KISSConfig:
@@ -70,8 +71,8 @@ class LidarOdometry:
     time : (K,) reference time of each pose, seconds on the lidar clock (the scans' ``t``).
     T_odom_lidar : (K, 4, 4) lidar pose in the odometry frame (the first scan's lidar frame).
     n_keypoints : (K,) keypoints kiss-icp registered.
-    fitness : (K,) fraction of keypoints within the correspondence distance of the previous
-        scan after registration (1.0 for the first scan).
+    fitness : (K,) fraction of keypoints within ``fitness_distance_m`` of the previous scan's
+        points after registration (1.0 for the first scan).
     threshold_m : (K,) kiss-icp's adaptive correspondence threshold (sigma) at that scan.
     deviation_m, deviation_deg : (K,) how far the registration moved the pose from kiss-icp's
         constant-velocity prediction.
@@ -202,7 +203,7 @@ def run_odometry(scans: Sequence[Scan], config: OdometryConfig | None = None) ->
         deviation = np.linalg.inv(predicted) @ pose
         deviation_m[k] = float(np.linalg.norm(deviation[:3, 3]))
         deviation_deg[k] = _rotation_deg(deviation)
-        fitness[k] = _fitness(_transform(pose, source), previous_odom, 3.0 * threshold[k])
+        fitness[k] = _fitness(_transform(pose, source), previous_odom, config.fitness_distance_m)
         previous_odom = _transform(pose, voxel_down_sample(frame, 0.5 * config.voxel_size_m))
     seconds = _time.perf_counter() - start
     ok = (n_keypoints >= config.min_keypoints) & (fitness >= config.min_fitness)
