@@ -204,7 +204,7 @@ def test_clock_offset_at_the_edge_of_the_search_is_not_plausible() -> None:
 
 
 def test_too_few_pairs_is_a_clear_error() -> None:
-    traj = drive("hilly", duration=2.5)  # 0.5 s of scans, 2 m: one pair
+    traj = drive("hilly", duration=2.25)  # three scans: two pairs
     times, T = odometry(traj, mounting(0, 0, 0))
     with pytest.raises(SolverError, match="motion pair"):
         solve_hand_eye(relative_motions(times, T, traj))
