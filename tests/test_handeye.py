@@ -130,6 +130,7 @@ def test_planar_motion_leaves_the_lever_arm_height_undetermined() -> None:
     assert result.lever_arm_m[2] == 0.0
     np.testing.assert_allclose(result.lever_arm_m[:2], LEVER_ARM[:2], atol=0.05)
     assert any("lever arm along body z not determined" in note for note in result.notes)
+    assert any("rests on the directions of travel alone" in note for note in result.notes)
 
 
 def test_straight_line_flags_what_it_cannot_see() -> None:

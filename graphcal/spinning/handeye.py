@@ -96,6 +96,8 @@ class TimeOffsetEstimate:
     plausible : False when the search cannot be trusted; ``reason`` says why.
     lags_s, cost : the searched lags and the mean squared rate mismatch at each, (rad/s)^2.
     n_intervals : intervals compared.
+    halves_s : the offset found on the first and the second half of the intervals alone; the
+        sigma is at least half their difference.
     """
 
     time_offset_s: float
@@ -106,6 +108,7 @@ class TimeOffsetEstimate:
     lags_s: Array
     cost: Array
     n_intervals: int
+    halves_s: tuple[float, float] = (float("nan"), float("nan"))
 
 
 @dataclass
@@ -315,6 +318,11 @@ def _notes(result: HandEyeResult, pairs: MotionPairs) -> list[str]:
                      f"{_direction(axis)}")
     else:
         axes_text = "the body hardly turned (straight driving)"
+    s = result.rotation_singular_values
+    if s[0] > 0 and s[2] < 0.1 * s[0] and result.rotation_determined.all():
+        notes.append(f"rotation about body {_direction(result.rotation_directions[2])} rests on "
+                     f"the directions of travel alone ({axes_text}); its sigma "
+                     "assumes the odometry's translations are as good as its turns")
     for k in np.flatnonzero(~result.rotation_determined):
         notes.append(f"rotation about body {_AXES[k]} not determined (sigma "
                      f"{result.rotation_sigma_deg[k]:.2g} deg): {axes_text}; the directions of "
@@ -407,6 +415,30 @@ def solve_hand_eye(pairs: MotionPairs, config: HandEyeConfig | None = None) -> H
 # ----------------------------------------------------------------------------- clock offset
 
 
+def _best_lag(lags: Array, rate_ins: Array, rate_lidar: Array) -> tuple[float, int, float, Array]:
+    """Lag minimising the mean squared rate mismatch, refined by a parabola; its sigma; the cost.
+
+    ``rate_ins`` (L, n) holds the INS rates of the n intervals at each of the L lags.
+    """
+    step = float(lags[1] - lags[0])
+    cost = np.mean((rate_ins - rate_lidar) ** 2, axis=1)
+    best = int(np.argmin(cost))
+    lag, curvature = float(lags[best]), np.nan
+    if 0 < best < len(lags) - 1:
+        c_m, c_0, c_p = cost[best - 1], cost[best], cost[best + 1]
+        denom = c_m - 2 * c_0 + c_p
+        if denom > 0:
+            lag += 0.5 * step * (c_m - c_p) / denom
+            curvature = denom / step**2
+    n = rate_ins.shape[1]
+    residual = rate_ins[best] - rate_lidar
+    sigma_r2 = float(np.sum(residual**2) / max(n - 1, 1))
+    # cost = mean(r^2): d2cost/dlag2 = 2 mean((dr/dlag)^2), var(lag) = sigma_r^2 / sum (dr/dlag)^2
+    sigma = (float(np.sqrt(sigma_r2 / (0.5 * curvature * n)))
+             if np.isfinite(curvature) and curvature > 0 else float("inf"))
+    return lag, best, sigma, cost
+
+
 def estimate_time_offset(time: Array, T_odom_lidar: Array, trajectory: LocalTrajectory, *,
                          ok: NDArray[np.bool_] | None = None,
                          config: HandEyeConfig | None = None) -> TimeOffsetEstimate:
@@ -417,7 +449,7 @@ def estimate_time_offset(time: Array, T_odom_lidar: Array, trajectory: LocalTraj
     odometry's; the mean squared mismatch of the rates is minimised and refined by a parabola
     through the best three lags. Rate magnitudes do not depend on the mounting, so this needs no
     rotation. The sigma follows from the curvature of the mismatch and the residual at its
-    minimum.
+    minimum, widened to half the difference of the offsets the two halves of the drive give.
     """
     config = config or HandEyeConfig()
     time = np.asarray(time, np.float64)
@@ -445,23 +477,13 @@ def estimate_time_offset(time: Array, T_odom_lidar: Array, trajectory: LocalTraj
     _, R0 = trajectory.interpolate((t0[None, :] - lags[:, None]).ravel())
     _, R1 = trajectory.interpolate((t1[None, :] - lags[:, None]).ravel())
     rate_ins = (_angle(np.swapaxes(R0, -1, -2) @ R1) / np.tile(dt, L)).reshape(L, -1)
-    cost = np.mean((rate_ins - rate_lidar) ** 2, axis=1)
-    best = int(np.argmin(cost))
-    lag = float(lags[best])
-    curvature = np.nan
-    if 0 < best < L - 1:
-        c_m, c_0, c_p = cost[best - 1], cost[best], cost[best + 1]
-        denom = c_m - 2 * c_0 + c_p
-        if denom > 0:
-            lag += 0.5 * config.lag_step_s * (c_m - c_p) / denom
-            curvature = denom / config.lag_step_s**2
-    # Rate residuals at the optimum (nearest grid lag) and the sensitivity of cost to the lag.
-    residual = rate_ins[best] - rate_lidar
-    n_int = len(i)
-    sigma_r2 = float(np.sum(residual**2) / max(n_int - 1, 1))
-    # cost = mean(r^2) => d2cost/dlag2 = 2 mean((dr/dlag)^2); var(lag) = sigma_r^2 / sum (dr/dlag)^2
-    sigma = (float(np.sqrt(sigma_r2 / (0.5 * curvature * n_int)))
-             if np.isfinite(curvature) and curvature > 0 else float("inf"))
+    lag, best, sigma, cost = _best_lag(lags, rate_ins, rate_lidar)
+    # Its two halves in time, found separately: a spread the formal sigma does not cover (a
+    # drifting clock, latency that changes) widens the sigma.
+    first = t0 < np.median(t0)
+    halves = tuple(_best_lag(lags, rate_ins[:, part], rate_lidar[part])[0]
+                   for part in (first, ~first))
+    sigma = max(sigma, 0.5 * abs(halves[1] - halves[0]))
     spread = float(np.std(rate_ins[best]))
     correlation = (float(np.corrcoef(rate_ins[best], rate_lidar)[0, 1]) if spread > 0
                    else float("nan"))
@@ -476,7 +498,7 @@ def estimate_time_offset(time: Array, T_odom_lidar: Array, trajectory: LocalTraj
     return TimeOffsetEstimate(
         time_offset_s=lag, sigma_s=sigma, correlation=correlation,
         plausible=not reasons, reason="; ".join(reasons), lags_s=lags, cost=cost,
-        n_intervals=n_int,
+        n_intervals=len(i), halves_s=halves,
     )
 
 
