@@ -42,7 +42,7 @@ class OdometryConfig(BaseModel):
 
     max_range_m: float = Field(100.0, gt=0, description="Points farther than this are dropped (VLP-16: 100 m rated)")
     min_range_m: float = Field(1.0, ge=0, description="Points nearer than this are dropped (the vehicle's own body)")
-    voxel_size_m: float = Field(0.5, gt=0, description="Map voxel; keypoints are subsampled at 1.5x this")
+    voxel_size_m: float = Field(1.0, gt=0, description="Map voxel (kiss-icp: max range / 100; 0.5 in tight spaces); keypoints at 1.5x this")
     max_points_per_voxel: int = Field(20, gt=0, description="Map points kept per voxel")
     deskew: bool = Field(True, description="Remove the motion within each revolution from the per-point times")
     max_threads: int = Field(0, ge=0, description="Registration threads (0: all cores)")
