@@ -25,6 +25,7 @@ from graphcal.spinning.handeye import (
     axis_angle_deg,
     estimate_time_offset,
     hand_eye,
+    predicted_lidar_motions,
     relative_motions,
 )
 from graphcal.spinning.odometry import (
@@ -175,6 +176,30 @@ def test_leo_hand_eye_finds_the_lidar_vertical_and_names_the_weak_parts(
     assert not result.lever_arm_determined[2]
     assert any("lever arm along body z" in note for note in result.notes)
     assert result.time_offset.plausible, result.time_offset.reason
+
+
+@needs_leo
+def test_leo_ins_prediction_rescues_the_failed_registration(leo_scans, leo_odometry,
+                                                            leo_trajectory) -> None:
+    """Given the INS motion through the first hand-eye as its guess (and deskew motion), kiss-icp
+    registers scan 182 after the 31 deg turn on the spot: it fits, and turns as the INS does."""
+    first = hand_eye(leo_odometry.time, leo_odometry.T_odom_lidar, leo_trajectory,
+                     ok=leo_odometry.ok)
+    scans = leo_scans[178:186]
+    time = np.array([s.t.max() for s in scans])
+    predicted = predicted_lidar_motions(time, leo_trajectory, first.T_body_lidar,
+                                        time_offset_s=first.time_offset.time_offset_s)
+    odometry = run_odometry(scans, predicted_motion=predicted)
+    assert odometry.ok.all() and odometry.fitness[4] > 0.7
+    T = odometry.T_odom_lidar
+    turn_lidar = np.degrees(np.linalg.norm(so3_log(T[3, :3, :3].T @ T[4, :3, :3])))
+    turn_ins = np.degrees(np.linalg.norm(so3_log(predicted[4, :3, :3])))
+    assert turn_ins > 25.0 and abs(turn_lidar - turn_ins) < 2.0
+
+
+def test_a_prediction_of_the_wrong_length_is_refused() -> None:
+    with pytest.raises(InputError, match="predicted_motion"):
+        run_odometry([_scan(1.0), _scan(2.0)], predicted_motion=np.tile(np.eye(4), (3, 1, 1)))
 
 
 @needs_leo

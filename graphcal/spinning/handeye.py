@@ -231,6 +231,30 @@ def relative_motions(time: Array, T_odom_lidar: Array, trajectory: LocalTrajecto
     return MotionPairs(time[s], time[e], R_A, t_A, R_B, t_B)
 
 
+def predicted_lidar_motions(time: Array, trajectory: LocalTrajectory, T_body_lidar: Array, *,
+                            time_offset_s: float = 0.0) -> Array:
+    """Lidar motion from each scan's previous reference time to its own, from the INS.
+
+    ``X^-1 A_k X`` with the body motion ``A_k`` over [time[k-1], time[k]] (shifted by the clock
+    offset) and ``X = T_body_lidar``: a prediction for the odometry
+    (:func:`graphcal.spinning.odometry.run_odometry`'s ``predicted_motion``). (K, 4, 4); NaN for
+    the first scan and wherever the trajectory cannot serve a time.
+    """
+    time = np.asarray(time, np.float64)
+    t_body = time - time_offset_s
+    served = trajectory.coverage(t_body).inside
+    p = np.full((len(time), 3), np.nan)
+    R = np.full((len(time), 3, 3), np.nan)
+    if served.any():
+        p[served], R[served] = trajectory.interpolate(t_body[served])
+    out = np.full((len(time), 4, 4), np.nan)
+    R_A, t_A = _inverse_motion(R[:-1], p[:-1], R[1:], p[1:])
+    A = np.tile(np.eye(4), (len(time) - 1, 1, 1))
+    A[:, :3, :3], A[:, :3, 3] = R_A, t_A
+    out[1:] = np.linalg.inv(T_body_lidar) @ A @ T_body_lidar
+    return out
+
+
 # ----------------------------------------------------------------------------- the solve
 
 

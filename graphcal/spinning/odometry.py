@@ -145,7 +145,8 @@ def _transform(T: Array, x: Array) -> Array:
     return x @ T[:3, :3].T + T[:3, 3]
 
 
-def run_odometry(scans: Sequence[Scan], config: OdometryConfig | None = None) -> LidarOdometry:
+def run_odometry(scans: Sequence[Scan], config: OdometryConfig | None = None, *,
+                 predicted_motion: Array | None = None) -> LidarOdometry:
     """Register every scan with kiss-icp and return the lidar poses and their quality.
 
     Parameters
@@ -154,6 +155,11 @@ def run_odometry(scans: Sequence[Scan], config: OdometryConfig | None = None) ->
         Revolutions of one lidar in time order (``Scan.t`` per point, lidar frame).
     config
         kiss-icp settings; defaults suit a VLP-16 on a car or robot.
+    predicted_motion
+        (K, 4, 4) lidar motion from the previous scan's reference time to each scan's, e.g. from
+        the INS and a first mounting (:func:`graphcal.spinning.handeye.predicted_lidar_motions`);
+        it replaces kiss-icp's constant-velocity guess and deskew motion wherever it is finite.
+        Without it, a sharp turn between sparse scans can send a registration astray.
 
     Returns
     -------
@@ -174,6 +180,9 @@ def run_odometry(scans: Sequence[Scan], config: OdometryConfig | None = None) ->
     if empty:
         raise InputError(f"{empty[0]}: the scan holds no point; remove it or re-export the scans")
     t_ref = t_last if config.deskew else 0.5 * (t_first + t_last)
+    if predicted_motion is not None and np.shape(predicted_motion) != (len(scans), 4, 4):
+        raise InputError(f"predicted_motion has shape {np.shape(predicted_motion)}; expected "
+                         f"({len(scans)}, 4, 4), one motion per scan")
     if np.any(np.diff(t_ref) <= 0):
         k = int(np.argmax(np.diff(t_ref) <= 0)) + 1
         raise InputError(f"{scans[k].source}: the scan is not later than the one before it; "
@@ -193,6 +202,8 @@ def run_odometry(scans: Sequence[Scan], config: OdometryConfig | None = None) ->
     for k, scan in enumerate(scans):
         if k > 0:
             deskew.fraction = float((t_last[k] - t_first[k]) / (t_ref[k] - t_ref[k - 1]))
+            if predicted_motion is not None and np.all(np.isfinite(predicted_motion[k])):
+                kiss.last_delta = np.asarray(predicted_motion[k], np.float64)
         predicted = kiss.last_pose @ kiss.last_delta
         threshold[k] = kiss.adaptive_threshold.get_threshold()
         frame, source = kiss.register_frame(np.ascontiguousarray(scan.x_lidar, np.float64),
