@@ -166,7 +166,7 @@ def axis_angle_deg(R_body_lidar: Array, lidar_axis: int = 2, body_axis: int = 2)
 # ----------------------------------------------------------------------------- motion pairs
 
 
-def _inverse_motion(R0: Array, p0: Array, R1: Array, p1: Array) -> tuple[Array, Array]:
+def _relative_motion(R0: Array, p0: Array, R1: Array, p1: Array) -> tuple[Array, Array]:
     """Relative motion T0^-1 T1 of stacks of poses given as rotations and translations."""
     R0T = np.swapaxes(R0, -1, -2)
     return R0T @ R1, np.einsum("kij,kj->ki", R0T, p1 - p0)
@@ -176,6 +176,18 @@ def _angle(R: Array) -> Array:
     return np.linalg.norm(so3_log(R), axis=-1)
 
 
+def _body_poses(trajectory: LocalTrajectory, t_body: Array,
+                usable: NDArray[np.bool_]) -> tuple[Array, Array, NDArray[np.bool_]]:
+    """Body positions and rotations at the times the trajectory serves (and ``usable``), NaN
+    elsewhere; and which those are."""
+    served = usable & trajectory.coverage(t_body).inside
+    p = np.full((len(t_body), 3), np.nan)
+    R = np.full((len(t_body), 3, 3), np.nan)
+    if served.any():
+        p[served], R[served] = trajectory.interpolate(t_body[served])
+    return p, R, served
+
+
 def relative_motions(time: Array, T_odom_lidar: Array, trajectory: LocalTrajectory, *,
                      ok: NDArray[np.bool_] | None = None, time_offset_s: float = 0.0,
                      config: HandEyeConfig | None = None) -> MotionPairs:
@@ -183,8 +195,9 @@ def relative_motions(time: Array, T_odom_lidar: Array, trajectory: LocalTrajecto
 
     Walking through the scans, an interval starts at a well-registered scan and ends at the first
     one after which the body turned ``min_rotation_deg``, moved ``min_translation_m`` or
-    ``max_interval_s`` passed. Intervals touching a badly registered scan, or times the
-    trajectory cannot serve (ends, gaps), are skipped. Disjoint intervals keep the pairs'
+    ``max_interval_s`` passed. Intervals touching a badly registered scan, or with an end the
+    trajectory cannot serve (beyond its ends, inside a gap), are skipped; a gap between the ends
+    does not matter, only the two end poses are used. Disjoint intervals keep the pairs'
     odometry errors independent, so the residual-based sigmas mean something.
 
     Parameters
@@ -198,12 +211,7 @@ def relative_motions(time: Array, T_odom_lidar: Array, trajectory: LocalTrajecto
     config = config or HandEyeConfig()
     time = np.asarray(time, np.float64)
     ok = np.ones(len(time), bool) if ok is None else np.asarray(ok, bool)
-    t_body = time - time_offset_s
-    usable = ok & trajectory.coverage(t_body).inside
-    p_body = np.full((len(time), 3), np.nan)
-    R_body = np.full((len(time), 3, 3), np.nan)
-    if usable.any():
-        p_body[usable], R_body[usable] = trajectory.interpolate(t_body[usable])
+    p_body, R_body, usable = _body_poses(trajectory, time - time_offset_s, ok)
     starts, ends = [], []
     i, K = 0, len(time)
     while i < K - 1:
@@ -212,7 +220,7 @@ def relative_motions(time: Array, T_odom_lidar: Array, trajectory: LocalTrajecto
             continue
         j, found = i + 1, False
         while j < K and usable[j]:
-            R_rel, t_rel = _inverse_motion(R_body[i:i + 1], p_body[i:i + 1],
+            R_rel, t_rel = _relative_motion(R_body[i:i + 1], p_body[i:i + 1],
                                            R_body[j:j + 1], p_body[j:j + 1])
             if (np.degrees(_angle(R_rel)[0]) >= config.min_rotation_deg
                     or np.linalg.norm(t_rel) >= config.min_translation_m
@@ -225,8 +233,8 @@ def relative_motions(time: Array, T_odom_lidar: Array, trajectory: LocalTrajecto
             ends.append(j)
         i = j
     s, e = np.asarray(starts, int), np.asarray(ends, int)
-    R_A, t_A = _inverse_motion(R_body[s], p_body[s], R_body[e], p_body[e])
-    R_B, t_B = _inverse_motion(T_odom_lidar[s, :3, :3], T_odom_lidar[s, :3, 3],
+    R_A, t_A = _relative_motion(R_body[s], p_body[s], R_body[e], p_body[e])
+    R_B, t_B = _relative_motion(T_odom_lidar[s, :3, :3], T_odom_lidar[s, :3, 3],
                                T_odom_lidar[e, :3, :3], T_odom_lidar[e, :3, 3])
     return MotionPairs(time[s], time[e], R_A, t_A, R_B, t_B)
 
@@ -241,14 +249,9 @@ def predicted_lidar_motions(time: Array, trajectory: LocalTrajectory, T_body_lid
     the first scan and wherever the trajectory cannot serve a time.
     """
     time = np.asarray(time, np.float64)
-    t_body = time - time_offset_s
-    served = trajectory.coverage(t_body).inside
-    p = np.full((len(time), 3), np.nan)
-    R = np.full((len(time), 3, 3), np.nan)
-    if served.any():
-        p[served], R[served] = trajectory.interpolate(t_body[served])
+    p, R, _ = _body_poses(trajectory, time - time_offset_s, np.ones(len(time), bool))
     out = np.full((len(time), 4, 4), np.nan)
-    R_A, t_A = _inverse_motion(R[:-1], p[:-1], R[1:], p[1:])
+    R_A, t_A = _relative_motion(R[:-1], p[:-1], R[1:], p[1:])
     A = np.tile(np.eye(4), (len(time) - 1, 1, 1))
     A[:, :3, :3], A[:, :3, 3] = R_A, t_A
     out[1:] = np.linalg.inv(T_body_lidar) @ A @ T_body_lidar
