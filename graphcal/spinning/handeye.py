@@ -16,6 +16,11 @@ rotation about it free; the directions of travel pin it. What no motion of that 
 reported, never guessed: the lever arm along the rotation axis of planar motion, everything
 translational on a straight line.
 
+The sigmas are residual-based and treat the disjoint pairs as independent, with one variance
+per residual kind and body axis: about right when the odometry's error adds up scan by scan (on
+synthetic drift the yaw sigma is up to 1.5x small), conservative when each pose errs on its own
+(then consecutive pairs' errors cancel and the sigmas are several times too large).
+
 The clock offset comes first, as it needs no mounting: the rotation-rate magnitude of the lidar
 odometry must match that of the INS; the lag that aligns them is found on a fine grid of lags
 (each interval's INS rotation recomputed, not resampled) with a parabolic refinement.
@@ -53,7 +58,7 @@ class HandEyeConfig(BaseModel):
     min_translation_m: float = Field(1.0, ge=0, description="... or moved this far ...")
     max_interval_s: float = Field(5.0, gt=0, description="... or this much time passed")
     outlier_sigma: float = Field(4.0, gt=1, description="Pairs whose residual exceeds this many sigma are dropped")
-    max_rotation_sigma_deg: float = Field(0.5, gt=0, description="A rotation angle with a larger sigma is not determined")
+    max_rotation_sigma_deg: float = Field(1.0, gt=0, description="A rotation angle with a larger sigma is not determined (enough to start the factor graph)")
     max_lever_arm_sigma_m: float = Field(0.05, gt=0, description="A lever-arm component with a larger sigma is not determined")
     prior_rotation_sigma_rad: float = Field(3.0, gt=0, description="Weak prior that keeps unobservable directions at the closed form")
     prior_lever_arm_sigma_m: float = Field(10.0, gt=0, description="Weak prior on the lever arm around zero")
@@ -126,8 +131,9 @@ class HandEyeResult:
         ``[alpha_A]x``: how much each body direction's rotation was excited by turning alone.
     rotation_directions : (3, 3) rows: the body directions of those singular values.
     lever_arm_singular_values, lever_arm_directions : the same for the stacked ``R_A - I``.
-    sigma_rotation_deg, sigma_translation_m : residual sigma of one pair's rotation vector and
-        translation (variance components estimated from the inliers).
+    sigma_rotation_deg, sigma_translation_m : residual sigma of one component of a pair's
+        rotation vector and translation (RMS over the body axes of variance components
+        estimated per axis from the inliers).
     n_pairs, n_inliers : pairs formed and kept.
     notes : what is not determined, why, and what manoeuvre would fix it.
     time_offset : the clock offset used to pair the motions, when estimated.
@@ -278,7 +284,10 @@ def _residuals(pairs: MotionPairs, R_X: Array, t_X: Array) -> tuple[Array, Array
 
 def _normal_equations(pairs: MotionPairs, R_X: Array, t_X: Array, w_rot: Array, w_trans: Array,
                       config: HandEyeConfig) -> tuple[Array, Array]:
-    """Gauss-Newton normal equations in x = (dtheta, t_X) with R = exp(dtheta) R_X, t_X absolute."""
+    """Gauss-Newton normal equations in x = (dtheta, t_X) with R = exp(dtheta) R_X, t_X absolute.
+
+    ``w_rot``, ``w_trans`` (M, 3): weights of each residual component (body axes).
+    """
     beta = so3_log(pairs.R_B) @ R_X.T
     gamma = pairs.t_B @ R_X.T
     r_rot, r_trans = _residuals(pairs, R_X, t_X)
@@ -290,10 +299,10 @@ def _normal_equations(pairs: MotionPairs, R_X: Array, t_X: Array, w_rot: Array, 
     J_trans[:, :, 3:] = pairs.R_A - np.eye(3)
     # Residuals at (dtheta = 0, t_X = 0) so that the solution is t_X itself.
     r0_trans = r_trans - np.einsum("kij,j->ki", J_trans[:, :, 3:], t_X)
-    H = (np.einsum("k,kai,kaj->ij", w_rot, J_rot, J_rot)
-         + np.einsum("k,kai,kaj->ij", w_trans, J_trans, J_trans))
-    g = (np.einsum("k,kai,ka->i", w_rot, J_rot, r_rot)
-         + np.einsum("k,kai,ka->i", w_trans, J_trans, r0_trans))
+    H = (np.einsum("ka,kai,kaj->ij", w_rot, J_rot, J_rot)
+         + np.einsum("ka,kai,kaj->ij", w_trans, J_trans, J_trans))
+    g = (np.einsum("ka,kai,ka->i", w_rot, J_rot, r_rot)
+         + np.einsum("ka,kai,ka->i", w_trans, J_trans, r0_trans))
     H += np.diag([config.prior_rotation_sigma_rad**-2] * 3 + [config.prior_lever_arm_sigma_m**-2] * 3)
     return H, g
 
@@ -313,12 +322,14 @@ def _gauss_newton(pairs: MotionPairs, R_X: Array, t_X: Array, w_rot: Array, w_tr
     return R_X, t_X, H
 
 
-def _robust_sigma(r: Array, floor: float) -> float:
-    return max(float(np.median(np.linalg.norm(r, axis=1))) / _MEDIAN_CHI3, floor)
+def _robust_sigma(r: Array, floor: float) -> Array:
+    """Per-component sigma (3,) of residuals (M, 3) from their median absolute value."""
+    return np.maximum(1.4826 * np.median(np.abs(r), axis=0), floor)
 
 
-def _rms_sigma(r: Array, floor: float) -> float:
-    return max(float(np.sqrt(np.sum(r * r) / max(r.size - 3, 1))), floor)
+def _rms_sigma(r: Array, floor: float) -> Array:
+    """Per-component RMS sigma (3,) of residuals (M, 3)."""
+    return np.maximum(np.sqrt(np.sum(r * r, axis=0) / max(len(r) - 1, 1)), floor)
 
 
 def _stacked_singular(blocks: Array, weights: Array) -> tuple[Array, Array]:
@@ -380,36 +391,39 @@ def solve_hand_eye(pairs: MotionPairs, config: HandEyeConfig | None = None) -> H
         raise SolverError(f"hand-eye: only {M} motion pair(s) between scans the trajectory covers; "
                           "the lidar odometry and the trajectory must overlap over a longer drive")
     alpha_A, alpha_B = so3_log(pairs.R_A), so3_log(pairs.R_B)
-    sigma_rot, sigma_trans = np.radians(0.2), 0.05
+    # Residual sigmas per body axis: the odometry's errors are not isotropic (a turn error
+    # grows into a lateral error of travel, none along it).
+    sigma_rot, sigma_trans = np.full(3, np.radians(0.2)), np.full(3, 0.05)
     inlier = np.ones(M, bool)
     a = np.concatenate([alpha_A, pairs.t_A])
     b = np.concatenate([alpha_B, pairs.t_B])
-    w = np.concatenate([np.full(M, sigma_rot**-2), np.full(M, sigma_trans**-2)])
+    w = np.concatenate([np.full(M, sigma_rot[0]**-2), np.full(M, sigma_trans[0]**-2)])
     R_X, t_X = _wahba(a, b, w), np.zeros(3)
-    H = np.eye(6)
+    # One weight per pair: over the few scans of a pair, kiss-icp's error (each pose registered
+    # to the local map) hardly grows with the pair's length (measured on the Leo drive).
     for _ in range(8):
         sub = pairs.select(inlier)
-        w_rot = np.full(len(sub), sigma_rot**-2)
-        w_trans = np.full(len(sub), sigma_trans**-2)
+        w_rot = np.tile(sigma_rot**-2, (len(sub), 1))
+        w_trans = np.tile(sigma_trans**-2, (len(sub), 1))
         R_X, t_X, H = _gauss_newton(sub, R_X, t_X, w_rot, w_trans, config)
         r_rot, r_trans = _residuals(pairs, R_X, t_X)
         robust_rot = _robust_sigma(r_rot[inlier], 1e-7)
         robust_trans = _robust_sigma(r_trans[inlier], 1e-6)
-        new_inlier = ((np.linalg.norm(r_rot, axis=1) <= config.outlier_sigma * robust_rot)
-                      & (np.linalg.norm(r_trans, axis=1) <= config.outlier_sigma * robust_trans))
+        new_inlier = ((np.linalg.norm(r_rot / robust_rot, axis=1) <= config.outlier_sigma)
+                      & (np.linalg.norm(r_trans / robust_trans, axis=1) <= config.outlier_sigma))
         if new_inlier.sum() < 3:
             new_inlier = inlier
         new_rot = _rms_sigma(r_rot[new_inlier], 1e-7)
         new_trans = _rms_sigma(r_trans[new_inlier], 1e-6)
         converged = (np.array_equal(new_inlier, inlier)
-                     and abs(new_rot / sigma_rot - 1) < 0.01
-                     and abs(new_trans / sigma_trans - 1) < 0.01)
+                     and np.allclose(new_rot / sigma_rot, 1, atol=0.01)
+                     and np.allclose(new_trans / sigma_trans, 1, atol=0.01))
         inlier, sigma_rot, sigma_trans = new_inlier, new_rot, new_trans
         if converged:
             break
     sub = pairs.select(inlier)
-    w_rot = np.full(len(sub), sigma_rot**-2)
-    w_trans = np.full(len(sub), sigma_trans**-2)
+    w_rot = np.tile(sigma_rot**-2, (len(sub), 1))
+    w_trans = np.tile(sigma_trans**-2, (len(sub), 1))
     R_X, t_X, H = _gauss_newton(sub, R_X, t_X, w_rot, w_trans, config)
 
     covariance = np.linalg.inv(H)
@@ -417,7 +431,7 @@ def solve_hand_eye(pairs: MotionPairs, config: HandEyeConfig | None = None) -> H
     rotation_sigma_deg = np.degrees(sigma[:3])
     lever_arm_sigma_m = sigma[3:]
     lever_arm_determined = lever_arm_sigma_m <= config.max_lever_arm_sigma_m
-    rot_sv, rot_dirs = _stacked_singular(skew(so3_log(sub.R_A)), w_rot / w_rot.max())
+    rot_sv, rot_dirs = _stacked_singular(skew(so3_log(sub.R_A)), np.ones(len(sub)))
     lever_sv, lever_dirs = _stacked_singular(sub.R_A - np.eye(3), np.ones(len(sub)))
     result = HandEyeResult(
         R_body_lidar=R_X,
@@ -430,8 +444,8 @@ def solve_hand_eye(pairs: MotionPairs, config: HandEyeConfig | None = None) -> H
         rotation_directions=rot_dirs,
         lever_arm_singular_values=lever_sv,
         lever_arm_directions=lever_dirs,
-        sigma_rotation_deg=float(np.degrees(sigma_rot)),
-        sigma_translation_m=float(sigma_trans),
+        sigma_rotation_deg=float(np.degrees(np.sqrt(np.mean(sigma_rot**2)))),
+        sigma_translation_m=float(np.sqrt(np.mean(sigma_trans**2))),
         n_pairs=M,
         n_inliers=int(inlier.sum()),
     )
