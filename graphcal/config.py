@@ -150,6 +150,18 @@ class OutputConfig(_Section):
     las_format: Literal["same", "las", "laz"] = Field("same", description="Corrected point files: as the input, or LAS/LAZ")
 
 
+class SpinningConfig(_Section):
+    chunk_s: float = Field(2.0, gt=0, description="Consecutive scans of a spinning lidar are grouped into chunks of this many seconds, one 'run' each in the adjustment")
+    max_points_per_chunk: int = Field(40_000, ge=1000, description="Points of a chunk kept for the adjustment (thinned uniformly)")
+    min_pair_separation_s: float = Field(5.0, ge=0, description="Chunks are matched only when their mid-times are further apart than this (the same wall going out and coming back), so that consecutive overlapping scans do not glue the trajectory to itself")
+    patch_max_rms_m: float = Field(0.05, gt=0, description="Largest patch RMS for spinning-lidar chunks (range noise 1-3 cm); replaces [patches] max_rms_m for them")
+    patch_max_flatness: float = Field(0.15, gt=0, lt=1, description="Largest flatness (smallest / middle eigenvalue's square root) of a spinning-lidar patch; replaces [patches] max_flatness for them (a wall seen head-on carries the whole range noise across its plane)")
+    boresight_prior_sigma_deg: float = Field(5.0, gt=0, description="Weak prior of a spinning lidar's boresight around its nominal, deg (the nominal may be degrees off)")
+    time_offset_rounds: int = Field(4, ge=1, description="Most rounds of the clock-offset estimate alternating with the graph solve")
+    time_offset_tolerance_s: float = Field(0.0001, gt=0, description="The clock offset has settled when a round moves it less than this, s")
+    time_offset_step_s: float = Field(0.001, gt=0, description="Step of the numerical derivative of the residuals with respect to the clock offset, s")
+
+
 class ProjectConfig(_Section):
     frame: FrameConfig = Field(default_factory=FrameConfig, description="Coordinate frames")
     trajectory: TrajectoryConfig = Field(..., description="The IMU/GNSS navigation solution")
@@ -158,6 +170,7 @@ class ProjectConfig(_Section):
     matching: MatchingConfig = Field(default_factory=MatchingConfig, description="Patch correspondences")
     solver: SolverConfig = Field(default_factory=SolverConfig, description="Factor graph and solver")
     output: OutputConfig = Field(default_factory=OutputConfig, description="Outputs")
+    spinning: SpinningConfig = Field(default_factory=SpinningConfig, description="Spinning lidars (scans): chunks, pairs, clock offset")
 
 
 class Project(BaseModel):

@@ -23,6 +23,7 @@ from graphcal.georeference import Mounting, ungeoreference
 from graphcal.io.csv_trajectory import read_trajectory
 from graphcal.io.las import PointCloud, read_points, split_by_point_source_id
 from graphcal.io.sbet import read_smrmsg
+from graphcal.spinning.drive import Chunk, SpinningLidar, initialise, make_chunks
 from graphcal.trajectory import LocalTrajectory, Trajectory, TrajectoryAccuracy
 
 Array = NDArray[np.float64]
@@ -43,7 +44,7 @@ class Run:
     path: Path
     x_scanner: Array  # (N, 3) SOCS metres
     t: Array  # (N,) GPS seconds of week
-    cloud: PointCloud
+    cloud: PointCloud | None  # None for a spinning lidar's chunk (no LAS file behind it)
     file_index: NDArray[np.int64] | None = None  # indices in the file when split by source id
 
 
@@ -57,16 +58,22 @@ class Drive:
     mountings: list[Mounting]
     runs: list[Run]
     timings: dict[str, float] = field(default_factory=dict)
+    spinning: SpinningLidar | None = None  # the spinning lidar whose chunks are the runs
+    chunks: list[Chunk] = field(default_factory=list)
 
 
 def load_drive(project: Project, progress: Progress = no_progress) -> Drive:
-    """Read the trajectory, its accuracy and every run, and bring the runs into the scanner frame."""
+    """Read the trajectory, its accuracy and every run, and bring the runs into the scanner frame.
+
+    A spinning lidar (``scans``) is read, registered and initialised by graphcal.spinning.drive;
+    its runs are chunks of consecutive revolutions (lidar frame, stamped times).
+    """
     cfg = project.config
-    for sc in cfg.scanner:
-        if sc.scans is not None:
-            raise ConfigError(f"{project.path}: scanner {sc.name!r} gives scans (a spinning "
-                              "lidar); this graphcal version calibrates line scanners' runs "
-                              "only, so give runs = [LAS/LAZ files] instead")
+    spinning = [s for s, sc in enumerate(cfg.scanner) if sc.scans is not None]
+    if spinning and (len(spinning) > 1 or len(cfg.scanner) > 1):
+        raise ConfigError(f"{project.path}: a project with a spinning lidar (scans) holds that "
+                          "one scanner only in this graphcal version; calibrate each lidar in "
+                          "a project of its own")
     t0 = time.perf_counter()
     progress("reading the trajectory", 0.0)
     trajectory = read_trajectory(project.resolve(cfg.trajectory.path), cfg.trajectory)
@@ -86,6 +93,9 @@ def load_drive(project: Project, progress: Progress = no_progress) -> Drive:
                            float(trajectory.height[mid]))
     local = trajectory.in_frame(frame, cfg.trajectory.gap_factor)
     timings = {"read_trajectory": time.perf_counter() - t0}
+    if spinning:
+        return _spinning_drive(project, spinning[0], frame, trajectory, local, accuracy,
+                               timings, progress)
 
     mountings, runs = [], []
     n_files = sum(len(s.runs) for s in cfg.scanner)
@@ -129,6 +139,24 @@ def load_drive(project: Project, progress: Progress = no_progress) -> Drive:
     timings["read_points"] = t_read
     timings["ungeoreference"] = t_georef
     return Drive(project, frame, trajectory, local, accuracy, mountings, runs, timings)
+
+
+def _spinning_drive(project: Project, s: int, frame: LocalFrame, trajectory: Trajectory,
+                    local: LocalTrajectory, accuracy: TrajectoryAccuracy | None,
+                    timings: dict[str, float], progress: Progress) -> Drive:
+    """The drive of one spinning lidar: initialised (odometry, hand-eye), its chunks as runs."""
+    cfg = project.config
+    sc = cfg.scanner[s]
+    progress(f"reading and registering the scans of {sc.name}", 0.1)
+    lidar = initialise(project, s, local)
+    chunks = make_chunks(lidar, cfg.spinning, local, sc.name)
+    mounting = Mounting(np.asarray(sc.lever_arm_m, float), lidar.C,
+                        np.radians(np.asarray(sc.boresight_rpy_deg, float))
+                        if lidar.C_source == "project" else np.zeros(3))
+    runs = [Run(c.name, s, lidar.path, c.x_lidar, c.t_stamp, None) for c in chunks]
+    timings.update(lidar.timings)
+    return Drive(project, frame, trajectory, local, accuracy, [mounting], runs, timings,
+                 spinning=lidar, chunks=chunks)
 
 
 def _check_week(cloud: PointCloud, trajectory: Trajectory, path: Path) -> None:

@@ -6,6 +6,10 @@
     result = to_result(drive, problem, solution)    # graphcal.summary: sigmas, verdicts, history
     record_before / record_after(recorder, ...)     # graphcal.recording: what a developer sees
 
+A spinning lidar (``scans``) takes graphcal.spinning.calibrate instead of build_problem and the
+staged solve alone: the drive's chunks on one trajectory, the hand-eye as start and peer, the
+clock offset between solves.
+
 Writing the outputs is graphcal.export (calibration.json, protocol.txt, residuals.png, corrected
 SBET and LAS); the text protocol is graphcal.protocol. Stage functions take data and config and
 return dataclasses; they never print or exit.
@@ -48,6 +52,10 @@ def calibrate(project: Project, mode: str | None = None, *, recorder: Recorder |
     recorder = recorder or Recorder()
     mode = mode or project.config.solver.mode
     drive = load_drive(project, progress)
+    if drive.spinning is not None:  # a spinning lidar: chunks of scans on one trajectory
+        from graphcal.spinning.calibrate import calibrate_spinning
+
+        return calibrate_spinning(project, drive, mode, recorder, progress, start)
     reference = [sc.reference for sc in project.config.scanner]
     if any(reference) and not all(reference) and mode != "strip":
         return _calibrate_against_reference(project, drive, mode, recorder, progress,

@@ -211,6 +211,7 @@ def protocol_from_json(data: Mapping[str, Any]) -> str:
         if s.get("lever_arm_sigma_m"):
             lever += f"   (1-sigma {format_vector(s.get('lever_arm_sigma_m'), '{:.4f}')})"
         lines.append(lever)
+        lines += spinning_lines(s)
 
     history = data.get("history") or []
     if history:
@@ -263,6 +264,55 @@ def protocol_from_json(data: Mapping[str, Any]) -> str:
     warnings = data.get("warnings") or []
     lines += ["", "Warnings", *([f"  - {w}" for w in warnings] or ["  none"])]
     return "\n".join(line.rstrip() for line in lines) + "\n"
+
+
+def _rpy_of(R: Any) -> list[float] | None:
+    """Roll, pitch, yaw (deg) of a 3x3 rotation given as nested lists (None when absent)."""
+    if not R:
+        return None
+    from graphcal.rotations import matrix_to_rpy
+
+    M = np.array([[np.nan if v is None else v for v in row] for row in R], float)
+    return np.degrees(matrix_to_rpy(M)).tolist() if np.all(np.isfinite(M)) else None
+
+
+def spinning_lines(s: Mapping[str, Any]) -> list[str]:
+    """A spinning lidar's full rotation, clock offset, the hand-eye peer beside graphcal's answer
+    and the observability notes; nothing for a line scanner."""
+    if not s.get("rotation"):
+        return []
+    source = s.get("nominal_rotation_source")
+    lines = [f"  Nominal rotation C (lidar -> body): {source}"
+             + (" (rotation omitted in the project: the boresight above is against the "
+                "hand-eye's rotation)" if source == "hand-eye" else "")]
+    lines += ["  Rotation R_bs = R_bore C:"]
+    lines += ["    " + "  ".join(_num(json_float(v), "{:+.6f}") for v in row)
+              for row in s["rotation"]]
+    he = s.get("hand_eye") or {}
+    ours_rpy = _rpy_of(s["rotation"])
+    peer_rpy = _rpy_of(he.get("rotation"))
+    rows = [("R_bs roll/pitch/yaw [deg]", format_vector(ours_rpy, "{:+.4f}"),
+             format_vector(peer_rpy, "{:+.4f}")),
+            ("Rotation 1-sigma [deg]", format_vector(s.get("boresight_sigma_deg"), "{:.4f}"),
+             format_vector(he.get("rotation_sigma_deg"), "{:.4f}")),
+            ("Lever arm [m]", format_vector(s.get("lever_arm_m"), "{:+.4f}"),
+             format_vector(he.get("lever_arm_m"), "{:+.4f}")),
+            ("Lever arm 1-sigma [m]", format_vector(s.get("lever_arm_sigma_m"), "{:.4f}"),
+             format_vector(he.get("lever_arm_sigma_m"), "{:.4f}"))]
+    ours_dt, peer_dt = json_float(s.get("time_offset_s")), json_float(he.get("time_offset_s"))
+    if ours_dt is not None or peer_dt is not None:
+        rows.append(("Clock offset [ms]", _num(None if ours_dt is None else 1e3 * ours_dt,
+                                                "{:+.3f}"),
+                     _num(None if peer_dt is None else 1e3 * peer_dt, "{:+.3f}")))
+        sig, peer_sig = json_float(s.get("time_offset_sigma_s")), json_float(
+            he.get("time_offset_sigma_s"))
+        rows.append(("Clock offset 1-sigma [ms]",
+                     _num(None if sig is None else 1e3 * sig, "{:.3f}"),
+                     _num(None if peer_sig is None else 1e3 * peer_sig, "{:.3f}")))
+    lines += ["  graphcal (factor graph) beside the peer (kiss-icp odometry + hand-eye alone)"]
+    lines += _table(("Quantity", "graphcal", "hand-eye"), rows, "lrr")
+    lines += [f"  observability  {n}" for n in s.get("spinning_notes") or []]
+    return lines
 
 
 NOISE_TITLE = "Noise model (variance components estimated from the data)"

@@ -38,6 +38,14 @@ class ScannerResult:
     nominal_boresight_rpy_deg: Array | None = None
     estimated: bool = True
     observability: list[AngleObservability] = field(default_factory=list)
+    # Spinning lidars (CONVENTIONS.md "Spinning lidars"); None for line scanners.
+    rotation: Array | None = None  # (3, 3) full R_bs = R_bore C
+    nominal_rotation: Array | None = None  # (3, 3) the C the boresight is against
+    nominal_rotation_source: str | None = None  # "project" or "hand-eye" (rotation omitted)
+    time_offset_s: float | None = None  # a point stamped t was measured at t - time_offset_s
+    time_offset_sigma_s: float | None = None
+    hand_eye: dict | None = None  # the peer: kiss-icp odometry + hand-eye alone, plain values
+    spinning_notes: list[str] = field(default_factory=list)  # what is weak, why, what fixes it
 
 
 @dataclass

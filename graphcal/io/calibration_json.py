@@ -76,7 +76,9 @@ def result_json(result: CalibrationResult) -> dict[str, Any]:
     Required (CONVENTIONS.md): mode, scanners{name: boresight_rpy_deg, boresight_sigma_deg,
     lever_arm_m}, observations, residual_std_m{before, after}, iterations, runtime_s. graphcal adds
     per scanner nominal_boresight_rpy_deg, lever_arm_sigma_m (when present), estimated and
-    observability per angle; and optimizer, sigma0, observation_sigma_m, timings_s, n_patches,
+    observability per angle; for a spinning lidar rotation (R_bs), nominal_rotation (C) and its
+    source, time_offset_s and time_offset_sigma_s (when estimated), hand_eye (the peer) and
+    spinning_notes (observability); and optimizer, sigma0, observation_sigma_m, timings_s, n_patches,
     n_points, settings, residual_summary_m, history, corrections (a summary per run), warnings.
     Every value is a plain JSON type; non-finite numbers are null.
     """
@@ -91,6 +93,17 @@ def result_json(result: CalibrationResult) -> dict[str, Any]:
             entry["lever_arm_sigma_m"] = _floats(s.lever_arm_sigma_m)
         if s.nominal_boresight_rpy_deg is not None:
             entry["nominal_boresight_rpy_deg"] = _floats(s.nominal_boresight_rpy_deg)
+        if s.rotation is not None:
+            entry["rotation"] = [_floats(row) for row in np.asarray(s.rotation)]
+            entry["nominal_rotation"] = [_floats(row) for row in np.asarray(s.nominal_rotation)]
+            entry["nominal_rotation_source"] = str(s.nominal_rotation_source)
+        if s.time_offset_s is not None:
+            entry["time_offset_s"] = json_float(s.time_offset_s)
+            entry["time_offset_sigma_s"] = json_float(s.time_offset_sigma_s)
+        if s.hand_eye is not None:
+            entry["hand_eye"] = _plain(s.hand_eye)
+        if s.spinning_notes:
+            entry["spinning_notes"] = [str(n) for n in s.spinning_notes]
         entry["estimated"] = bool(s.estimated)
         entry["observability"] = {
             o.angle: {

@@ -1,0 +1,78 @@
+"""The adjustment problem of a spinning lidar: chunks as runs on ONE trajectory.
+
+    problem = spinning_problem(drive, time_offset_s)   # graphcal.adjustment.Problem
+
+Unlike graphcal.problem.build_problem (runs that overlap in time share nodes), every chunk of a
+drive shares one node group: chunks only touch in time, but they are one drive. Pairs are allowed
+only between chunks whose mid-times are more than ``min_pair_separation_s`` apart: the same wall
+going out and coming back, before and after a turn; consecutive overlapping chunks would only glue
+the trajectory to itself.
+
+Each point's time is its stamp corrected by the clock offset (measured at t - offset); the
+navigation is interpolated there. The offset is not a graph variable (graphcal.spinning.timing
+estimates it between solves), so a new offset means new run geometry with the same points:
+:func:`with_time_offset`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from graphcal.adjustment import Problem, ScannerSetup
+from graphcal.drive import Drive
+from graphcal.model import RunGeometry, node_times_for
+from graphcal.problem import node_priors
+
+Array = NDArray[np.float64]
+
+
+def chunk_geometry(drive: Drive, time_offset_s: float, node_times: Array) -> list[RunGeometry]:
+    """RunGeometry of every chunk with its points' times corrected by ``time_offset_s``."""
+    C = drive.mountings[0].C
+    runs = []
+    for run in drive.runs:
+        t = run.t - time_offset_s
+        p_nav, R_nav = drive.local.interpolate(t, source=f"{run.path} ({run.name})")
+        runs.append(RunGeometry(run.name, 0, run.scanner, t, run.x_scanner @ C.T, p_nav, R_nav,
+                                node_times))
+    return runs
+
+
+def pair_mask(runs: list[RunGeometry], min_separation_s: float) -> NDArray[np.bool_]:
+    """(R, R) chunks far enough apart in time to be matched."""
+    mid = np.array([0.5 * (r.t.min() + r.t.max()) for r in runs])
+    return np.abs(mid[:, None] - mid[None, :]) > min_separation_s
+
+
+def spinning_problem(drive: Drive, time_offset_s: float) -> Problem:
+    """The joint problem of a spinning lidar: boresight against C, lever arm, one trajectory."""
+    cfg = drive.project.config.model_copy(deep=True)
+    lidar = drive.spinning
+    solver, spin = cfg.solver, cfg.spinning
+    cfg.patches.max_rms_m = spin.patch_max_rms_m
+    cfg.patches.max_flatness = spin.patch_max_flatness
+    cfg.solver.boresight_prior_sigma_deg = max(solver.boresight_prior_sigma_deg,
+                                               spin.boresight_prior_sigma_deg)
+    cfg.solver.mode = "joint"
+    margin = 0.1  # node span covers every offset within +/- 0.1 s of the start
+    t_min = min(float(r.t.min()) for r in drive.runs) - lidar.time_offset_init_s - margin
+    t_max = max(float(r.t.max()) for r in drive.runs) - lidar.time_offset_init_s + margin
+    t_min, t_max = max(t_min, drive.local.time[0]), min(t_max, drive.local.time[-1])
+    node_times = node_times_for(t_min, t_max, solver.node_interval_s)
+    prior = node_priors(drive.local, drive.accuracy, node_times, solver.default_position_sigma_m,
+                        solver.default_attitude_sigma_deg)
+    runs = chunk_geometry(drive, time_offset_s, node_times)
+    m = drive.mountings[0]
+    scanner = ScannerSetup(cfg.scanner[lidar.scanner].name, m.boresight_rpy.copy(),
+                           m.lever_arm.copy(), estimate_boresight=True,
+                           estimate_lever_arm=solver.estimate_lever_arm)
+    return Problem(runs, [scanner], [prior], cfg, estimate_trajectory=True,
+                   run_pairs=pair_mask(runs, spin.min_pair_separation_s))
+
+
+def with_time_offset(problem: Problem, drive: Drive, time_offset_s: float) -> Problem:
+    """The same problem (pairs, priors, scanners, start) with the points' times re-corrected."""
+    runs = chunk_geometry(drive, time_offset_s, problem.runs[0].node_times)
+    return Problem(runs, problem.scanners, problem.node_priors, problem.config,
+                   problem.estimate_trajectory, problem.run_pairs, problem.initial)
