@@ -100,6 +100,7 @@ def result_json(result: CalibrationResult) -> dict[str, Any]:
         if s.time_offset_s is not None:
             entry["time_offset_s"] = json_float(s.time_offset_s)
             entry["time_offset_sigma_s"] = json_float(s.time_offset_sigma_s)
+            entry["time_offset_rounds"] = _plain(s.time_offset_rounds)
         if s.hand_eye is not None:
             entry["hand_eye"] = _plain(s.hand_eye)
         if s.spinning_notes:

@@ -80,17 +80,26 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
         later = problem.config.model_copy(deep=True)
         later.solver.coarse_to_fine = False  # from a converged solve: the joint stage alone
         for _ in range(spin.time_offset_rounds):
-            step = offset_step(problem, drive, sol, offset, spin.time_offset_step_s)
+            ts = time.perf_counter()
+            step = offset_step(problem, drive, sol, offset, spin.time_offset_step_s,
+                               reassociate=True)
+            step.seconds = time.perf_counter() - ts
             steps.append(step)
-            offset += step.delta_s
             if abs(step.delta_s) < spin.time_offset_tolerance_s:
                 break
+            offset += step.delta_s
             problem = with_time_offset(problem, drive, offset)
             problem.config = later
             problem.initial = sol.estimate.copy()
+            ts = time.perf_counter()
             sol = Adjustment(problem, progress=progress, on_iteration=on_iteration).solve()
+            step.seconds += time.perf_counter() - ts
             history += sol.history
         sol.residuals_before = first.residuals_before
+        # The sigma and joint covariance from the final solve's own pairs and weights.
+        final = offset_step(problem, drive, sol, offset, spin.time_offset_step_s)
+        final.seconds = 0.0
+        steps.append(final)
     for i, h in enumerate(history):
         h.iteration = i + 1
     sol.history, sol.iterations = history, len(history)
@@ -98,6 +107,9 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
     result = to_result(drive, problem, sol, time.perf_counter() - start)
     result.timings_s["graph_and_clock"] = solve_s
     _spinning_result(result, drive, problem, sol, steps[-1] if steps else None, offset)
+    result.scanners[problem.scanners[0].name].time_offset_rounds = [
+        {"time_offset_s": st.time_offset_s, "step_s": st.delta_s, "sigma_s": st.sigma_s,
+         "seconds": st.seconds} for st in steps]
     record_after(recorder, problem, sol, clouds_before, output.cross_section_width_m,
                  output.max_points_per_run, drive)
     return Calibration(result, drive, problem, sol)

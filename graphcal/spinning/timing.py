@@ -30,8 +30,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graphcal.adjustment import Adjustment, Problem, Solution
+from graphcal.matching import Correspondences
+from graphcal.model import Estimate
+from graphcal.patches import Patches
 from graphcal.drive import Drive
-from graphcal.spinning.problem import with_time_offset
+from graphcal.errors import SolverError
+from graphcal.model import interpolate_nodes, node_segments, rotate_vectors
+from graphcal.rotations import rpy_to_matrix
 
 Array = NDArray[np.float64]
 
@@ -57,6 +62,7 @@ class OffsetStep:
     rms_derivative_m_per_ms: float
     covariance: Array
     blocks: list[tuple[str, int, int, int]]
+    seconds: float = 0.0  # wall time of the round (this step and the solve after it)
 
     def correlation(self, kind: str, scanner: int = 0) -> Array:
         """(3,) correlations of the offset with a scanner's "rpy" or "lever" block."""
@@ -85,36 +91,122 @@ def robust_weights(e: Array, kernel: str, k: float) -> Array:
     return np.ones_like(e)
 
 
-def residuals_at(problem: Problem, drive: Drive, sol: Solution, time_offset_s: float) -> Array:
-    """The solution's correspondences' residuals (M,) with the points' times re-corrected."""
-    adj = Adjustment(with_time_offset(problem, drive, time_offset_s))
-    return adj.residuals(adj.pair_sums(sol.patches, sol.correspondences), sol.estimate)
+@dataclass
+class SamplePoints:
+    """Every point that enters a correspondence's residual, flat: the residual of correspondence
+    m is the sum over its points of ``coef`` times the normal's component of the point (the mean
+    of patch b minus the mean of patch a, as graphcal.adjustment.Adjustment.pair_sums forms it).
+    """
+
+    run: NDArray[np.int64]
+    index: NDArray[np.int64]
+    coef: Array
+    factor: NDArray[np.int64]
+    n_factors: int
+
+
+def sample_points(patches: list[Patches], corr: Correspondences) -> SamplePoints:
+    """The sample points of the correspondences (both patches of each)."""
+    run, index, coef, factor = [], [], [], []
+    ids = np.arange(len(corr))
+    for run_col, patch_col, sign in ((corr.run_a, corr.patch_a, -1.0),
+                                     (corr.run_b, corr.patch_b, 1.0)):
+        for r in np.unique(run_col):
+            sel = run_col == r
+            pt = patches[r]
+            rows = patch_col[sel]
+            mask = pt.sample_mask[rows]
+            n = mask.sum(axis=1)
+            idx = pt.sample[rows][mask]
+            index.append(idx)
+            run.append(np.full(len(idx), r, np.int64))
+            coef.append(np.repeat(sign / n, n))
+            factor.append(np.repeat(ids[sel], n))
+    return SamplePoints(np.concatenate(run), np.concatenate(index), np.concatenate(coef),
+                        np.concatenate(factor), len(corr))
+
+
+def residuals_at(problem: Problem, drive: Drive, est: Estimate, corr: Correspondences,
+                 samples: SamplePoints, time_offset_s: float) -> Array:
+    """The correspondences' residuals (M,) under ``est`` with the points' times corrected by
+    ``time_offset_s``: the navigation and the node corrections re-interpolated at t - offset for
+    the sample points alone."""
+    t_stamp = np.concatenate([run.t for run in drive.runs])
+    u_all = np.concatenate([g.u for g in problem.runs])
+    start = np.cumsum([0] + [len(g) for g in problem.runs])[samples.run] + samples.index
+    t = t_stamp[start] - time_offset_s
+    p_nav, R_nav = drive.local.interpolate(t, source=str(drive.spinning.path))
+    x_body = u_all[start] @ rpy_to_matrix(*est.boresight_rpy[0]).T + est.lever_arm[0]
+    y = np.einsum("nij,nj->ni", R_nav, x_body)
+    theta, d = interpolate_nodes(est.nodes[0], *node_segments(problem.node_times[0], t))
+    points = p_nav + d + rotate_vectors(theta, y)
+    normal = corr.normal[samples.factor]
+    return np.bincount(samples.factor, weights=samples.coef * np.sum(normal * points, axis=1),
+                       minlength=samples.n_factors)
 
 
 def offset_step(problem: Problem, drive: Drive, sol: Solution, time_offset_s: float,
-                h_s: float = 0.001, max_step_s: float = 0.02) -> OffsetStep:
-    """The profile Gauss-Newton step of the clock offset around ``sol``, and its sigmas."""
-    cfg = problem.config.solver
-    inliers = sol.inliers if sol.inliers is not None else np.ones(len(sol.correspondences), bool)
-    r0 = residuals_at(problem, drive, sol, time_offset_s)
-    deriv = (residuals_at(problem, drive, sol, time_offset_s + h_s)
-             - residuals_at(problem, drive, sol, time_offset_s - h_s)) / (2.0 * h_s)
-    sigma = sol.observation_sigma
-    scale = np.sqrt(robust_weights(r0 / sigma, cfg.robust_kernel, cfg.robust_k)) / sigma
+                h_s: float = 0.001, max_step_s: float = 0.1, reassociate: bool = False
+                ) -> OffsetStep:
+    """The profile Gauss-Newton step of the clock offset around ``sol``, and its sigmas.
+
+    With ``reassociate`` the pairs are found afresh under the solution without the residual
+    gate (the matching window alone) and weighted with a Cauchy kernel: the solve's gate, set
+    at the current offset, leaves out exactly the pairs a wrong offset moves apart (cross walls
+    seen going out and coming back), and the step from the solve's own pairs falls short by
+    half. Without it, the solve's pairs, sigmas and weights: the sigma and covariance reported.
+    """
+    est = sol.estimate
+    if reassociate:
+        cfg = problem.config.model_copy(deep=True)
+        cfg.solver.robust_kernel = "cauchy"
+        adj = Adjustment(Problem(problem.runs, problem.scanners, problem.node_priors, cfg,
+                                 problem.estimate_trajectory, problem.run_pairs, problem.initial))
+        patches, corr = adj.associate(est)
+        sigma = adj.base_sigmas(patches, corr) * np.sqrt(sol.variance_factor)
+        inliers = np.ones(len(corr), bool)
+        main = adj.prior_factors(sol.prior_variance)
+    else:
+        adj = Adjustment(problem)
+        patches, corr, sigma = sol.patches, sol.correspondences, sol.observation_sigma
+        inliers = sol.inliers if sol.inliers is not None else np.ones(len(corr), bool)
+        main = None
+    solver = adj.cfg.solver
+    samples = sample_points(patches, corr)
+    r0 = residuals_at(problem, drive, est, corr, samples, time_offset_s)
+    deriv = (residuals_at(problem, drive, est, corr, samples, time_offset_s + h_s)
+             - residuals_at(problem, drive, est, corr, samples, time_offset_s - h_s)) / (2.0 * h_s)
+    scale = np.sqrt(robust_weights(r0 / sigma, solver.robust_kernel, solver.robust_k)) / sigma
     a = (scale * deriv)[inliers]
     b = -(scale * r0)[inliers]  # gtsam's right-hand side: minus the whitened error
 
-    adj = Adjustment(problem)
     order, blocks = adj.ordering()
-    values = adj.values_of(sol.estimate)
-    factors = adj.observation_factors(adj.pair_sums(sol.patches, sol.correspondences), sigma,
-                                      sol.estimate)
+    values = adj.values_of(est)
+    factors = adj.observation_factors(adj.pair_sums(patches, corr), sigma, est)
     graph = gtsam.NonlinearFactorGraph()
     for f, keep in zip(factors, inliers):
         if keep:
             graph.add(f)
-    A, _ = graph.linearize(values).jacobian(order)
-    info, eta = sol.graph.linearize(values).hessian(order)
+    if main is None:
+        main = sol.graph
+    else:
+        main.push_back(graph)
+    n_obs = graph.size()
+    # A negligible prior on every unknown after the observations, so that the dense Jacobian
+    # has every column (a node no pair reaches included); only the observations' rows are used.
+    for i in range(order.size()):
+        key = order.at(i)
+        dim = len(values.atVector(key))
+        graph.add(gtsam.PriorFactorVector(key, values.atVector(key),
+                                          gtsam.noiseModel.Isotropic.Sigma(dim, 1e9)))
+    A, b_lin = graph.linearize(values).jacobian(order)
+    A, b_lin = A[:n_obs], b_lin[:n_obs]
+    # (agreement to a hundredth of a sigma: the factors and this module georeference alike)
+    if not np.allclose(b_lin, b, rtol=0.0, atol=0.01):
+        raise SolverError("clock offset: the linearised observations do not match the "
+                          "recomputed residuals (graphcal.spinning.timing needs updating "
+                          "for the factor core)")
+    info, eta = main.linearize(values).hessian(order)
     c = A.T @ a
     bordered = np.zeros((len(c) + 1, len(c) + 1))
     bordered[:-1, :-1], bordered[:-1, -1], bordered[-1, :-1] = info, c, c
