@@ -116,12 +116,14 @@ def write_outputs(calib: Calibration, out_dir: PathLike, *, export_points: bool 
                   ) -> list[Path]:
     """Write calibration.json, protocol.txt, residuals.png, cross_section.png (when the drive has
     a facade), config_effective.json and the corrected SBET into out_dir (created when missing), and with ``export_points`` the corrected
-    LAS/LAZ of every run. Each file is written whole or not at all; returns the paths written.
+    LAS/LAZ of every run. A spinning lidar's drive also writes map.laz, its georeferenced map (the
+    chunks' points; every scan point with ``export_points``). Each file is written whole or not at all; returns the paths written.
     """
     from graphcal.export import (
         write_corrected_points,
         write_corrected_sbet,
         write_cross_section,
+        write_map,
         write_result,
     )
     from graphcal.io.atomic import write_text_atomic
@@ -137,7 +139,9 @@ def write_outputs(calib: Calibration, out_dir: PathLike, *, export_points: bool 
     section = write_cross_section(calib, out)
     if section is not None:
         written.append(section)
-    if export_points:
+    if calib.drive.spinning is not None:  # the map of every chunk (every scan point: export_points)
+        written.append(write_map(calib, out, all_points=export_points))
+    elif export_points:
         written += write_corrected_points(calib, out, config.output.las_format)
     return written
 

@@ -16,7 +16,7 @@ from graphcal.drive import Drive
 from graphcal.errors import ConfigError
 from graphcal.io.atomic import write_text_atomic
 from graphcal.io.calibration_json import RESULT_FILE, result_json
-from graphcal.io.las import write_like
+from graphcal.io.las import write_like, write_points
 from graphcal.io.sbet import write_sbet
 from graphcal.model import (
     Estimate,
@@ -109,6 +109,47 @@ def write_corrected_points(calib: Calibration, out_dir: Path, fmt: str = "same")
         write_like(path, out, xyz)
         written.append(out)
     return written
+
+
+MAP_FILE = "map.laz"
+
+
+def write_map(calib: Calibration, out_dir: Path, all_points: bool = False) -> Path:
+    """A spinning lidar's georeferenced map as out_dir/map.laz: every chunk's points with the final
+    extrinsic, clock offset and trajectory (every point of every scan with ``all_points``).
+
+    Coordinates in the project's [frame] crs, or ECEF (EPSG:4978) when it names none; gps_time
+    is the measurement time (stamp - clock offset); point_source_id the chunk number.
+    """
+    from graphcal.geodesy import PointCrs, parse_crs
+    from graphcal.spinning.problem import lidar_geometry
+
+    drive, problem, est = calib.drive, calib.problem, calib.solution.estimate
+    crs = PointCrs(parse_crs(drive.project.config.frame.crs or "EPSG:4978",
+                               source=f"{drive.project.path}: [frame] crs"))
+    name = problem.scanners[0].name
+    offset = calib.result.scanners[name].time_offset_s or drive.spinning.time_offset_init_s
+    if all_points:
+        scans = drive.spinning.scans
+        xyz, t, ids = [], [], []
+        for k, chunk in enumerate(drive.chunks):
+            x = np.concatenate([scans[i].x_lidar for i in chunk.scans])
+            stamp = np.concatenate([scans[i].t for i in chunk.scans])
+            served = drive.local.coverage(stamp - offset).inside
+            geom = lidar_geometry(drive, chunk.name, x[served], stamp[served], offset,
+                                  problem.node_times[0])
+            xyz.append(georeference_run(geom, est))
+            t.append(geom.t)
+            ids.append(np.full(len(geom.t), k, np.uint16))
+    else:
+        xyz = [georeference_run(g, est) for g in problem.runs]
+        t = [g.t for g in problem.runs]
+        ids = [np.full(len(g.t), k, np.uint16) for k, g in enumerate(problem.runs)]
+    p_local = np.concatenate(xyz)
+    out = out_dir / MAP_FILE
+    write_points(out, crs.from_ecef(drive.frame.local_to_ecef(p_local)), np.concatenate(t), crs,
+                 point_source_id=np.concatenate(ids))
+    return out
 
 
 def write_corrected_sbet(calib: Calibration, out_dir: Path) -> Path:

@@ -18,6 +18,7 @@ from graphcal.protocol import (
     other_settings_rows,
     results_rows,
     scanner_rows,
+    spinning_lines,
 )
 from graphcal.result import ANGLES, CalibrationResult
 
@@ -57,6 +58,8 @@ def render_protocol(result: CalibrationResult | Mapping[str, Any], console: Any)
         console.print(table)
         lever = format_vector(s.get("lever_arm_m"), "{:+.4f}")
         console.print(escape(f"  Lever arm [m]: {lever}"), highlight=False)
+        for line in spinning_lines(s):  # a spinning lidar: R_bs, clock offset, the hand-eye peer
+            console.print(escape(line), highlight=False)
         obs = s.get("observability") or {}
         for angle in ANGLES:
             note = (obs.get(angle) or {}).get("note")

@@ -32,7 +32,7 @@ from graphcal.result import ANGLES, CalibrationResult, RunCorrection
 from graphcal.rotations import rpy_to_matrix
 from graphcal.spinning.handeye import HandEyeResult
 from graphcal.spinning.problem import spinning_problem, with_time_offset
-from graphcal.spinning.timing import OffsetStep, offset_step
+from graphcal.spinning.timing import OffsetStep, apply_step, offset_step
 from graphcal.summary import to_result
 
 if TYPE_CHECKING:
@@ -77,28 +77,29 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
     steps: list[OffsetStep] = []
     if cfg.solver.estimate_time_offset:
         spin = cfg.spinning
-        later = problem.config.model_copy(deep=True)
-        later.solver.coarse_to_fine = False  # from a converged solve: the joint stage alone
+        est = sol.estimate
         for _ in range(spin.time_offset_rounds):
             ts = time.perf_counter()
-            step = offset_step(problem, drive, sol, offset, spin.time_offset_step_s,
-                               reassociate=True)
+            step = offset_step(with_time_offset(problem, drive, offset), drive, sol, offset,
+                               spin.time_offset_step_s, reassociate=True, est=est)
             step.seconds = time.perf_counter() - ts
             steps.append(step)
-            if abs(step.delta_s) < spin.time_offset_tolerance_s:
-                break
             offset += step.delta_s
-            problem = with_time_offset(problem, drive, offset)
-            problem.config = later
-            problem.initial = sol.estimate.copy()
-            ts = time.perf_counter()
-            sol = Adjustment(problem, progress=progress, on_iteration=on_iteration).solve()
-            step.seconds += time.perf_counter() - ts
-            history += sol.history
+            est = apply_step(est, step)
+            if abs(step.delta_s) < max(spin.time_offset_tolerance_s, 0.5 * step.sigma_s):
+                break
+        # The graph again at the settled offset, from the steps' estimate (the joint stage alone).
+        problem = with_time_offset(problem, drive, offset)
+        problem.config = problem.config.model_copy(deep=True)
+        problem.config.solver.coarse_to_fine = False
+        problem.config.solver.max_iterations = min(problem.config.solver.max_iterations,
+                                                   spin.round_iterations)
+        problem.initial = est
+        sol = Adjustment(problem, progress=progress, on_iteration=on_iteration).solve()
+        history += sol.history
         sol.residuals_before = first.residuals_before
         # The sigma and joint covariance from the final solve's own pairs and weights.
         final = offset_step(problem, drive, sol, offset, spin.time_offset_step_s)
-        final.seconds = 0.0
         steps.append(final)
     for i, h in enumerate(history):
         h.iteration = i + 1

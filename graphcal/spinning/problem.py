@@ -27,16 +27,19 @@ from graphcal.problem import node_priors
 Array = NDArray[np.float64]
 
 
+def lidar_geometry(drive: Drive, name: str, x_lidar: Array, t_stamp: Array, time_offset_s: float,
+                   node_times: Array) -> RunGeometry:
+    """RunGeometry of lidar points stamped ``t_stamp``, measured at ``t_stamp - time_offset_s``."""
+    t = t_stamp - time_offset_s
+    p_nav, R_nav = drive.local.interpolate(t, source=f"{drive.spinning.path} ({name})")
+    return RunGeometry(name, 0, drive.spinning.scanner, t, x_lidar @ drive.mountings[0].C.T,
+                       p_nav, R_nav, node_times)
+
+
 def chunk_geometry(drive: Drive, time_offset_s: float, node_times: Array) -> list[RunGeometry]:
     """RunGeometry of every chunk with its points' times corrected by ``time_offset_s``."""
-    C = drive.mountings[0].C
-    runs = []
-    for run in drive.runs:
-        t = run.t - time_offset_s
-        p_nav, R_nav = drive.local.interpolate(t, source=f"{run.path} ({run.name})")
-        runs.append(RunGeometry(run.name, 0, run.scanner, t, run.x_scanner @ C.T, p_nav, R_nav,
-                                node_times))
-    return runs
+    return [lidar_geometry(drive, run.name, run.x_scanner, run.t, time_offset_s, node_times)
+            for run in drive.runs]
 
 
 def pair_mask(runs: list[RunGeometry], min_separation_s: float) -> NDArray[np.bool_]:

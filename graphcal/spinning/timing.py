@@ -62,6 +62,7 @@ class OffsetStep:
     rms_derivative_m_per_ms: float
     covariance: Array
     blocks: list[tuple[str, int, int, int]]
+    delta_x: Array | None = None  # (P,) the step of the graph's unknowns that goes with delta_s
     seconds: float = 0.0  # wall time of the round (this step and the solve after it)
 
     def correlation(self, kind: str, scanner: int = 0) -> Array:
@@ -146,8 +147,8 @@ def residuals_at(problem: Problem, drive: Drive, est: Estimate, corr: Correspond
 
 
 def offset_step(problem: Problem, drive: Drive, sol: Solution, time_offset_s: float,
-                h_s: float = 0.001, max_step_s: float = 0.1, reassociate: bool = False
-                ) -> OffsetStep:
+                h_s: float = 0.001, max_step_s: float = 0.1, reassociate: bool = False,
+                est: Estimate | None = None) -> OffsetStep:
     """The profile Gauss-Newton step of the clock offset around ``sol``, and its sigmas.
 
     With ``reassociate`` the pairs are found afresh under the solution without the residual
@@ -155,13 +156,17 @@ def offset_step(problem: Problem, drive: Drive, sol: Solution, time_offset_s: fl
     at the current offset, leaves out exactly the pairs a wrong offset moves apart (cross walls
     seen going out and coming back), and the step from the solve's own pairs falls short by
     half. Without it, the solve's pairs, sigmas and weights: the sigma and covariance reported.
+    ``est`` (with ``reassociate``) replaces the solution's estimate: the step is then one
+    Gauss-Newton step of offset and graph unknowns together from there, the solve's noise model
+    (variance components) held.
     """
-    est = sol.estimate
+    est = sol.estimate if est is None or not reassociate else est
     if reassociate:
         cfg = problem.config.model_copy(deep=True)
         cfg.solver.robust_kernel = "cauchy"
         adj = Adjustment(Problem(problem.runs, problem.scanners, problem.node_priors, cfg,
-                                 problem.estimate_trajectory, problem.run_pairs, problem.initial))
+                                                  problem.estimate_trajectory, problem.run_pairs,
+                                 problem.initial))
         patches, corr = adj.associate(est)
         sigma = adj.base_sigmas(patches, corr) * np.sqrt(sol.variance_factor)
         inliers = np.ones(len(corr), bool)
@@ -213,10 +218,26 @@ def offset_step(problem: Problem, drive: Drive, sol: Solution, time_offset_s: fl
     bordered[-1, -1] = a @ a
     rhs = np.append(eta, a @ b)
     covariance = np.linalg.inv(bordered)
-    delta = float(np.clip((covariance @ rhs)[-1], -max_step_s, max_step_s))
+    step = covariance @ rhs
+    shrink = min(1.0, max_step_s / max(abs(step[-1]), 1e-300))
+    delta = float(shrink * step[-1])
     return OffsetStep(
         time_offset_s=time_offset_s, delta_s=delta,
         sigma_s=float(np.sqrt(max(covariance[-1, -1], 0.0))),
         conditional_sigma_s=float(1.0 / np.sqrt(max(a @ a, 1e-300))),
         rms_derivative_m_per_ms=float(np.sqrt(np.mean(deriv[inliers] ** 2)) * 1e-3),
-        covariance=covariance, blocks=blocks)
+        covariance=covariance, blocks=blocks, delta_x=shrink * step[:-1])
+
+
+def apply_step(est: Estimate, step: OffsetStep) -> Estimate:
+    """The estimate moved by the step's ``delta_x`` (the graph's unknowns following the offset)."""
+    out = est.copy()
+    for kind, index, col, dim in step.blocks:
+        dx = step.delta_x[col:col + dim]
+        if kind == "node":
+            out.nodes[0][index] += dx
+        elif kind == "rpy":
+            out.boresight_rpy[index] += dx
+        else:
+            out.lever_arm[index] += dx
+    return out

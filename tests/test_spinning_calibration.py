@@ -1,0 +1,160 @@
+"""A spinning lidar calibrated end to end (graphcal.spinning.calibrate), against the simulator's truth
+and on the real Leo drive.
+
+The simulated drive is a cut-down configs/spinning_demo.toml: a short street with buildings on both
+sides, one lane change, the U-turn (the same walls going out and coming back), a VLP-16-like
+lidar with 2 cm range noise, its mounting 1.5 / -1.2 / 2.4 deg off the nominal axes, the nominal
+lever arm 2-3 cm off and the lidar clock 7 ms late. The hand-eye alone (kiss-icp + A X = X B) is
+the peer the factor graph must beat.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+
+from graphcal.api import calibrate, load_project, write_outputs
+from graphcal.io.calibration_json import load_result_json
+from graphcal.io.scans import unix_to_gps_offset_s
+from graphcal.rotations import matrix_to_rpy
+from graphcal.simulate import parse_simulation_config, simulate
+from graphcal.spinning.handeye import axis_angle_deg
+from tests.data_paths import LEO_VLP16, require
+
+def _sim_config(turned: bool) -> dict:
+    lidar = {"rings": 16, "columns": 450, "scan_stride": 3, "range_noise_m": 0.02,
+             "true_boresight_rpy_deg": [1.5, -1.2, 2.4], "lever_arm_m": [0.45, -0.10, -0.60],
+             "nominal_lever_arm_error_m": [0.02, -0.015, 0.025], "time_offset_s": 0.007}
+    if turned:  # the lidar turned 90 deg about its vertical; the project gives no rotation
+        lidar["rotation"] = [[0, 1, 0], [1, 0, 0], [0, 0, -1]]
+        lidar["write_rotation"] = False
+    return {
+        "seed": 10,
+        "world": {"street_length_m": 50.0, "building_sides": "both", "setback_m": [8.0, 14.0]},
+        "drive": {"speed_mps": 6.5, "turn_speed_mps": 3.0, "lead_m": 10.0,
+                  "uturn_radius_m": 6.0, "imu_height_m": 1.2, "lane_changes": 1,
+                  "lane_change_length_m": 20.0},
+        "runs": [{"direction": "forward", "frame_angle_deg": 90.0},
+                 {"direction": "reverse", "frame_angle_deg": 270.0}],
+        "lidar": lidar,
+    }
+
+
+def _rpy_error_deg(R: np.ndarray, R_true: np.ndarray) -> np.ndarray:
+    return np.degrees(matrix_to_rpy(R @ R_true.T))
+
+
+@pytest.fixture(scope="module", params=[False, True], ids=["nominal-off", "rotation-omitted"])
+def simulated(request, tmp_path_factory):
+    out = simulate(parse_simulation_config(_sim_config(request.param)),
+                   tmp_path_factory.mktemp("spinning_cal"))
+    project = load_project(out.out_dir / "project.toml")
+    calib = calibrate(project)
+    truth = json.loads((out.out_dir / "truth.json").read_text())["lidar"]
+    return request.param, project, calib, truth
+
+
+def test_calibrates_the_simulated_lidar_against_truth(simulated) -> None:
+    """Rotation to a hundredth of a degree per angle, the yaw ten times closer than the hand-eye
+    alone, the horizontal lever arm within 5 mm, the clock offset within 0.5 ms; the lever arm's
+    height (flat drive) is reported as not determined with a sigma that covers its error."""
+    turned, project, calib, truth = simulated
+    s = calib.result.scanners["VLP-16"]
+    R_true = np.array(truth["R_body_lidar"])
+    ours = _rpy_error_deg(s.rotation, R_true)
+    peer = _rpy_error_deg(np.array(s.hand_eye["rotation"]), R_true)
+    lever = s.lever_arm_m - np.array(truth["lever_arm_m"])
+    dt = s.time_offset_s - truth["time_offset_s"]
+    print(f"\n{'turned, rotation omitted' if turned else 'nominal off'}: rotation error "
+          f"{np.round(ours, 4)} deg (sigma {np.round(s.boresight_sigma_deg, 4)}), hand-eye "
+          f"{np.round(peer, 3)}; lever arm error {np.round(1000 * lever, 1)} mm (sigma "
+          f"{np.round(1000 * s.lever_arm_sigma_m, 1)}); clock {1000 * dt:+.3f} ms (sigma "
+          f"{1000 * s.time_offset_sigma_s:.3f}); {calib.result.runtime_s:.1f} s")
+    assert s.nominal_rotation_source == ("hand-eye" if turned else "project")
+    assert np.all(np.abs(ours) < 0.02)
+    assert abs(ours[2]) * 10 < abs(peer[2])
+    assert np.all(np.abs(lever[:2]) < 0.005)
+    assert abs(dt) < 0.0005
+    assert abs(lever[2]) < 3 * s.lever_arm_sigma_m[2]
+    assert any(n.startswith("lever arm z not determined") for n in s.spinning_notes)
+    assert calib.result.residual_std_after_m < 0.2 * calib.result.residual_std_before_m
+
+
+def test_writes_the_spinning_outputs(simulated, tmp_path: Path) -> None:
+    """calibration.json carries CONVENTIONS.md's spinning keys (R_bs = R_bore C), the protocol
+    prints the hand-eye beside graphcal's answer, and the map is a LAZ of every chunk's points."""
+    turned, project, calib, truth = simulated
+    if turned:
+        pytest.skip("the outputs are the same code for both drives")
+    written = write_outputs(calib, tmp_path)
+    data = load_result_json(tmp_path)
+    s = data["scanners"]["VLP-16"]
+    R = np.array(s["rotation"])
+    from graphcal.rotations import rpy_to_matrix
+    np.testing.assert_allclose(R, rpy_to_matrix(*np.radians(s["boresight_rpy_deg"]))
+                               @ np.array(s["nominal_rotation"]), atol=1e-9)
+    assert len(s["lever_arm_sigma_m"]) == 3 and s["time_offset_sigma_s"] > 0
+    assert abs(s["time_offset_s"] - calib.result.scanners["VLP-16"].time_offset_s) < 1e-12
+    protocol = (tmp_path / "protocol.txt").read_text()
+    assert "beside the peer (kiss-icp odometry + hand-eye alone)" in protocol
+    assert "Clock offset [ms]" in protocol and "lever arm z not determined" in protocol
+    laz = tmp_path / "map.laz"
+    assert laz in written and (tmp_path / "sbet_adjusted.out") in written
+    cloud = laspy.read(laz)
+    assert len(cloud.points) == sum(len(r) for r in calib.problem.runs)
+    assert len(np.unique(cloud.point_source_id)) == len(calib.problem.runs)
+
+
+def _leo_project(tmp_path: Path) -> Path:
+    leo = require(LEO_VLP16)
+    text = f"""
+[trajectory]
+path = "{leo / 'poses_ecef_rpy.csv'}"
+format = "csv"
+
+[trajectory.csv]
+time_column = "t_ns"
+time_scale = 1e-9
+time_offset_s = {unix_to_gps_offset_s(1766566967.0)!r}
+position = "ecef"
+position_columns = ["ecef_x", "ecef_y", "ecef_z"]
+angle_unit = "rad"
+attitude = "rpy_ecef"
+attitude_columns = ["roll_rad", "pitch_rad", "yaw_rad"]
+
+[[scanner]]
+name = "VLP-16"
+scans = "{leo / 'scans'}"
+lever_arm_m = [0.0, 0.0, 0.0]
+
+[solver]
+estimate_lever_arm = true
+estimate_time_offset = true
+
+"""
+    path = tmp_path / "leo.toml"
+    path.write_text(text)
+    return path
+
+
+def test_calibrates_the_real_leo_drive(tmp_path: Path) -> None:
+    """No rotation given: the lidar z axis ends within 2 deg of the body z axis (a ground-plane
+    check says about 1 deg), the residuals drop to at most 0.7x, and on this slow, straight,
+    flat drive without revisits the weak parameters are named."""
+    calib = calibrate(_leo_project(tmp_path))
+    r = calib.result
+    s = r.scanners["VLP-16"]
+    tilt = axis_angle_deg(s.rotation)
+    print(f"\nLeo: lidar z {tilt:.2f} deg from body z (hand-eye "
+          f"{axis_angle_deg(np.array(s.hand_eye['rotation'])):.2f}); residual "
+          f"{1000 * r.residual_std_before_m:.1f} -> {1000 * r.residual_std_after_m:.1f} mm; "
+          f"lever arm {np.round(s.lever_arm_m, 3)} +- {np.round(s.lever_arm_sigma_m, 3)} m; "
+          f"clock {1000 * s.time_offset_s:.1f} +- {1000 * s.time_offset_sigma_s:.1f} ms; "
+          f"{r.runtime_s:.1f} s\n  " + "\n  ".join(s.spinning_notes))
+    assert tilt < 2.0
+    assert r.residual_std_after_m <= 0.7 * r.residual_std_before_m
+    assert any("lever arm z" in n for n in s.spinning_notes)
