@@ -30,6 +30,7 @@ from graphcal.model import Estimate
 from graphcal.recording import Recorder, record_after, record_before
 from graphcal.result import ANGLES, CalibrationResult, RunCorrection
 from graphcal.rotations import rpy_to_matrix
+from graphcal.spinning.drive import OFFSET_MARGIN_S
 from graphcal.spinning.handeye import HandEyeResult
 from graphcal.spinning.problem import spinning_problem, with_time_offset
 from graphcal.spinning.timing import OffsetStep, apply_step, offset_step
@@ -84,6 +85,15 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
                                spin.time_offset_step_s, reassociate=True, est=est)
             step.seconds = time.perf_counter() - ts
             steps.append(step)
+            lo, hi = lidar.time_offset_init_s - OFFSET_MARGIN_S, lidar.time_offset_init_s + \
+                OFFSET_MARGIN_S
+            if not lo <= offset + step.delta_s <= hi:
+                result_note = (f"the clock offset left the +/- {OFFSET_MARGIN_S} s its chunks "
+                               "were cut for around the hand-eye's; held at the edge")
+                lidar.notes.append(result_note)
+                step.delta_s = float(np.clip(offset + step.delta_s, lo, hi) - offset)
+                offset += step.delta_s
+                break
             offset += step.delta_s
             est = apply_step(est, step)
             if abs(step.delta_s) < max(spin.time_offset_tolerance_s, 0.5 * step.sigma_s):

@@ -137,8 +137,11 @@ class Chunk:
     t_stamp: Array  # (N,) their stamped times (lidar clock)
 
 
+OFFSET_MARGIN_S = 0.1  # the clock offset may move this far from its start
+
+
 def make_chunks(lidar: SpinningLidar, cfg: SpinningConfig, local: LocalTrajectory,
-                name: str, margin_s: float = 0.1) -> list[Chunk]:
+                name: str, margin_s: float = OFFSET_MARGIN_S) -> list[Chunk]:
     """Chunks of ``cfg.chunk_s`` seconds of scans, each thinned to ``cfg.max_points_per_chunk``.
 
     Points whose time (shifted by up to ``margin_s`` for the clock offset) the trajectory cannot
@@ -151,8 +154,10 @@ def make_chunks(lidar: SpinningLidar, cfg: SpinningConfig, local: LocalTrajector
         members = np.flatnonzero(index == k)
         x = np.concatenate([lidar.scans[i].x_lidar for i in members])
         t = np.concatenate([lidar.scans[i].t for i in members])
-        served = (local.coverage(t - lidar.time_offset_init_s - margin_s).inside
-                  & local.coverage(t - lidar.time_offset_init_s + margin_s).inside)
+        served = np.ones(len(t), bool)
+        # every time the offset may take within the margin, at steps shorter than any gap
+        for shift in np.linspace(-margin_s, margin_s, 2 * int(np.ceil(margin_s / 0.02)) + 1):
+            served &= local.coverage(t - lidar.time_offset_init_s + shift).inside
         keep = np.flatnonzero(served)
         if len(keep) > cfg.max_points_per_chunk:
             keep = keep[np.linspace(0, len(keep) - 1, cfg.max_points_per_chunk).astype(np.int64)]

@@ -23,6 +23,8 @@ from graphcal.adjustment import Problem, ScannerSetup
 from graphcal.drive import Drive
 from graphcal.model import RunGeometry, node_times_for
 from graphcal.problem import node_priors
+from graphcal.spinning.drive import OFFSET_MARGIN_S
+from graphcal.trajectory import LocalTrajectory
 
 Array = NDArray[np.float64]
 
@@ -58,12 +60,17 @@ def spinning_problem(drive: Drive, time_offset_s: float) -> Problem:
     cfg.solver.boresight_prior_sigma_deg = max(solver.boresight_prior_sigma_deg,
                                                spin.boresight_prior_sigma_deg)
     cfg.solver.mode = "joint"
-    margin = 0.1  # node span covers every offset within +/- 0.1 s of the start
+    margin = OFFSET_MARGIN_S  # the node span covers every offset the chunks allow
     t_min = min(float(r.t.min()) for r in drive.runs) - lidar.time_offset_init_s - margin
     t_max = max(float(r.t.max()) for r in drive.runs) - lidar.time_offset_init_s + margin
     t_min, t_max = max(t_min, drive.local.time[0]), min(t_max, drive.local.time[-1])
     node_times = node_times_for(t_min, t_max, solver.node_interval_s)
-    prior = node_priors(drive.local, drive.accuracy, node_times, solver.default_position_sigma_m,
+    # A node may fall inside a trajectory gap (chunks skip it, the nodes do not): its prior's
+    # attitude (which only turns the covariance into the local frame) is interpolated across it.
+    local = drive.local
+    bridged = LocalTrajectory(local.time, local.p_local, local.R_local_body, source=local.source,
+                              gap_factor=np.inf)
+    prior = node_priors(bridged, drive.accuracy, node_times, solver.default_position_sigma_m,
                         solver.default_attitude_sigma_deg)
     runs = chunk_geometry(drive, time_offset_s, node_times)
     m = drive.mountings[0]
