@@ -111,8 +111,17 @@ def test_writes_the_spinning_outputs(simulated, tmp_path: Path) -> None:
     assert len(np.unique(cloud.point_source_id)) == len(calib.problem.runs)
 
 
+LEO_SCANS = 60  # the first 42 s keep the test near a minute (the whole drive: 211 scans)
+
+
 def _leo_project(tmp_path: Path) -> Path:
+    """A project for the first LEO_SCANS scans of the Leo drive (linked, never copied or edited),
+    its CSV trajectory as tests/test_odometry.py reads it, no rotation (unknown mounting)."""
     leo = require(LEO_VLP16)
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for f in sorted((leo / "scans").glob("*.bin"))[:LEO_SCANS]:
+        (scans / f.name).symlink_to(f)
     text = f"""
 [trajectory]
 path = "{leo / 'poses_ecef_rpy.csv'}"
@@ -130,7 +139,7 @@ attitude_columns = ["roll_rad", "pitch_rad", "yaw_rad"]
 
 [[scanner]]
 name = "VLP-16"
-scans = "{leo / 'scans'}"
+scans = "scans"
 lever_arm_m = [0.0, 0.0, 0.0]
 
 [solver]
@@ -156,7 +165,8 @@ def test_calibrates_the_real_leo_drive(tmp_path: Path) -> None:
           f"{1000 * r.residual_std_before_m:.1f} -> {1000 * r.residual_std_after_m:.1f} mm; "
           f"lever arm {np.round(s.lever_arm_m, 3)} +- {np.round(s.lever_arm_sigma_m, 3)} m; "
           f"clock {1000 * s.time_offset_s:.1f} +- {1000 * s.time_offset_sigma_s:.1f} ms; "
-          f"{r.runtime_s:.1f} s\n  " + "\n  ".join(s.spinning_notes))
+          f"{r.runtime_s:.1f} s ({ {k: round(v, 1) for k, v in r.timings_s.items()} })\n  "
+          + "\n  ".join(s.spinning_notes))
     assert tilt < 2.0
     assert r.residual_std_after_m <= 0.7 * r.residual_std_before_m
     assert any("lever arm z" in n for n in s.spinning_notes)

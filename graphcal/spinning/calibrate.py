@@ -120,7 +120,7 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
     _spinning_result(result, drive, problem, sol, steps[-1] if steps else None, offset)
     result.scanners[problem.scanners[0].name].time_offset_rounds = [
         {"time_offset_s": st.time_offset_s, "step_s": st.delta_s, "sigma_s": st.sigma_s,
-         "seconds": st.seconds} for st in steps]
+         "seconds": st.seconds, "left_out": st.n_mismatched} for st in steps]
     record_after(recorder, problem, sol, clouds_before, output.cross_section_width_m,
                  output.max_points_per_run, drive)
     return Calibration(result, drive, problem, sol)

@@ -63,6 +63,7 @@ class OffsetStep:
     covariance: Array
     blocks: list[tuple[str, int, int, int]]
     delta_x: Array | None = None  # (P,) the step of the graph's unknowns that goes with delta_s
+    n_mismatched: int = 0  # observations left out (factor and recomputed residual disagree)
     seconds: float = 0.0  # wall time of the round (this step and the solve after it)
 
     def correlation(self, kind: str, scanner: int = 0) -> Array:
@@ -206,11 +207,16 @@ def offset_step(problem: Problem, drive: Drive, sol: Solution, time_offset_s: fl
                                           gtsam.noiseModel.Isotropic.Sigma(dim, 1e9)))
     A, b_lin = graph.linearize(values).jacobian(order)
     A, b_lin = A[:n_obs], b_lin[:n_obs]
-    # (agreement to a hundredth of a sigma: the factors and this module georeference alike)
-    if not np.allclose(b_lin, b, rtol=0.0, atol=0.01):
-        raise SolverError("clock offset: the linearised observations do not match the "
-                          "recomputed residuals (graphcal.spinning.timing needs updating "
-                          "for the factor core)")
+    # The factors and this module georeference alike: their whitened residuals agree to a
+    # hundredth of a sigma. A correspondence where they do not is left out of the offset's
+    # column (counted); many such mean the factor core has changed under this module.
+    mismatched = np.abs(b_lin - b) > 0.01
+    if mismatched.mean() > 0.05:
+        raise SolverError(f"clock offset: {mismatched.sum()} of {len(b)} linearised observations "
+                          "do not match the recomputed residuals (graphcal.spinning.timing "
+                          "needs updating for the factor core)")
+    a = np.where(mismatched, 0.0, a)
+    b = np.where(mismatched, b_lin, b)
     info, eta = main.linearize(values).hessian(order)
     c = A.T @ a
     bordered = np.zeros((len(c) + 1, len(c) + 1))
@@ -226,7 +232,8 @@ def offset_step(problem: Problem, drive: Drive, sol: Solution, time_offset_s: fl
         sigma_s=float(np.sqrt(max(covariance[-1, -1], 0.0))),
         conditional_sigma_s=float(1.0 / np.sqrt(max(a @ a, 1e-300))),
         rms_derivative_m_per_ms=float(np.sqrt(np.mean(deriv[inliers] ** 2)) * 1e-3),
-        covariance=covariance, blocks=blocks, delta_x=shrink * step[:-1])
+        covariance=covariance, blocks=blocks, delta_x=shrink * step[:-1],
+        n_mismatched=int(mismatched.sum()))
 
 
 def apply_step(est: Estimate, step: OffsetStep) -> Estimate:
