@@ -90,8 +90,6 @@ def test_writes_the_spinning_outputs(simulated, tmp_path: Path) -> None:
     """calibration.json carries CONVENTIONS.md's spinning keys (R_bs = R_bore C), the protocol
     prints the hand-eye beside graphcal's answer, and the map is a LAZ of every chunk's points."""
     turned, project, calib, truth = simulated
-    if turned:
-        pytest.skip("the outputs are the same code for both drives")
     written = write_outputs(calib, tmp_path)
     data = load_result_json(tmp_path)
     s = data["scanners"]["VLP-16"]
@@ -145,7 +143,10 @@ lever_arm_m = [0.0, 0.0, 0.0]
 [solver]
 estimate_lever_arm = true
 estimate_time_offset = true
+node_interval_s = 2.0
 
+[matching]
+max_correspondences = 4000
 """
     path = tmp_path / "leo.toml"
     path.write_text(text)
