@@ -96,10 +96,14 @@ def test_bad_input_is_one_graphcal_error(tmp_path):
         graphcal.load_project(tmp_path / "p.toml")
 
 
-def test_a_spinning_lidar_project_is_refused_in_one_line(tmp_path):
+def test_a_spinning_lidar_beside_a_line_scanner_is_refused_in_one_line(tmp_path):
+    """A spinning lidar calibrates in a project of its own (tests/test_spinning_calibration.py);
+    beside a line scanner it is refused before anything is read."""
     (tmp_path / "scans").mkdir()
     (tmp_path / "p.toml").write_text('[trajectory]\npath = "sbet.out"\n[[scanner]]\nname = "VLP-16"\n'
-                                     'lever_arm_m = [0, 0, 0]\nscans = "scans"\n')
+                                     'lever_arm_m = [0, 0, 0]\nscans = "scans"\n'
+                                     '[[scanner]]\nname = "VZ"\nlever_arm_m = [0, 0, 0]\n'
+                                     'runs = ["run_1.las"]\n')
     with pytest.raises(graphcal.GraphcalError, match="spinning") as info:
         graphcal.calibrate(tmp_path / "p.toml")
     assert "\n" not in str(info.value) and "p.toml" in str(info.value)

@@ -20,10 +20,11 @@ import pytest
 from graphcal.api import calibrate, load_project, write_outputs
 from graphcal.io.calibration_json import load_result_json
 from graphcal.io.scans import unix_to_gps_offset_s
-from graphcal.rotations import matrix_to_rpy
+from graphcal.rotations import matrix_to_rpy, rpy_to_matrix
 from graphcal.simulate import parse_simulation_config, simulate
 from graphcal.spinning.handeye import axis_angle_deg
 from tests.data_paths import LEO_VLP16, require
+
 
 def _sim_config(turned: bool) -> dict:
     lidar = {"rings": 16, "columns": 450, "scan_stride": 3, "range_noise_m": 0.02,
@@ -62,7 +63,7 @@ def test_calibrates_the_simulated_lidar_against_truth(simulated) -> None:
     """Rotation to a hundredth of a degree per angle, the yaw ten times closer than the hand-eye
     alone, the horizontal lever arm within 3 sigma and 1 cm, the clock offset within 0.5 ms; the lever arm's
     height (flat drive) is reported as not determined with a sigma that covers its error."""
-    turned, project, calib, truth = simulated
+    turned, _, calib, truth = simulated
     s = calib.result.scanners["VLP-16"]
     R_true = np.array(truth["R_body_lidar"])
     ours = _rpy_error_deg(s.rotation, R_true)
@@ -89,12 +90,11 @@ def test_calibrates_the_simulated_lidar_against_truth(simulated) -> None:
 def test_writes_the_spinning_outputs(simulated, tmp_path: Path) -> None:
     """calibration.json carries CONVENTIONS.md's spinning keys (R_bs = R_bore C), the protocol
     prints the hand-eye beside graphcal's answer, and the map is a LAZ of every chunk's points."""
-    turned, project, calib, truth = simulated
+    _, _, calib, _ = simulated
     written = write_outputs(calib, tmp_path)
     data = load_result_json(tmp_path)
     s = data["scanners"]["VLP-16"]
     R = np.array(s["rotation"])
-    from graphcal.rotations import rpy_to_matrix
     np.testing.assert_allclose(R, rpy_to_matrix(*np.radians(s["boresight_rpy_deg"]))
                                @ np.array(s["nominal_rotation"]), atol=1e-9)
     assert len(s["lever_arm_sigma_m"]) == 3 and s["time_offset_sigma_s"] > 0

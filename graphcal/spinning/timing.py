@@ -30,12 +30,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graphcal.adjustment import Adjustment, Problem, Solution
-from graphcal.matching import Correspondences
-from graphcal.model import Estimate
-from graphcal.patches import Patches
 from graphcal.drive import Drive
 from graphcal.errors import SolverError
-from graphcal.model import interpolate_nodes, node_segments, rotate_vectors
+from graphcal.matching import Correspondences
+from graphcal.model import Estimate, interpolate_nodes, node_segments, rotate_vectors
+from graphcal.patches import Patches
 from graphcal.rotations import rpy_to_matrix
 
 Array = NDArray[np.float64]
