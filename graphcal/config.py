@@ -157,9 +157,9 @@ class SpinningConfig(_Section):
     patch_max_rms_m: float = Field(0.05, gt=0, description="Largest patch RMS for spinning-lidar chunks (range noise 1-3 cm); replaces [patches] max_rms_m for them")
     patch_max_flatness: float = Field(0.15, gt=0, lt=1, description="Largest flatness (smallest / middle eigenvalue's square root) of a spinning-lidar patch; replaces [patches] max_flatness for them (a wall seen head-on carries the whole range noise across its plane)")
     boresight_prior_sigma_deg: float = Field(5.0, gt=0, description="Weak prior of a spinning lidar's boresight around its nominal, deg (the nominal may be degrees off)")
-    time_offset_rounds: int = Field(5, ge=1, description="Most rounds of the clock-offset estimate alternating with the graph solve")
-    round_iterations: int = Field(3, ge=1, description="Most outer iterations of each re-solve after a clock-offset step (it starts from the step's estimate)")
-    time_offset_tolerance_s: float = Field(0.0001, gt=0, description="The clock offset has settled when a round moves it less than this, s")
+    time_offset_rounds: int = Field(5, ge=1, description="Most Gauss-Newton steps of the clock offset (with the graph's unknowns) before the graph solves again")
+    round_iterations: int = Field(3, ge=1, description="Most outer iterations of the graph's solve after the clock offset settled (it starts from the steps' estimate)")
+    time_offset_tolerance_s: float = Field(0.0001, gt=0, description="The clock offset has settled when a step moves it less than this (or half its sigma), s")
     time_offset_step_s: float = Field(0.001, gt=0, description="Step of the numerical derivative of the residuals with respect to the clock offset, s")
 
 

@@ -7,10 +7,12 @@
    trajectory, pairs only between chunks far apart in time.
 2. graphcal.adjustment solves boresight (against C), lever arm (with [solver] estimate_lever_arm)
    and trajectory, starting from the hand-eye.
-3. With [solver] estimate_time_offset, the clock offset takes a profile Gauss-Newton step around
-   the solution (graphcal.spinning.timing), the graph solves again at the new offset, until the
-   offset moves less than ``time_offset_tolerance_s``. The reported covariance of the boresight
-   and lever arm is the joint one with the offset (the graph's, bordered by the offset's column).
+3. With [solver] estimate_time_offset, the clock offset and the graph's unknowns take joint
+   Gauss-Newton steps from the solution, each on a fresh association without the residual gate
+   (graphcal.spinning.timing), until the offset moves less than ``time_offset_tolerance_s`` or
+   half its sigma; then the graph solves again at that offset (its joint stage alone, from the
+   steps' estimate). The reported covariance of the boresight and lever arm is the joint one
+   with the offset (the final graph's information, bordered by the offset's column).
 4. The result carries R_bs, the lever-arm sigma, the offset and its sigma, the hand-eye beside
    them, and what the drive could not determine, why, and which manoeuvre would.
 """
@@ -166,10 +168,11 @@ def _spinning_result(result: CalibrationResult, drive: Drive, problem: Problem, 
         if lever_cov is not None:
             sr.lever_arm_sigma_m = np.sqrt(np.diag(lever_cov))
         result.warnings.append(
-            f"{name}: the clock offset is estimated beside the factor graph (a profile "
-            "Gauss-Newton step around each solve, the graph re-solved at the new offset), not "
-            "as a graph variable; its sigma and its correlations with the boresight and lever "
-            "arm come from the graph's information bordered by the offset's column")
+            f"{name}: the clock offset is estimated beside the factor graph (Gauss-Newton steps "
+            "of the offset with the graph's unknowns on fresh associations, then the graph "
+            "solved again at the settled offset), not as a graph variable; its sigma and its "
+            "correlations with the boresight and lever arm come from the final graph's "
+            "information bordered by the offset's column")
     odo = lidar.odometry
     sr.hand_eye = hand_eye_peer(lidar.hand_eye, len(odo), odo.scans_per_second, int(odo.ok.sum()))
     sr.spinning_notes = list(lidar.notes) + observability_notes(
