@@ -29,12 +29,15 @@ from numpy.typing import NDArray
 
 from graphcal.config import ProjectConfig
 from graphcal.errors import SolverError
+from graphcal.covariance import CliqueCovariance, information_diagonal
 from graphcal.factors import (
     FactorKeys,
     PairFactorData,
     PairSums,
+    make_block_factor,
     make_custom_factor,
     pair_sums,
+    robust_weights,
 )
 from graphcal.matching import Correspondences, match_patches
 from graphcal.model import Estimate, RunGeometry, georeference_run
@@ -92,6 +95,10 @@ class Problem:
             groups.setdefault(run.group, run.node_times)
         return [groups[g] for g in range(len(groups))]
 
+
+# Nodes per window of a block factor: the correspondences whose first and last nodes share windows
+# form one factor (graphcal.factors.make_block_factor).
+BLOCK_NODES = 2
 
 # Variance components of the navigation prior: the whitened channels roll, pitch, heading, east,
 # north, up map to four components per node group (tilt, heading, horizontal, vertical).
@@ -306,29 +313,36 @@ class Adjustment:
 
     @staticmethod
     def _chain_factors(graph: gtsam.NonlinearFactorGraph, rows: PriorRows, sigma: Array) -> None:
-        """One 6-row linear factor per node of the chain (the first: its absolute prior)."""
-        for k in range(len(rows.nodes) // 6):
+        """One 6-row linear factor per node of the chain (the first: its absolute prior).
+
+        The rows are linear in the node values, so each is a gtsam.JacobianFactor held at the
+        zero point (LinearContainerFactor): exact at any values, no Python call when linearised.
+        """
+        for k, lin in enumerate(Adjustment._chain_linear(rows, sigma)):
+            n0, n1 = rows.nodes[6 * k]
+            zero = gtsam.Values()
+            for n in {int(n0), int(n1)}:
+                zero.insert(node_key(n), np.zeros(6))
+            graph.add(gtsam.LinearContainerFactor(lin, zero))
+
+    @staticmethod
+    def _chain_linear(rows: PriorRows, sigma: Array, x: Array | None = None
+                      ) -> list[gtsam.JacobianFactor]:
+        """The chain rows as one gtsam.JacobianFactor per node, linearised at ``x`` (zero)."""
+        L = len(rows.nodes)
+        coef = rows.coef / sigma[:, None]
+        b = np.zeros(L) if x is None else -np.einsum("lc,lc->l", coef, x[rows.columns()])
+        unit = gtsam.noiseModel.Unit.Create(6)
+        out = []
+        for k in range(L // 6):
             sl = slice(6 * k, 6 * k + 6)
             n0, n1 = rows.nodes[6 * k]
-            A0, A1 = rows.coef[sl, :6].copy(), rows.coef[sl, 6:].copy()
-            noise = gtsam.noiseModel.Diagonal.Sigmas(sigma[sl])
-            k1 = node_key(int(n1))
             if n0 == n1:
-                def error(_, values, H, A1=A1, k1=k1):
-                    if H is not None:
-                        H[0] = A1
-                    return A1 @ values.atVector(k1)
-
-                graph.add(gtsam.CustomFactor(noise, [k1], error))
-                continue
-            k0 = node_key(int(n0))
-
-            def error(_, values, H, A0=A0, A1=A1, k0=k0, k1=k1):
-                if H is not None:
-                    H[0], H[1] = A0, A1
-                return A0 @ values.atVector(k0) + A1 @ values.atVector(k1)
-
-            graph.add(gtsam.CustomFactor(noise, [k0, k1], error))
+                out.append(gtsam.JacobianFactor(node_key(int(n1)), coef[sl, 6:], b[sl], unit))
+            else:
+                out.append(gtsam.JacobianFactor(node_key(int(n0)), coef[sl, :6],
+                                                node_key(int(n1)), coef[sl, 6:], b[sl], unit))
+        return out
 
     # ------------------------------------------------------------------------- observations
     def associate(self, est: Estimate, gate_m: float | None = None,
@@ -468,6 +482,68 @@ class Adjustment:
             factors.append(make_custom_factor(data, keys, self.noise(float(sigma))))
         return factors
 
+    def observation_blocks(self, sums: PairSums, sigmas: Array, est: Estimate,
+                           mask: NDArray[np.bool_] | None = None) -> list[gtsam.CustomFactor]:
+        """The correspondences (those where ``mask`` is set) as block factors.
+
+        A block holds the correspondences whose first and last nodes fall in the same windows
+        of ``BLOCK_NODES`` nodes (and that see the same scanners): one Python call per block
+        and linearisation instead of one per correspondence, and only a few nodes more in a
+        block than in its correspondences. The robust kernel becomes IRLS weights of the
+        residuals at ``est`` (the linearisation point of the solve they enter), folded into
+        the rows' sigmas: at ``est`` the linearised system is the kernel's.
+        """
+        index = np.arange(len(sums)) if mask is None else np.flatnonzero(mask)
+        if len(index) == 0:
+            return []
+        kernel = self.cfg.solver.robust_kernel
+        u = self.residuals(sums, est)[index] / sigmas[index]
+        row_sigma = sigmas[index] / np.sqrt(robust_weights(u, kernel, self.cfg.solver.robust_k))
+        nodes, scanners = sums.nodes[index], sums.scanners[index]
+        group = [scanners]
+        if self.trajectory_free:
+            first = np.where(nodes >= 0, nodes, np.iinfo(np.int64).max).min(axis=1)
+            group = [(first // BLOCK_NODES)[:, None], (nodes.max(axis=1) // BLOCK_NODES)[:, None],
+                     scanners]
+        _, block_of = np.unique(np.concatenate(group, axis=1), axis=0, return_inverse=True)
+        block_of = block_of.ravel()
+        order = np.argsort(block_of, kind="stable")
+        bounds = np.r_[0, np.flatnonzero(np.diff(block_of[order])) + 1, len(order)]
+        all_nodes = np.concatenate(est.nodes)
+        sc = self.p.scanners
+        factors = []
+        for b0, b1 in zip(bounds[:-1], bounds[1:]):
+            rows = order[b0:b1]
+            sub = sums.subset(index[rows])
+            used = set(np.unique(sub.scanners[sub.scanners >= 0]).tolist())
+            valid = sub.nodes >= 0
+            block_nodes = np.unique(sub.nodes[valid])
+            sub.nodes = np.where(valid, np.searchsorted(block_nodes, sub.nodes), -1)
+            keys = FactorKeys(
+                node_keys=[node_key(int(g)) for g in block_nodes] if self.trajectory_free
+                else None,
+                node_values=all_nodes[block_nodes],
+                rpy_keys=[rpy_key(s) if s in used and sc[s].estimate_boresight else None
+                          for s in range(len(sc))],
+                rpy_values=est.boresight_rpy.copy(),
+                lever_keys=[lever_key(s) if s in used and sc[s].estimate_lever_arm else None
+                            for s in range(len(sc))],
+                lever_values=est.lever_arm.copy(),
+            )
+            if not keys.ordered():
+                raise SolverError("a correspondence without unknowns: nothing to estimate")
+            factors.append(make_block_factor(sub, keys, row_sigma[rows]))
+        return factors
+
+    def observations(self, sums: PairSums, sigmas: Array, est: Estimate
+                     ) -> Callable[[NDArray[np.bool_] | None], gtsam.NonlinearFactorGraph]:
+        """The observation graph at ``est`` for a mask of the correspondences ([solver]
+        factor_core: blocks, or the reference's one CustomFactor each, made once)."""
+        if self.cfg.solver.factor_core == "custom":
+            factors = self.observation_factors(sums, sigmas, est)
+            return lambda mask: self._graph(factors, mask=mask)
+        return lambda mask: self._graph(self.observation_blocks(sums, sigmas, est, mask))
+
     def residuals(self, sums: PairSums, est: Estimate) -> Array:
         return sums.residuals(np.concatenate(est.nodes), est.boresight_rpy, est.lever_arm)
 
@@ -552,8 +628,8 @@ class Adjustment:
             sigmas = base * np.sqrt(state.obs_variance)
             if state.residuals_before is None:
                 state.residuals_before = self.residuals(data, state.est)
-            factors = self.observation_factors(data, sigmas, state.est)
-            obs = self._graph(factors)
+            obs_at = self.observations(data, sigmas, state.est)
+            obs = obs_at(None)
             priors = self.prior_factors(state.prior_variance)
             self.timings["factors"] += time.perf_counter() - t0
 
@@ -569,7 +645,7 @@ class Adjustment:
             if it == 0 and not inliers.all():
                 # The first association of a stage admits mismatches (its gate is wide): solve
                 # once more without the pairs the first solution leaves far out.
-                obs = self._graph(factors, mask=inliers)
+                obs = obs_at(inliers)
                 values = self._optimise(self._graph(priors, obs), start, order)
                 est = self.estimate_of(values, start)
                 res = self.residuals(data, est)
@@ -581,9 +657,11 @@ class Adjustment:
             self.timings["solve"] += solve_s
 
             t0 = time.perf_counter()
-            sigma0 = self._estimate_variances(data, sigmas, inliers, priors,
-                                              self._graph(factors, mask=inliers), values, order,
-                                              state)
+            # the kernel's weights at the solution (the reference's factors reweight themselves)
+            vce_obs = (obs_at(inliers) if cfg.factor_core == "custom"
+                       else self.observations(data, sigmas, state.est)(inliers))
+            sigma0 = self._estimate_variances(data, sigmas, inliers, priors, vce_obs, values,
+                                              order, state)
             # Settled: the observations' component and each prior component's median over the
             # runs (a single run's component has few degrees of freedom and wanders with the
             # re-association).
@@ -665,8 +743,7 @@ class Adjustment:
         t0 = time.perf_counter()
         last.sigmas = last.base * np.sqrt(state.obs_variance)
         last.priors = self.prior_factors(state.prior_variance)
-        last.obs = self._graph(self.observation_factors(last.data, last.sigmas, state.est),
-                               mask=last.inliers)
+        last.obs = self.observations(last.data, last.sigmas, state.est)(last.inliers)
         values = self._optimise(self._graph(last.priors, last.obs), state.est, order, polish=True)
         state.est = self.estimate_of(values, state.est)
         last.values = values
@@ -685,47 +762,32 @@ class Adjustment:
         a component whose redundancy is below 2 (the data do not see it) keeps its value.
         The linear system is exact for the priors and first-order for the observations, so the
         components converge within the outer iteration instead of oscillating with it.
+        The traces need only the blocks of Q = N^-1 that the chain rows and the mounting priors
+        touch ([solver] covariance: from the Bayes tree, or the reference's dense inverse).
         Returns sigma0 of the observations at the weights the iteration was solved with.
         """
         cfg = self.cfg.solver
         x0 = self._vector(state.est)
-        N_m, eta_m = self._mount_prior_system(values, len(x0))
         rows = self.prior_rows() if self.trajectory_free else []
-        A = [self._dense_rows(r, len(x0)) for r in rows]  # (L, P) per node group
-        comp = [r.component for r in rows]
-        # The observations' system: the whole graph's (every variable in it) less the priors',
-        # which are linear and known exactly.
-        N_obs, eta_obs = self._graph(priors, obs).linearize(values).hessian(order)
-        N_obs, eta_obs = N_obs - N_m, eta_obs - eta_m
-        for g, Ag in enumerate(A):
-            w = 1.0 / state.prior_variance[g][comp[g]]
-            N_obs -= (Ag.T * w) @ Ag
-            eta_obs += (Ag.T * w) @ (Ag @ x0)
+        kind = _SparseVariances if cfg.covariance == "sparse" else _DenseVariances
+        system = kind(self, rows, priors, obs, values, order, x0, state.prior_variance)
         f_obs = 1.0
         prior = state.prior_variance.copy()
         n_obs = float(inliers.sum())
         share = inliers.mean()
-        lo, hi = cfg.prior_scale_bounds
         sigma0 = 1.0
         for step in range(cfg.variance_iterations):
-            N = N_obs / f_obs + N_m
-            rhs = eta_obs / f_obs + eta_m
-            for g, Ag in enumerate(A):
-                w = 1.0 / prior[g][comp[g]]
-                N = N + (Ag.T * w) @ Ag
-                rhs = rhs - (Ag.T * w) @ (Ag @ x0)
-            Q = np.linalg.inv(N)
-            delta = Q @ rhs
+            delta, q, tr_obs = system.solve(f_obs, prior)
             est = self._from_vector(x0 + delta, state.est)
             res = self.residuals(data, est)
             omega = float(np.sum((res[inliers] / sigmas[inliers]) ** 2)) / f_obs
-            r_obs = n_obs - float(np.sum(N_obs * Q)) / f_obs * share
+            r_obs = n_obs - tr_obs * share
             ratio_obs = omega / max(r_obs, 1.0)
             if step == 0:
                 sigma0 = float(np.sqrt(ratio_obs))
             new_prior = prior.copy()
-            if cfg.estimate_prior_variance and A:
-                new_prior = self._prior_components(A, comp, x0 + delta, Q, prior)
+            if cfg.estimate_prior_variance and rows:
+                new_prior = self._prior_components(rows, x0 + delta, q, prior)
             new_f = f_obs * ratio_obs if cfg.estimate_variance else 1.0
             change = max(abs(np.log(new_f / f_obs)),
                          float(np.max(np.abs(np.log(new_prior / prior)))) if prior.size else 0.0)
@@ -736,24 +798,24 @@ class Adjustment:
         state.prior_variance = prior
         return sigma0
 
-    def _prior_components(self, A: list[Array], comp: list[NDArray[np.int64]], x: Array,
-                          Q: Array, prior: Array) -> Array:
+    def _prior_components(self, rows: list[PriorRows], x: Array, q: list[Array], prior: Array
+                          ) -> Array:
         """One Foerstner step for the navigation prior's components (G, 4).
 
-        Per run and component s^2 = v'Pv / r; a run has only a few dozen nodes, so its own
+        ``q[g]`` holds a^T Q a of every unit row a of group g. Per run and component
+        s^2 = v'Pv / r; a run has only a few dozen nodes, so its own
         estimate is shrunk towards the pooled one of all runs (``prior_pooling_dof`` pseudo
         degrees of freedom), and a component the data do not see in a run (redundancy below 2:
         e.g. the height of a run that saw only vertical facades) takes the pooled value: the
         scale the same navigation shows where it is seen, not the smrmsg's word.
         """
-        G = len(A)
+        G = len(rows)
         omega, red = np.zeros((G, 4)), np.zeros((G, 4))
-        for g, Ag in enumerate(A):
-            e2 = (Ag @ x) ** 2
-            q = np.sum((Ag @ Q) * Ag, axis=1)  # a^T Q a per unit row
-            w = 1.0 / prior[g][comp[g]]
-            np.add.at(omega[g], comp[g], e2 * w)
-            np.add.at(red[g], comp[g], 1.0 - q * w)
+        for g, rg in enumerate(rows):
+            e2 = np.einsum("lc,lc->l", rg.coef, x[rg.columns()]) ** 2
+            w = 1.0 / prior[g][rg.component]
+            np.add.at(omega[g], rg.component, e2 * w)
+            np.add.at(red[g], rg.component, 1.0 - q[g] * w)
         seen = red >= 2.0
         # each run's own estimate, log domain; the pooled one: their redundancy-weighted mean
         own = np.log(np.maximum(prior * omega / np.maximum(red, 1e-9), 1e-12))
@@ -827,30 +889,30 @@ class Adjustment:
         last = state.last
         order, blocks = self.ordering()
         t0 = time.perf_counter()
-        info_full, cov = self._covariance(last.priors, last.obs, last.values, order)
-        self.timings["covariance"] += time.perf_counter() - t0
+        # the kernel's weights at the solution (the reference's factors reweight themselves)
+        obs = (last.obs if self.cfg.solver.factor_core == "custom"
+               else self.observations(last.data, last.sigmas, state.est)(last.inliers))
+        block, info_diagonal = self._covariance(last.priors, obs, last.values, order)
         # Sigmas of the observations as estimated, the prior components as estimated: the
         # covariance is the a-posteriori one of the final weights.
         bore_cov, bore_cond, lever_cov = [], [], []
         for s, sc in enumerate(self.p.scanners):
-            blk = [b for b in blocks if b[0] == "rpy" and b[1] == s]
-            if blk:
-                c = blk[0][2]
-                bore_cov.append(cov[c:c + 3, c:c + 3])
-                bore_cond.append(1.0 / np.sqrt(np.diag(info_full)[c:c + 3]))
+            if sc.estimate_boresight:
+                bore_cov.append(block(rpy_key(s)).copy())
+                bore_cond.append(1.0 / np.sqrt(info_diagonal(rpy_key(s))))
             else:
                 bore_cov.append(np.zeros((3, 3)))
                 bore_cond.append(np.zeros(3))
-            blk = [b for b in blocks if b[0] == "lever" and b[1] == s]
-            lever_cov.append(cov[blk[0][2]:blk[0][2] + 3, blk[0][2]:blk[0][2] + 3] if blk else None)
+            lever_cov.append(block(lever_key(s)).copy() if sc.estimate_lever_arm else None)
         node_sigma = []
-        diag = np.sqrt(np.diag(cov))
         for g, times in enumerate(self.node_times):
             if self.trajectory_free:
-                c0 = int(self.node_offset[g]) * 6
-                node_sigma.append(diag[c0:c0 + 6 * len(times)].reshape(-1, 6))
+                first = int(self.node_offset[g])
+                node_sigma.append(np.sqrt(np.stack(
+                    [np.diag(block(node_key(first + k))) for k in range(len(times))])))
             else:
                 node_sigma.append(np.zeros((len(times), 6)))
+        self.timings["covariance"] += time.perf_counter() - t0
         res = last.residuals
         predicted = float(np.sqrt(np.mean(self.patch_noise(last.patches, last.corr)[last.inliers]
                                           ** 2)))
@@ -891,10 +953,31 @@ class Adjustment:
         return values
 
     def _covariance(self, priors: gtsam.NonlinearFactorGraph, obs: gtsam.NonlinearFactorGraph,
-                    values: gtsam.Values, order: gtsam.Ordering) -> tuple[Array, Array]:
-        """Information matrix of the whole graph at ``values`` and its inverse (dense)."""
-        info = self.information(self._graph(priors, obs), values, order)
-        return info, np.linalg.inv(info)
+                    values: gtsam.Values, order: gtsam.Ordering
+                    ) -> tuple[Callable[..., Array], Callable[[int], Array]]:
+        """Covariance blocks of the whole graph at ``values`` and the information diagonal.
+
+        Returns ``block(k1, k2=None)`` (cov of two variables that share a factor, or of one)
+        and ``info_diagonal(k)``: from the Bayes tree ([solver] covariance = "sparse") or from
+        the dense inverse of the information matrix (the reference).
+        """
+        _, blocks = self.ordering()
+        keys = [_block_key(kind, i) for kind, i, _, _ in blocks]
+        dims = {k: d for k, (_, _, _, d) in zip(keys, blocks)}
+        graph = self._graph(priors, obs)
+        if self.cfg.solver.covariance == "dense":
+            info = self.information(graph, values, order)
+            cov = np.linalg.inv(info)
+            col = {k: c for k, (_, _, c, _) in zip(keys, blocks)}
+
+            def block(k1: int, k2: int | None = None) -> Array:
+                k2 = k1 if k2 is None else k2
+                return cov[col[k1]:col[k1] + dims[k1], col[k2]:col[k2] + dims[k2]]
+
+            return block, lambda k: np.diag(info)[col[k]:col[k] + dims[k]]
+        lin = graph.linearize(values)
+        tree = lin.eliminateMultifrontal(gtsam.Ordering.ColamdGaussianFactorGraph(lin))
+        return CliqueCovariance(tree, dims).block, lambda k: information_diagonal(lin, k, dims)
 
     @staticmethod
     def _graph(*parts: gtsam.NonlinearFactorGraph | list[gtsam.NonlinearFactor],
@@ -963,3 +1046,107 @@ class _SolveState:
     converged: bool = False
     gate: float | None = None  # the residual gate the last stage ended with, m
     warnings: list[str] = field(default_factory=list)
+
+
+def _block_key(kind: str, index: int) -> int:
+    return {"node": node_key, "rpy": rpy_key, "lever": lever_key}[kind](index)
+
+
+class _DenseVariances:
+    """The variance-component system by the inverse of the whole information matrix (the
+    reference: memory quadratic and time cubic in the drive)."""
+
+    def __init__(self, adj: Adjustment, rows: list[PriorRows], priors: gtsam.NonlinearFactorGraph,
+                 obs: gtsam.NonlinearFactorGraph, values: gtsam.Values, order: gtsam.Ordering,
+                 x0: Array, prior_variance: Array) -> None:
+        self.x0 = x0
+        self.N_m, self.eta_m = adj._mount_prior_system(values, len(x0))
+        self.A = [adj._dense_rows(r, len(x0)) for r in rows]  # (L, P) per node group
+        self.comp = [r.component for r in rows]
+        # The observations' system: the whole graph's (every variable in it) less the priors',
+        # which are linear and known exactly.
+        N_obs, eta_obs = adj._graph(priors, obs).linearize(values).hessian(order)
+        N_obs, eta_obs = N_obs - self.N_m, eta_obs - self.eta_m
+        for g, Ag in enumerate(self.A):
+            w = 1.0 / prior_variance[g][self.comp[g]]
+            N_obs -= (Ag.T * w) @ Ag
+            eta_obs += (Ag.T * w) @ (Ag @ x0)
+        self.N_obs, self.eta_obs = N_obs, eta_obs
+
+    def solve(self, f_obs: float, prior: Array) -> tuple[Array, list[Array], float]:
+        """The step, a^T Q a of every chain row per group, and tr(N_obs Q) / f_obs."""
+        N = self.N_obs / f_obs + self.N_m
+        rhs = self.eta_obs / f_obs + self.eta_m
+        for g, Ag in enumerate(self.A):
+            w = 1.0 / prior[g][self.comp[g]]
+            N = N + (Ag.T * w) @ Ag
+            rhs = rhs - (Ag.T * w) @ (Ag @ self.x0)
+        Q = np.linalg.inv(N)
+        q = [np.sum((Ag @ Q) * Ag, axis=1) for Ag in self.A]
+        return Q @ rhs, q, float(np.sum(self.N_obs * Q)) / f_obs
+
+
+class _SparseVariances:
+    """The variance-component system by elimination and the Bayes tree's covariance blocks.
+
+    Each step scales the priors (by the components and by f_obs, which leaves the solution as
+    it is and scales the covariance by 1 / f_obs), eliminates, and takes from the cliques
+    (graphcal.covariance) the blocks of consecutive nodes and of the mounting: then a^T Q a of
+    every chain row, tr(N_m Q), and tr(N_obs Q) / f_obs = P - tr(N_m Q) - sum w a^T Q a.
+    Time and memory are linear in the drive.
+    """
+
+    def __init__(self, adj: Adjustment, rows: list[PriorRows], priors: gtsam.NonlinearFactorGraph,
+                 obs: gtsam.NonlinearFactorGraph, values: gtsam.Values, order: gtsam.Ordering,
+                 x0: Array, prior_variance: Array) -> None:
+        self.rows, self.x0 = rows, x0
+        _, blocks = adj.ordering()
+        self.keys = [_block_key(kind, i) for kind, i, _, _ in blocks]
+        self.dims = {k: d for k, (_, _, _, d) in zip(self.keys, blocks)}
+        self.obs = obs.linearize(values)
+        self.mount = adj.prior_factors(chain=False).linearize(values)
+        self.mount_AtA = []
+        for i in range(self.mount.size()):
+            factor = self.mount.at(i)
+            A, b = factor.jacobian()
+            self.mount_AtA.append((int(factor.keys()[0]), A, b, A.T @ A))
+        self.pairs = [[(node_key(int(a)), node_key(int(b))) for a, b in r.nodes[::6]]
+                      for r in rows]
+        full = self._system(1.0, prior_variance)
+        self.ordering = gtsam.Ordering.ColamdGaussianFactorGraph(full)
+
+    def _system(self, f_obs: float, prior: Array) -> gtsam.GaussianFactorGraph:
+        graph = gtsam.GaussianFactorGraph()
+        graph.push_back(self.obs)
+        root_f = np.sqrt(f_obs)
+        for key, A, b, _ in self.mount_AtA:
+            graph.add(gtsam.JacobianFactor(key, A * root_f, b * root_f,
+                                           gtsam.noiseModel.Unit.Create(len(b))))
+        for g, r in enumerate(self.rows):
+            for factor in Adjustment._chain_linear(r, np.sqrt(prior[g][r.component] / f_obs),
+                                                   self.x0):
+                graph.add(factor)
+        return graph
+
+    def solve(self, f_obs: float, prior: Array) -> tuple[Array, list[Array], float]:
+        """The step, a^T Q a of every chain row per group, and tr(N_obs Q) / f_obs."""
+        tree = self._system(f_obs, prior).eliminateMultifrontal(self.ordering)
+        delta = np.asarray(tree.optimize().vector(self.keys)).ravel()
+        cov = CliqueCovariance(tree, self.dims)
+        q, weighted = [], 0.0
+        for g, r in enumerate(self.rows):
+            K = len(self.pairs[g])
+            Qp = np.zeros((K, 12, 12))
+            for k, (a, b) in enumerate(self.pairs[g]):
+                Qp[k, :6, :6] = cov.block(a)
+                Qp[k, 6:, 6:] = cov.block(b)
+                if a != b:
+                    Qp[k, :6, 6:] = cov.block(a, b)
+                    Qp[k, 6:, :6] = Qp[k, :6, 6:].T
+            coef = r.coef.reshape(K, 6, 12)
+            q_g = f_obs * np.einsum("kri,kij,krj->kr", coef, Qp, coef).ravel()
+            q.append(q_g)
+            weighted += float(np.sum(q_g / prior[g][r.component]))
+        tr_mount = sum(f_obs * float(np.sum(AtA * cov.block(key))) for key, _, _, AtA
+                       in self.mount_AtA)
+        return delta, q, len(self.x0) - tr_mount - weighted

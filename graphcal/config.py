@@ -122,6 +122,8 @@ class SolverConfig(_Section):
     residual_warning_ratio: float = Field(3.0, gt=1, description="Warn when the final residual std exceeds the patch noise's prediction by this factor")
     robust_kernel: Literal["huber", "cauchy", "none"] = Field("huber", description="Robust kernel on the observations")
     robust_k: float = Field(2.5, gt=0, description="Kernel width in observation sigmas")
+    factor_core: Literal["blocks", "custom"] = Field("blocks", description="blocks: the correspondences as a few block factors (those of one node window stacked, analytic Jacobians, robust weights by IRLS between solves); custom: one gtsam CustomFactor per correspondence with the robust kernel (the reference)")
+    covariance: Literal["sparse", "dense"] = Field("sparse", description="sparse: covariance blocks and variance-component redundancies from the Bayes tree (linear in the drive); dense: from the inverse of the whole information matrix (the reference)")
 
 
 class OutputConfig(_Section):

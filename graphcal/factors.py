@@ -76,6 +76,52 @@ class PairSums:
                 + np.einsum("ma,mj,mja->m", m, self.W, d)
                 + np.einsum("mja,mja->m", theta, np.cross(Yj, m[:, None, :])))
 
+    def rows(self, all_nodes: Array, rpy: Array, lever: Array, jacobians: bool = True
+             ) -> tuple[Array, Array | None, Array | None, Array | None]:
+        """Residuals and Jacobians of every correspondence at once (the vectorised evaluate).
+
+        all_nodes (G, 6) indexed by ``nodes``; rpy and lever (n_scanners, 3) indexed by
+        ``scanners``. Returns r (M,) and, with ``jacobians``, J_nodes (M, J, 6) per node slot,
+        J_rpy (M, S, 3) and J_lever (M, S, 3) per scanner slot (zero in unused slots).
+        """
+        valid_s = self.scanners >= 0
+        s = np.where(valid_s, self.scanners, 0)
+        used = np.unique(s)
+        R_all = np.zeros((len(rpy), 3, 3))
+        dR_all = np.zeros((len(rpy), 3, 3, 3))
+        for k in used:  # a few scanners: scalar maths per scanner
+            R_all[k] = _rpy_matrix(rpy[k])
+            if jacobians:
+                dR_all[k] = _rpy_matrix_derivatives(rpy[k])
+        R = R_all[s] * valid_s[..., None, None]
+        a = lever[s] * valid_s[..., None]
+        m = self.normal
+        Y0 = np.einsum("msakl,mskl->ma", self.T0, R) + np.einsum("msak,msk->ma", self.b0, a)
+        Yj = np.einsum("mjsakl,mskl->mja", self.Tj, R) + np.einsum("mjsak,msk->mja", self.bj, a)
+        valid_j = self.nodes >= 0
+        V = all_nodes[np.where(valid_j, self.nodes, 0)] * valid_j[..., None]
+        theta, d = V[..., :3], V[..., 3:]
+        Ym = np.cross(Yj, m[:, None, :])
+        Wm = self.W[..., None] * m[:, None, :]
+        r = (self.p0 + np.einsum("ma,ma->m", m, Y0) + np.einsum("mja,mja->m", Wm, d)
+             + np.einsum("mja,mja->m", theta, Ym))
+        if not jacobians:
+            return r, None, None, None
+        J_nodes = np.concatenate([Ym, Wm], axis=-1)
+        m_theta = np.cross(m[:, None, :], theta)  # (M, J, 3): theta . (Y x m) = Y . (m x theta)
+        G = (np.einsum("ma,msakl->mskl", m, self.T0)
+             + np.einsum("mja,mjsakl->mskl", m_theta, self.Tj))
+        J_rpy = np.einsum("mskl,msqkl->msq", G, dR_all[s] * valid_s[..., None, None, None])
+        J_lever = (np.einsum("ma,msak->msk", m, self.b0)
+                   + np.einsum("mja,mjsak->msk", m_theta, self.bj))
+        return r, J_nodes, J_rpy, J_lever
+
+    def subset(self, index: NDArray[np.int64]) -> PairSums:
+        """The sums of the correspondences ``index`` (rows of every array)."""
+        return PairSums(self.p0[index], self.normal[index], self.W[index], self.T0[index],
+                        self.b0[index], self.Tj[index], self.bj[index], self.nodes[index],
+                        self.scanners[index])
+
     def factor(self, c: int) -> PairFactorData:
         """The data of correspondence c, trimmed to its real node and scanner slots."""
         J = int((self.nodes[c] >= 0).sum())
@@ -317,3 +363,60 @@ def make_custom_factor(data: PairFactorData, keys: FactorKeys, noise: gtsam.nois
         return np.array([r])
 
     return gtsam.CustomFactor(noise, ordered, error)
+
+
+def make_block_factor(sums: PairSums, keys: FactorKeys, sigmas: Array) -> gtsam.CustomFactor:
+    """One gtsam.CustomFactor for a block of correspondences: a stacked residual (B,).
+
+    ``sums.nodes`` index the block's own nodes (``keys.node_keys``, or the rows of
+    ``keys.node_values`` when the trajectory is held); ``sums.scanners`` and the rpy and lever
+    lists of ``keys`` are per scanner of the whole problem (None: held, or not in the block).
+    ``sigmas`` (B,) are the rows' sigmas, robust weights folded in. One Python call per block and
+    linearisation, the Jacobians from :meth:`PairSums.rows`, in the order of ``keys.ordered()``.
+    """
+    ordered = keys.ordered()
+    rpy_var = [(s, k) for s, k in enumerate(keys.rpy_keys) if k is not None]
+    lever_var = [(s, k) for s, k in enumerate(keys.lever_keys) if k is not None]
+    on_scanner = {s: (sums.scanners == s).astype(np.float64) for s, _ in rpy_var + lever_var}
+    rows, slots = np.nonzero(sums.nodes >= 0)
+    local = sums.nodes[rows, slots]
+    n_keys = len(keys.node_keys) if keys.node_keys is not None else 0
+
+    def error(_: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None
+              ) -> np.ndarray:
+        nodes = (keys.node_values if keys.node_keys is None
+                 else np.stack([values.atVector(k) for k in keys.node_keys]))
+        rpy = keys.rpy_values.copy()
+        for s, k in rpy_var:
+            rpy[s] = values.atVector(k)
+        lever = keys.lever_values.copy()
+        for s, k in lever_var:
+            lever[s] = values.atVector(k)
+        r, J_nodes, J_rpy, J_lever = sums.rows(nodes, rpy, lever, jacobians=H is not None)
+        if H is not None:
+            i = 0
+            if n_keys:
+                per_key = np.zeros((n_keys, len(r), 6))
+                per_key[local, rows] = J_nodes[rows, slots]
+                for j in range(n_keys):
+                    H[i] = per_key[j]
+                    i += 1
+            for s, _k in rpy_var:
+                H[i] = np.einsum("bs,bsq->bq", on_scanner[s], J_rpy)
+                i += 1
+            for s, _k in lever_var:
+                H[i] = np.einsum("bs,bsq->bq", on_scanner[s], J_lever)
+                i += 1
+        return r
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Diagonal.Sigmas(sigmas), ordered, error)
+
+
+def robust_weights(u: Array, kernel: str, k: float) -> Array:
+    """IRLS weights of whitened residuals u for the Huber or Cauchy kernel of width k (gtsam's)."""
+    a = np.abs(u)
+    if kernel == "huber":
+        return np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
+    if kernel == "cauchy":
+        return 1.0 / (1.0 + (a / k) ** 2)
+    return np.ones_like(a)

@@ -1,0 +1,133 @@
+"""Selected blocks of a covariance (the inverse of a sparse information matrix), never dense.
+
+The adjustment needs only a few blocks of the inverse of its information matrix N: the boresight
+and lever-arm blocks, every node's 6x6 diagonal block (its sigmas) and, for the variance
+components, the blocks of consecutive nodes that a Gauss-Markov chain row couples. All of them lie
+inside the cliques of the Bayes tree that gtsam's multifrontal elimination makes of N. Each clique
+is a conditional density R x_F + S x_S = d of its frontal variables F given its separator S, and
+the separator's joint covariance is part of its parent clique's. So, from the roots down,
+
+    Sigma_FS = -R^-1 S Sigma_SS,    Sigma_FF = R^-1 R^-T - Sigma_FS (R^-1 S)^T
+
+gives every clique's joint covariance over F and S: the selected inverse on the factor's fill
+pattern, in time and memory linear in the number of cliques (Takahashi's recursion on the tree).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+@dataclass
+class _Clique:
+    keys: list[int]
+    offset: dict[int, int]  # key -> first row of its block in sigma
+    sigma: Array  # joint covariance of the clique's frontal and separator variables
+
+
+class CliqueCovariance:
+    """Covariance blocks from a GaussianBayesTree (see the module docstring).
+
+    ``dims`` gives every variable's dimension; ``block(k1, k2)`` is cov(x_k1, x_k2) for any two
+    variables that share a clique (every pair that shares a factor does).
+    """
+
+    def __init__(self, tree: gtsam.GaussianBayesTree, dims: dict[int, int]) -> None:
+        self.dims = dims
+        self._clique_of: dict[int, int] = {}  # key -> id of the clique where it is frontal
+        nodes: dict[int, gtsam.GaussianBayesTreeClique] = {}
+        for key in dims:
+            clique = tree[key]
+            first = clique.conditional().firstFrontalKey()
+            nodes.setdefault(first, clique)
+            self._clique_of[key] = first
+        parent: dict[int, int | None] = {}
+        for first, clique in nodes.items():
+            up = clique.parent()
+            parent[first] = None if up is None else up.conditional().firstFrontalKey()
+        self._cliques: dict[int, _Clique] = {}
+        for first in self._top_down(parent):
+            self._cliques[first] = self._clique(nodes[first].conditional(), parent[first])
+
+    @staticmethod
+    def _top_down(parent: dict[int, int | None]) -> list[int]:
+        """Clique ids ordered so that every parent comes before its children."""
+        depth: dict[int, int] = {}
+        for start in parent:
+            path = []
+            c: int | None = start
+            while c is not None and c not in depth:
+                path.append(c)
+                c = parent[c]
+            d = -1 if c is None else depth[c]
+            for c in reversed(path):
+                d += 1
+                depth[c] = d
+        return sorted(parent, key=depth.__getitem__)
+
+    def _clique(self, cond: gtsam.GaussianConditional, parent: int | None) -> _Clique:
+        keys = [int(k) for k in cond.keys()]
+        R, S = np.array(cond.R()), np.array(cond.S())
+        model = cond.get_model()
+        if model is not None:  # a conditional with sigmas: whiten its rows
+            sig = np.asarray(model.sigmas())
+            R, S = R / sig[:, None], S / sig[:, None]
+        R_inv = np.linalg.inv(R)
+        sizes = [self.dims[k] for k in keys]
+        starts = np.r_[0, np.cumsum(sizes)]
+        offset = {k: int(s) for k, s in zip(keys, starts[:-1])}
+        n_front = R.shape[0]
+        if parent is None or S.shape[1] == 0:
+            return _Clique(keys, offset, R_inv @ R_inv.T)
+        up = self._cliques[parent]
+        sep = [k for k in keys if offset[k] >= n_front]
+        cols = np.concatenate([np.arange(up.offset[k], up.offset[k] + self.dims[k]) for k in sep])
+        sigma_ss = up.sigma[np.ix_(cols, cols)]
+        X = R_inv @ S
+        sigma_fs = -X @ sigma_ss
+        sigma_ff = R_inv @ R_inv.T - sigma_fs @ X.T
+        sigma = np.block([[sigma_ff, sigma_fs], [sigma_fs.T, sigma_ss]])
+        return _Clique(keys, offset, sigma)
+
+    def block(self, k1: int, k2: int | None = None) -> Array:
+        """cov(x_k1, x_k2) (d1, d2); cov(x_k1) when k2 is None."""
+        k2 = k1 if k2 is None else k2
+        for k in (k1, k2):
+            c = self._cliques[self._clique_of[k]]
+            if k1 in c.offset and k2 in c.offset:
+                i, j = c.offset[k1], c.offset[k2]
+                return c.sigma[i:i + self.dims[k1], j:j + self.dims[k2]]
+        raise KeyError(f"variables {k1} and {k2} share no clique: their covariance was not kept")
+
+    def blocks(self, pairs: Sequence[tuple[int, int]]) -> Array:
+        """(n, d, d) cov blocks of n pairs of equal-dimension variables."""
+        return np.stack([self.block(a, b) for a, b in pairs]) if len(pairs) else np.zeros((0,))
+
+
+def eliminate(graph: gtsam.GaussianFactorGraph,
+              ordering: gtsam.Ordering | None = None) -> gtsam.GaussianBayesTree:
+    """Multifrontal elimination of a linear graph (COLAMD unless an ordering is given)."""
+    return graph.eliminateMultifrontal() if ordering is None \
+        else graph.eliminateMultifrontal(ordering)
+
+
+def information_diagonal(graph: gtsam.GaussianFactorGraph, key: int, dims: dict[int, int]
+                         ) -> Array:
+    """Diagonal of the information matrix's block of one variable, from its (whitened) factors."""
+    out = np.zeros(dims[key])
+    for i in range(graph.size()):
+        factor = graph.at(i)
+        keys = [int(k) for k in factor.keys()]
+        if key not in keys:
+            continue
+        A, _ = factor.jacobian()
+        col = int(sum(dims[k] for k in keys[:keys.index(key)]))
+        out += np.sum(A[:, col:col + dims[key]] ** 2, axis=0)
+    return out
