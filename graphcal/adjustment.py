@@ -400,29 +400,21 @@ class Adjustment:
         return np.sqrt(var)
 
     def pair_sums(self, patches: list[Patches], corr: Correspondences) -> PairSums:
-        """Gather every correspondence's points (both patches) and form the factor sums."""
-        R = len(self.p.runs)
-        index, coef, factor = [[] for _ in range(R)], [[] for _ in range(R)], [[] for _ in range(R)]
-        ids = np.arange(len(corr))
-        for run_col, patch_col, sign in ((corr.run_a, corr.patch_a, -1.0),
-                                         (corr.run_b, corr.patch_b, 1.0)):
-            for r in range(R):
-                sel = run_col == r
-                if not sel.any():
-                    continue
-                pt = patches[r]
-                rows = patch_col[sel]
-                mask = pt.sample_mask[rows]
-                n = mask.sum(axis=1)
-                index[r].append(pt.sample[rows][mask])
-                coef[r].append(np.repeat(sign / n, n))
-                factor[r].append(np.repeat(ids[sel], n))
-        def join(parts: list[list[np.ndarray]], dtype: type) -> list[np.ndarray]:
-            return [np.concatenate(p) if p else np.zeros(0, dtype) for p in parts]
-
-        return pair_sums(self.p.runs, self.run_node_offset, int(self.node_offset[-1]),
-                         join(index, np.int64),
-                         join(coef, np.float64), join(factor, np.int64), corr.normal)
+        """Gather the points of every patch in a correspondence (once each) and form the sums."""
+        M = len(corr)
+        ids = np.concatenate([corr.run_a, corr.run_b]).astype(np.int64) << 32 \
+            | np.concatenate([corr.patch_a, corr.patch_b]).astype(np.int64)
+        uniq, inverse = np.unique(ids, return_inverse=True)
+        inverse = inverse.ravel()
+        patch_run, patch_row = uniq >> 32, uniq & 0xFFFFFFFF
+        index, count = [], []
+        for r in np.unique(patch_run):
+            rows = patch_row[patch_run == r]
+            mask = patches[r].sample_mask[rows]
+            index.append(patches[r].sample[rows][mask])
+            count.append(mask.sum(axis=1))
+        return pair_sums(self.p.runs, self.run_node_offset, patch_run, np.concatenate(count),
+                         np.concatenate(index), inverse[:M], inverse[M:], corr.normal)
 
     def factor_keys(self, data: PairFactorData, est: Estimate) -> FactorKeys:
         if self.trajectory_free:

@@ -223,89 +223,106 @@ def _rpy_matrix_derivatives(rpy: Array) -> Array:
     return np.array([d_roll, d_pitch, d_yaw])
 
 
-def _scatter_sum(index: NDArray[np.int64], values: Array, size: int) -> Array:
-    """out[k] = sum of values[i] with index[i] == k, for (P, ...) values; sort + reduceat."""
-    out = np.zeros((size,) + values.shape[1:])
-    if len(index) == 0:
-        return out
-    order = np.argsort(index, kind="stable")
-    idx = index[order]
-    starts = np.r_[0, np.flatnonzero(np.diff(idx)) + 1]
-    out[idx[starts]] = np.add.reduceat(values[order], starts, axis=0)
-    return out
+def _ranks(group: NDArray[np.int64], value: NDArray[np.int64], size: int
+           ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64],
+                      NDArray[np.int64], int]:
+    """Slots of (group, value) pairs: the rank of each value among its group's distinct values.
 
-
-def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64], n_nodes: int,
-              point_index: list[NDArray[np.int64]],
-              point_coef: list[Array], point_factor: list[NDArray[np.int64]],
-              normal: Array) -> PairSums:
-    """Form the sums of all correspondences at once.
-
-    ``run_node_offset[r]`` is the global index of run r's first node (of its node group) and
-    ``n_nodes`` the number of nodes in all. The points of every correspondence come as flat
-    arrays, one block per run: for run r,
-    ``point_index[r]`` are shot indices, ``point_coef[r]`` their coefficients (-1/n_A or +1/n_B)
-    and ``point_factor[r]`` the correspondence each belongs to. ``normal`` (M, 3).
+    Returns the slot of every pair; per distinct pair its group, value and slot; and the most
+    slots of any group (values below ``size``).
     """
-    M = len(normal)
-    fac = np.concatenate(point_factor)
-    coef = np.concatenate(point_coef)
-    run_of = np.concatenate([np.full(len(i), r, np.int64) for r, i in enumerate(point_index)])
-    idx = np.concatenate(point_index)
-    seg = np.concatenate([runs[r].seg[i] for r, i in enumerate(point_index)])
-    alpha = np.concatenate([runs[r].alpha[i] for r, i in enumerate(point_index)])
-    scanner = np.concatenate([np.full(len(i), runs[r].scanner, np.int64)
-                              for r, i in enumerate(point_index)])
-    R_nav = np.concatenate([runs[r].R_nav[i] for r, i in enumerate(point_index)])
-    p_nav = np.concatenate([runs[r].p_nav[i] for r, i in enumerate(point_index)])
-    u = np.concatenate([runs[r].u[i] for r, i in enumerate(point_index)])
-    del idx
-
-    g0 = run_node_offset[run_of] + seg
-    # Node slots: rank of each (factor, node) among the factor's distinct nodes.
-    nodes_fp = np.concatenate([g0, g0 + 1])
-    fac2 = np.concatenate([fac, fac])
-    w2 = np.concatenate([1.0 - alpha, alpha])
-    pair_key = fac2.astype(np.int64) * (n_nodes + 1) + nodes_fp
-    uniq, inverse = np.unique(pair_key, return_inverse=True)
-    u_fac = uniq // (n_nodes + 1)
-    first = np.r_[0, np.flatnonzero(np.diff(u_fac)) + 1]
+    uniq, inverse = np.unique(group * size + value, return_inverse=True)
+    u_group = uniq // size
+    first = np.r_[0, np.flatnonzero(np.diff(u_group)) + 1]
     rank = np.arange(len(uniq)) - np.repeat(first, np.diff(np.r_[first, len(uniq)]))
-    J = int(rank.max()) + 1
-    slot2 = rank[inverse]
+    return rank[inverse.ravel()], u_group, uniq % size, rank, int(rank.max()) + 1
+
+
+def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64],
+              patch_run: NDArray[np.int64], patch_count: NDArray[np.int64],
+              point_index: NDArray[np.int64], side_a: NDArray[np.int64],
+              side_b: NDArray[np.int64], normal: Array) -> PairSums:
+    """Form the sums of all correspondences at once, each patch's points summed once.
+
+    U patches, sorted by run: ``patch_run`` (U,) their runs, ``patch_count`` (U,) their
+    points, ``point_index`` the shot indices of every patch's points, patch after patch.
+    ``run_node_offset[r]`` is the global index of run r's first node (of its node group).
+    Correspondence c joins patch ``side_a[c]`` (coefficient -1/n_A) and ``side_b[c]``
+    (+1/n_B) along ``normal`` (M, 3). A patch seen by several correspondences is summed once:
+    per patch and node the sums of w R_nav (x) u, w R_nav, w and p_nav over its points (w the
+    interpolation weight of the node), then per correspondence their signed, scaled sum.
+    """
+    M, U = len(normal), len(patch_run)
+    starts = np.r_[0, np.cumsum(patch_count)]
+    patch_of = np.repeat(np.arange(U), patch_count)
+    run_of = patch_run[patch_of]
+    bounds = np.searchsorted(run_of, np.arange(len(runs) + 1))
+    parts = [(runs[r], point_index[bounds[r]:bounds[r + 1]]) for r in range(len(runs))]
+    seg = np.concatenate([run.seg[i] for run, i in parts])
+    alpha = np.concatenate([run.alpha[i] for run, i in parts])
+    R_nav = np.concatenate([run.R_nav[i] for run, i in parts])
+    p_nav = np.concatenate([run.p_nav[i] for run, i in parts])
+    u = np.concatenate([run.u[i] for run, i in parts])
+
+    # Per patch: node slots from its first node on; each point feeds slots seg and seg + 1.
+    seg_min = np.minimum.reduceat(seg, starts[:-1])
+    n_slots = np.maximum.reduceat(seg, starts[:-1]) - seg_min + 2
+    Jp = int(n_slots.max())
+    key = patch_of * Jp + seg - seg_min[patch_of]
+    size = U * Jp
+    w0, w1 = 1.0 - alpha, alpha
+
+    def per_slot(values: Array) -> Array:
+        return np.bincount(key, w0 * values, size) + np.bincount(key + 1, w1 * values, size)
+
+    Tp = np.empty((size, 3, 3, 3))
+    bp = np.empty((size, 3, 3))
+    for a in range(3):
+        for k in range(3):
+            Rak = R_nav[:, a, k]
+            bp[:, a, k] = per_slot(Rak)
+            for m in range(3):
+                Tp[:, a, k, m] = per_slot(Rak * u[:, m])
+    Wp = per_slot(np.ones(len(seg)))
+    pn = np.stack([np.bincount(patch_of, p_nav[:, k], U) for k in range(3)], -1)
+
+    # Per correspondence: both patches' node entries, ranked into the correspondence's slots.
+    sides = []
+    for side, sign in ((side_a, -1.0), (side_b, 1.0)):
+        n = n_slots[side]
+        c = np.repeat(np.arange(M), n)
+        j = np.arange(len(c)) - np.repeat(np.cumsum(n) - n, n)
+        patch = side[c]
+        node = run_node_offset[patch_run[patch]] + seg_min[patch] + j
+        sides.append((c, patch * Jp + j, node, sign / patch_count[side]))
+    n_nodes = int(max(s[2].max() for s in sides)) + 1
+    slot, u_corr, u_node, u_rank, J = _ranks(np.concatenate([sides[0][0], sides[1][0]]),
+                                     np.concatenate([sides[0][2], sides[1][2]]), n_nodes + 1)
     nodes = np.full((M, J), -1, np.int64)
-    nodes[u_fac, rank] = uniq % (n_nodes + 1)
-
-    sc_key = fac * 1024 + scanner
-    s_uniq, s_inv = np.unique(sc_key, return_inverse=True)
-    s_fac = s_uniq // 1024
-    s_first = np.r_[0, np.flatnonzero(np.diff(s_fac)) + 1]
-    s_rank = np.arange(len(s_uniq)) - np.repeat(s_first, np.diff(np.r_[s_first, len(s_uniq)]))
-    S = int(s_rank.max()) + 1
-    s_slot = s_rank[s_inv]
+    nodes[u_corr, u_rank] = u_node
+    scanner_of_run = np.array([run.scanner for run in runs], np.int64)
+    sc_a, sc_b = scanner_of_run[patch_run[side_a]], scanner_of_run[patch_run[side_b]]
+    S = 1 if np.all(sc_a == sc_b) else 2
     scanners = np.full((M, S), -1, np.int64)
-    scanners[s_fac, s_rank] = s_uniq % 1024
+    scanners[:, 0] = np.minimum(sc_a, sc_b)
+    if S == 2:
+        scanners[:, 1] = np.where(sc_a != sc_b, np.maximum(sc_a, sc_b), -1)
+    scanner_slot = [(sc_a > sc_b).astype(np.int64), (sc_b > sc_a).astype(np.int64)]
 
-    p0 = np.einsum("ma,ma->m", _scatter_sum(fac, coef[:, None] * p_nav, M), normal)
-
-    Ru = R_nav[:, :, :, None] * u[:, None, None, :]  # (P, 3, 3, 3): R_nav[:, a, k] u[l]
-    # Each point feeds its two node slots with weights (1 - alpha) and alpha; the node-free sums
-    # T0, b0 are the sums over the slots (the weights add up to one).
-    P = len(fac)
-    cw = np.concatenate([coef, coef]) * w2
-    W = _scatter_sum(fac2 * J + slot2, cw, M * J).reshape(M, J)
-    size = M * J * S
-    Tj = np.zeros((size, 27))
-    bj = np.zeros((size, 9))
-    for half in (slice(0, P), slice(P, 2 * P)):
-        fjs = (fac2[half] * J + slot2[half]) * S + s_slot
-        Tj += _scatter_sum(fjs, cw[half, None] * Ru.reshape(P, 27), size)
-        bj += _scatter_sum(fjs, cw[half, None] * R_nav.reshape(P, 9), size)
-    Tj = Tj.reshape(M, J, S, 3, 3, 3)
-    bj = bj.reshape(M, J, S, 3, 3)
-    T0 = Tj.sum(axis=1)
-    b0 = bj.sum(axis=1)
-    return PairSums(p0, normal, W, T0, b0, Tj, bj, nodes, scanners)
+    Tj = np.zeros((M, J, S, 3, 3, 3))
+    bj = np.zeros((M, J, S, 3, 3))
+    W = np.zeros((M, J))
+    n_a = len(sides[0][0])
+    for h, (c, flat, _, coef) in enumerate(sides):
+        sl = slot[:n_a] if h == 0 else slot[n_a:]
+        ss = scanner_slot[h][c]
+        # slots are distinct within one side of a correspondence: plain fancy-index adds
+        Tj[c, sl, ss] += coef[c][:, None, None, None] * Tp[flat]
+        bj[c, sl, ss] += coef[c][:, None, None] * bp[flat]
+        W[c, sl] += coef[c] * Wp[flat]
+    coef_a, coef_b = sides[0][3], sides[1][3]
+    p0 = np.einsum("ma,ma->m", coef_a[:, None] * pn[side_a] + coef_b[:, None] * pn[side_b], normal)
+    return PairSums(p0, normal, W, Tj.sum(axis=1), bj.sum(axis=1), Tj, bj, nodes, scanners)
 
 
 @dataclass
