@@ -506,11 +506,12 @@ class Adjustment:
         factors = []
         for b0, b1 in zip(bounds[:-1], bounds[1:]):
             rows = order[b0:b1]
-            sub = sums.subset(index[rows])
+            global_nodes = nodes[rows]
+            valid = global_nodes >= 0
+            block_nodes = np.unique(global_nodes[valid])
+            sub = sums.subset(index[rows], np.where(valid, np.searchsorted(block_nodes,
+                                                                           global_nodes), -1))
             used = set(np.unique(sub.scanners[sub.scanners >= 0]).tolist())
-            valid = sub.nodes >= 0
-            block_nodes = np.unique(sub.nodes[valid])
-            sub.nodes = np.where(valid, np.searchsorted(block_nodes, sub.nodes), -1)
             keys = FactorKeys(
                 node_keys=[node_key(int(g)) for g in block_nodes] if self.trajectory_free
                 else None,

@@ -24,7 +24,7 @@ model, not a rigid-patch shortcut. Analytic Jacobians; tests compare them with n
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import math
 
@@ -33,7 +33,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graphcal.model import RunGeometry
-from graphcal.rotations import rpy_to_matrix
 
 Array = NDArray[np.float64]
 
@@ -56,25 +55,14 @@ class PairSums:
     bj: Array
     nodes: NDArray[np.int64]
     scanners: NDArray[np.int64]
+    _cache: dict | None = field(default=None, init=False, repr=False, compare=False)
 
     def __len__(self) -> int:
         return len(self.p0)
 
     def residuals(self, all_nodes: Array, rpy: Array, lever: Array) -> Array:
         """(M,) residuals, vectorised; all_nodes (G, 6), rpy and lever (n_scanners, 3)."""
-        valid_s = self.scanners >= 0
-        s = np.where(valid_s, self.scanners, 0)
-        R = rpy_to_matrix(rpy[:, 0], rpy[:, 1], rpy[:, 2])[s] * valid_s[..., None, None]
-        a = lever[s] * valid_s[..., None]
-        Y0 = np.einsum("msakl,mskl->ma", self.T0, R) + np.einsum("msak,msk->ma", self.b0, a)
-        Yj = np.einsum("mjsakl,mskl->mja", self.Tj, R) + np.einsum("mjsak,msk->mja", self.bj, a)
-        valid_j = self.nodes >= 0
-        V = all_nodes[np.where(valid_j, self.nodes, 0)] * valid_j[..., None]
-        theta, d = V[..., :3], V[..., 3:]
-        m = self.normal
-        return (self.p0 + np.einsum("ma,ma->m", m, Y0)
-                + np.einsum("ma,mj,mja->m", m, self.W, d)
-                + np.einsum("mja,mja->m", theta, np.cross(Yj, m[:, None, :])))
+        return self.rows(all_nodes, rpy, lever, jacobians=False)[0]
 
     def rows(self, all_nodes: Array, rpy: Array, lever: Array, jacobians: bool = True
              ) -> tuple[Array, Array | None, Array | None, Array | None]:
@@ -83,44 +71,92 @@ class PairSums:
         all_nodes (G, 6) indexed by ``nodes``; rpy and lever (n_scanners, 3) indexed by
         ``scanners``. Returns r (M,) and, with ``jacobians``, J_nodes (M, J, 6) per node slot,
         J_rpy (M, S, 3) and J_lever (M, S, 3) per scanner slot (zero in unused slots).
+        With m the normal, the parts that do not depend on the values are formed once
+        (:meth:`_constants`); the rest are matrix products with each scanner's R and lever.
         """
-        valid_s = self.scanners >= 0
-        s = np.where(valid_s, self.scanners, 0)
-        used = np.unique(s)
-        R_all = np.zeros((len(rpy), 3, 3))
-        dR_all = np.zeros((len(rpy), 3, 3, 3))
-        for k in used:  # a few scanners: scalar maths per scanner
-            R_all[k] = _rpy_matrix(rpy[k])
+        c = self._constants()
+        M, J = self.W.shape
+        V = all_nodes[c["node_index"]]  # unused slots: any node, their sums are zero
+        theta = V[..., :3].reshape(M, 1, 3 * J)
+        mY0 = self.p0.copy()
+        Ym = np.zeros((M, 3 * J))  # Yj x m, node slots flattened
+        J_rpy = np.zeros((M, self.scanners.shape[1], 3)) if jacobians else None
+        J_lever = np.zeros_like(J_rpy) if jacobians else None
+        for s, k, on in c["slots"]:
+            v = np.concatenate((_rpy_matrix(rpy[k]).ravel(), lever[k]))  # R flattened, lever
+            TX = c["TX"][:, s]
+            part_Ym = TX @ v
+            part_mY0 = c["m0"][:, s] @ v
             if jacobians:
-                dR_all[k] = _rpy_matrix_derivatives(rpy[k])
-        R = R_all[s] * valid_s[..., None, None]
-        a = lever[s] * valid_s[..., None]
-        m = self.normal
-        Y0 = np.einsum("msakl,mskl->ma", self.T0, R) + np.einsum("msak,msk->ma", self.b0, a)
-        Yj = np.einsum("mjsakl,mskl->mja", self.Tj, R) + np.einsum("mjsak,msk->mja", self.bj, a)
-        valid_j = self.nodes >= 0
-        V = all_nodes[np.where(valid_j, self.nodes, 0)] * valid_j[..., None]
-        theta, d = V[..., :3], V[..., 3:]
-        Ym = np.cross(Yj, m[:, None, :])
-        Wm = self.W[..., None] * m[:, None, :]
-        r = (self.p0 + np.einsum("ma,ma->m", m, Y0) + np.einsum("mja,mja->m", Wm, d)
-             + np.einsum("mja,mja->m", theta, Ym))
+                # d/dv of theta . (Yj x m) + m . Y0: theta . (TX) + m0
+                G = c["m0"][:, s] + (theta @ TX)[:, 0]
+                part_rpy = G[:, :9] @ _rpy_matrix_derivatives(rpy[k]).reshape(3, 9).T
+                part_lever = G[:, 9:]
+            if on is not None:
+                part_Ym, part_mY0 = part_Ym * on[:, None], part_mY0 * on
+                if jacobians:
+                    part_rpy, part_lever = part_rpy * on[:, None], part_lever * on[:, None]
+            Ym += part_Ym
+            mY0 += part_mY0
+            if jacobians:
+                J_rpy[:, s] += part_rpy
+                J_lever[:, s] += part_lever
+        r = (mY0 + np.einsum("mja,mja->m", c["Wm"], V[..., 3:])
+             + np.einsum("mk,mk->m", theta[:, 0], Ym))
         if not jacobians:
             return r, None, None, None
-        J_nodes = np.concatenate([Ym, Wm], axis=-1)
-        m_theta = np.cross(m[:, None, :], theta)  # (M, J, 3): theta . (Y x m) = Y . (m x theta)
-        G = (np.einsum("ma,msakl->mskl", m, self.T0)
-             + np.einsum("mja,mjsakl->mskl", m_theta, self.Tj))
-        J_rpy = np.einsum("mskl,msqkl->msq", G, dR_all[s] * valid_s[..., None, None, None])
-        J_lever = (np.einsum("ma,msak->msk", m, self.b0)
-                   + np.einsum("mja,mjsak->msk", m_theta, self.bj))
-        return r, J_nodes, J_rpy, J_lever
+        return r, np.concatenate([Ym.reshape(M, J, 3), c["Wm"]], axis=-1), J_rpy, J_lever
 
-    def subset(self, index: NDArray[np.int64]) -> PairSums:
-        """The sums of the correspondences ``index`` (rows of every array)."""
-        return PairSums(self.p0[index], self.normal[index], self.W[index], self.T0[index],
-                        self.b0[index], self.Tj[index], self.bj[index], self.nodes[index],
-                        self.scanners[index])
+    def _constants(self) -> dict:
+        """What :meth:`rows` needs that depends on the sums alone (made once per PairSums).
+
+        Per scanner slot, the sums are contracted with v = [R flattened, lever] (12,):
+        TX : [Tj, bj] crossed with m, node slots and the point axis flattened,
+        (M, S, 3 J, 12), so Yj x m = TX v and, as theta . (Y x m) = Y . (m x theta), the
+        Jacobian of theta . (Yj x m) by v is theta . TX; m0 : m . [T0, b0], (M, S, 12), so
+        m . Y0 = m0 v; Wm : W m (M, J, 3); slots : (scanner slot, scanner, row mask or None
+        when every row has it); node_index : the node of every slot (0 where unused).
+        """
+        if self._cache is None:
+            self._cache = self._products()
+        if "slots" not in self._cache:
+            slots = []
+            for s in range(self.scanners.shape[1]):
+                for k in np.unique(self.scanners[:, s]):
+                    if k >= 0:
+                        on = self.scanners[:, s] == k
+                        slots.append((s, int(k), None if on.all() else on.astype(np.float64)))
+            self._cache["slots"] = slots
+            self._cache["node_index"] = np.where(self.nodes >= 0, self.nodes, 0)
+        return self._cache
+
+    def _products(self) -> dict[str, Array]:
+        """The per-row products of :meth:`_constants` (rows of a subset are rows of these)."""
+        M, J, S = self.Tj.shape[:3]
+        m = self.normal
+        T = np.concatenate([self.Tj.reshape(M, J, S, 3, 9), self.bj], axis=-1)  # (M,J,S,3,12)
+        mj = m[:, None, None, :, None]
+        # (T x m)[..., a, :] = T[..., b, :] m_c - T[..., c, :] m_b, (a, b, c) cyclic
+        TX = np.stack([T[..., 1, :] * mj[..., 2, :] - T[..., 2, :] * mj[..., 1, :],
+                       T[..., 2, :] * mj[..., 0, :] - T[..., 0, :] * mj[..., 2, :],
+                       T[..., 0, :] * mj[..., 1, :] - T[..., 1, :] * mj[..., 0, :]], axis=3)
+        T0 = np.concatenate([self.T0.reshape(M, S, 3, 9), self.b0], axis=-1)  # (M, S, 3, 12)
+        return {
+            "TX": np.ascontiguousarray(TX.transpose(0, 2, 1, 3, 4).reshape(M, S, 3 * J, 12)),
+            "m0": np.einsum("ma,msak->msk", m, T0),
+            "Wm": self.W[..., None] * m[:, None, :],
+        }
+
+    def subset(self, index: NDArray[np.int64], nodes: NDArray[np.int64] | None = None
+               ) -> PairSums:
+        """The sums of the correspondences ``index`` (rows of every array), with their node
+        slots renumbered to ``nodes`` (len(index), J) when given (e.g. a block's own nodes)."""
+        out = PairSums(self.p0[index], self.normal[index], self.W[index], self.T0[index],
+                       self.b0[index], self.Tj[index], self.bj[index],
+                       self.nodes[index] if nodes is None else nodes, self.scanners[index])
+        if self._cache is not None:
+            out._cache = {k: self._cache[k][index] for k in ("TX", "m0", "Wm")}
+        return out
 
     def factor(self, c: int) -> PairFactorData:
         """The data of correspondence c, trimmed to its real node and scanner slots."""
