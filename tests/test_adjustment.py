@@ -74,6 +74,55 @@ def joint_lm(drive):
     return _solve(drive.runs, optimizer="lm")
 
 
+@pytest.fixture(scope="module")
+def joint_custom(drive):
+    return _solve(drive.runs, factor_core="custom", covariance="dense")  # the reference
+
+
+@pytest.fixture(scope="module")
+def joint_dense(drive):
+    return _solve(drive.runs, covariance="dense")
+
+
+def test_block_core_agrees_with_the_custom_factors(drive, joint, joint_custom):
+    """The solver core (block factors, IRLS weights, sparse covariance) against the reference
+    (one CustomFactor per correspondence with the robust kernel, dense inverse), two whole
+    solves: the boresight within a tenth of its sigma, node positions within 1 mm, sigmas
+    and the observations' variance factor within 2 %; and the core is the faster."""
+    diff = np.degrees(joint.estimate.boresight_rpy[0] - joint_custom.estimate.boresight_rpy[0])
+    sigma = _sigma_deg(joint_custom)
+    nodes = np.concatenate(joint.estimate.nodes) - np.concatenate(joint_custom.estimate.nodes)
+    print(f"blocks - custom {diff} deg ({diff / sigma} sigma), nodes {np.abs(nodes[:, 3:]).max()}"
+          f" m; variance factor {joint.variance_factor} / {joint_custom.variance_factor}; "
+          f"solve {joint.timings['solve']:.1f} / {joint_custom.timings['solve']:.1f} s, "
+          f"covariance {joint.timings['covariance']:.1f} / "
+          f"{joint_custom.timings['covariance']:.1f} s")
+    assert np.all(np.abs(diff) < 0.1 * sigma)
+    assert np.abs(nodes[:, 3:]).max() < 1e-3  # as iSAM2 and LM (measured 0.56 mm)
+    np.testing.assert_allclose(_sigma_deg(joint), sigma, rtol=0.02)
+    assert joint.variance_factor == pytest.approx(joint_custom.variance_factor, rel=0.02)
+    assert joint.iterations == joint_custom.iterations
+    assert joint.timings["solve"] < joint_custom.timings["solve"]
+
+
+def test_sparse_covariance_agrees_with_the_dense_inverse(joint, joint_dense):
+    """The same factors, the linear algebra alone differs (Bayes-tree blocks against inv(N)):
+    boresight to 1e-9 deg, its sigmas and the node sigmas to 1e-6, the variance factor and
+    the prior components to 1e-8, relative."""
+    np.testing.assert_allclose(np.degrees(joint.estimate.boresight_rpy),
+                               np.degrees(joint_dense.estimate.boresight_rpy), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(joint.boresight_cov[0], joint_dense.boresight_cov[0], rtol=1e-6)
+    np.testing.assert_allclose(joint.boresight_cond_sigma[0], joint_dense.boresight_cond_sigma[0],
+                               rtol=1e-6)
+    for a, b in zip(joint.node_sigma, joint_dense.node_sigma):
+        assert np.all(a > 0)
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    assert joint.variance_factor == pytest.approx(joint_dense.variance_factor, rel=1e-8)
+    np.testing.assert_allclose(joint.prior_variance, joint_dense.prior_variance, rtol=1e-8)
+    assert [h.sigma0 for h in joint.history] == pytest.approx(
+        [h.sigma0 for h in joint_dense.history], rel=1e-8)
+
+
 def test_joint_recovers_the_boresight(drive, joint):
     err = np.degrees(joint.estimate.boresight_rpy[0] - drive.true_rpy)
     sigma = _sigma_deg(joint)

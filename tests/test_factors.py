@@ -231,3 +231,92 @@ def test_residuals_at_truth_are_at_the_noise_level(drive):
           f"{np.median(np.abs(at_truth)) * 1e3:.2f} mm")
     assert rms_truth < 1.5 * noise_rms
     assert rms_zero > 5 * rms_truth
+
+
+def test_vectorised_jacobians_equal_per_factor_evaluate(assoc):
+    """PairSums.rows (every correspondence at once) against evaluate (checked numerically)."""
+    adj, _, _, sums = assoc
+    est = _random_estimate(adj, seed=13)
+    all_nodes = np.concatenate(est.nodes)
+    r, J_nodes, J_rpy, J_lever = sums.rows(all_nodes, est.boresight_rpy, est.lever_arm)
+    for c in range(0, len(sums), 7):
+        data = sums.factor(c)
+        J = len(data.nodes)
+        r1, Jn1, Jr1, Jl1 = data.evaluate(all_nodes[data.nodes], est.boresight_rpy,
+                                          est.lever_arm, jacobians=True)
+        assert r[c] == pytest.approx(r1, abs=1e-12)
+        np.testing.assert_allclose(J_nodes[c, :J], Jn1, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(J_rpy[c, :1], Jr1, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(J_lever[c, :1], Jl1, rtol=1e-10, atol=1e-12)
+        assert np.all(J_nodes[c, J:] == 0)  # unused slots carry nothing
+    assert np.abs(J_rpy).max() > 1.0  # metres per radian: the Jacobians are not trivially zero
+
+
+def _hessians(adj, graph_a, graph_b, est):
+    values = adj.values_of(est)
+    order, _ = adj.ordering()
+    Na, ea = graph_a.linearize(values).hessian(order)
+    Nb, eb = graph_b.linearize(values).hessian(order)
+    return Na, ea, Nb, eb
+
+
+@pytest.mark.parametrize("kernel", ["huber", "cauchy"])
+def test_block_factors_linearise_like_the_custom_factors(assoc, kernel):
+    """The block core's linearised system equals the reference's (one CustomFactor per pair with
+    the robust kernel) at the point its IRLS weights come from: information matrix and
+    gradient to 1e-9 of their largest entry, every variable free and with the trajectory held."""
+    adj, patches, corr, sums = assoc
+    adj.cfg.solver.robust_kernel = kernel
+    try:
+        est = _random_estimate(adj, seed=17)
+        sigmas = adj.base_sigmas(patches, corr)
+        u = adj.residuals(sums, est) / sigmas
+        assert np.mean(np.abs(u) > adj.cfg.solver.robust_k) > 0.2  # the kernel is at work
+        mask = np.ones(len(corr), bool)
+        mask[::5] = False  # a subset, as the inlier refit has it
+        for free in (True, False):
+            adj.trajectory_free = free
+            blocks = adj.observation_blocks(sums, sigmas, est, mask)
+            custom = [f for f, keep in zip(adj.observation_factors(sums, sigmas, est), mask)
+                      if keep]
+            assert len(blocks) < len(custom) / 4  # fewer Python callbacks (134 for 640 here)
+            Na, ea, Nb, eb = _hessians(adj, adj._graph(blocks), adj._graph(custom), est)
+            assert Na.shape == Nb.shape and np.abs(Nb).max() > 0
+            np.testing.assert_allclose(Na, Nb, rtol=0, atol=1e-9 * np.abs(Nb).max())
+            np.testing.assert_allclose(ea, eb, rtol=0, atol=1e-9 * np.abs(eb).max())
+    finally:
+        adj.trajectory_free = True
+        adj.cfg.solver.robust_kernel = "huber"
+
+
+def test_clique_covariance_equals_the_dense_inverse(assoc):
+    """Covariance blocks from the Bayes tree (graphcal.covariance) against inv(N): every node's
+    diagonal block, every consecutive pair and the boresight, to 1e-9 relative; and the
+    boresight block against gtsam.Marginals."""
+    from graphcal.adjustment import _block_key
+    from graphcal.covariance import CliqueCovariance
+
+    adj, patches, corr, sums = assoc
+    est = _random_estimate(adj, seed=19)
+    graph = adj._graph(adj.prior_factors(), adj.observation_blocks(
+        sums, adj.base_sigmas(patches, corr), est))
+    values = adj.values_of(est)
+    order, blocks = adj.ordering()
+    lin = graph.linearize(values)
+    Q = np.linalg.inv(lin.hessian(order)[0])
+    dims = {_block_key(k, i): d for k, i, _, d in blocks}
+    tree = lin.eliminateMultifrontal(gtsam.Ordering.ColamdGaussianFactorGraph(lin))
+    cov = CliqueCovariance(tree, dims)
+    col = {_block_key(k, i): c for k, i, c, _ in blocks}
+    n_nodes = int(adj.node_offset[-1])
+    pairs = [(node_key(g), node_key(g)) for g in range(n_nodes)]
+    pairs += [(node_key(g), node_key(g + 1)) for g in range(n_nodes - 1)
+              if g + 1 not in adj.node_offset]
+    pairs += [(rpy_key(0), rpy_key(0)), (rpy_key(0), node_key(0))]
+    for a, b in pairs:
+        dense = Q[col[a]:col[a] + dims[a], col[b]:col[b] + dims[b]]
+        scale = np.sqrt(np.outer(np.diag(Q)[col[a]:col[a] + dims[a]],
+                                 np.diag(Q)[col[b]:col[b] + dims[b]]))
+        np.testing.assert_allclose(cov.block(a, b), dense, rtol=0, atol=1e-9 * scale.max())
+    marginal = gtsam.Marginals(graph, values).marginalCovariance(rpy_key(0))
+    np.testing.assert_allclose(cov.block(rpy_key(0)), marginal, rtol=1e-8)
