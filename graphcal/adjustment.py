@@ -7,7 +7,15 @@ yaw vector per scanner (and a lever arm when asked). Factors:
   in the navigation's own accuracy, its whitened channels (roll, pitch, heading, east, north, up)
   scaled by variance components estimated from the data (PriorRows);
 - a weak prior on each boresight around the nominal (and on each estimated lever arm);
-- one CustomFactor per patch correspondence (graphcal.factors) with a Huber or Cauchy kernel.
+- the patch correspondences (graphcal.factors) as block factors: those whose nodes fall in the
+  same windows stacked into one gtsam.CustomFactor with vectorised analytic Jacobians, the
+  Huber or Cauchy kernel as IRLS weights of the residuals where each solve starts ([solver]
+  factor_core = "custom": the reference, one CustomFactor per correspondence with the kernel).
+
+The prior chain is linear, so its factors are gtsam.JacobianFactors (no Python call when iSAM2
+relinearises). Covariances and the variance components' redundancies come from the Bayes tree
+of the eliminated system (graphcal.covariance): only the blocks of the inverse that the report
+and the traces need, never the dense inverse ([solver] covariance = "dense": the reference).
 
 The solve runs in stages (Adjustment.stages): in joint mode by default the boresight first with the
 trajectory held, then boresight and trajectory together. Each stage iterates: associate (patches
@@ -19,6 +27,7 @@ enough to change the patches, until the RMS, the last three iterations and the c
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -28,8 +37,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graphcal.config import ProjectConfig
-from graphcal.errors import SolverError
 from graphcal.covariance import CliqueCovariance, information_diagonal
+from graphcal.errors import SolverError
 from graphcal.factors import (
     FactorKeys,
     PairFactorData,
@@ -504,7 +513,7 @@ class Adjustment:
         all_nodes = np.concatenate(est.nodes)
         sc = self.p.scanners
         factors = []
-        for b0, b1 in zip(bounds[:-1], bounds[1:]):
+        for b0, b1 in itertools.pairwise(bounds):
             rows = order[b0:b1]
             global_nodes = nodes[rows]
             valid = global_nodes >= 0
@@ -880,7 +889,7 @@ class Adjustment:
 
     def _solution(self, state: _SolveState) -> Solution:
         last = state.last
-        order, blocks = self.ordering()
+        order, _ = self.ordering()
         t0 = time.perf_counter()
         # the kernel's weights at the solution (the reference's factors reweight themselves)
         obs = (last.obs if self.cfg.solver.factor_core == "custom"

@@ -15,7 +15,6 @@ pattern, in time and memory linear in the number of cliques (Takahashi's recursi
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import gtsam
@@ -73,7 +72,7 @@ class CliqueCovariance:
         return sorted(parent, key=depth.__getitem__)
 
     def _clique(self, cond: gtsam.GaussianConditional, parent: int | None) -> _Clique:
-        keys = [int(k) for k in cond.keys()]
+        keys = [int(k) for k in cond.keys()]  # noqa: SIM118 (a gtsam KeyVector)
         R, S = np.array(cond.R()), np.array(cond.S())
         model = cond.get_model()
         if model is not None:  # a conditional with sigmas: whiten its rows
@@ -106,17 +105,6 @@ class CliqueCovariance:
                 return c.sigma[i:i + self.dims[k1], j:j + self.dims[k2]]
         raise KeyError(f"variables {k1} and {k2} share no clique: their covariance was not kept")
 
-    def blocks(self, pairs: Sequence[tuple[int, int]]) -> Array:
-        """(n, d, d) cov blocks of n pairs of equal-dimension variables."""
-        return np.stack([self.block(a, b) for a, b in pairs]) if len(pairs) else np.zeros((0,))
-
-
-def eliminate(graph: gtsam.GaussianFactorGraph,
-              ordering: gtsam.Ordering | None = None) -> gtsam.GaussianBayesTree:
-    """Multifrontal elimination of a linear graph (COLAMD unless an ordering is given)."""
-    return graph.eliminateMultifrontal() if ordering is None \
-        else graph.eliminateMultifrontal(ordering)
-
 
 def information_diagonal(graph: gtsam.GaussianFactorGraph, key: int, dims: dict[int, int]
                          ) -> Array:
@@ -124,7 +112,7 @@ def information_diagonal(graph: gtsam.GaussianFactorGraph, key: int, dims: dict[
     out = np.zeros(dims[key])
     for i in range(graph.size()):
         factor = graph.at(i)
-        keys = [int(k) for k in factor.keys()]
+        keys = [int(k) for k in factor.keys()]  # noqa: SIM118 (a gtsam KeyVector)
         if key not in keys:
             continue
         A, _ = factor.jacobian()

@@ -20,13 +20,18 @@ with R_s = R_bore(rpy_s) C-free (u = C x_scanner), a_s the lever arm, and T, b s
 c_i w_ij R_nav_i (x) u_i and c_i w_ij R_nav_i over the points i (coefficient c_i = -1/n_A or
 +1/n_B, node weight w_ij). Each point still has its own pose: this is exact for the small-angle
 model, not a rigid-patch shortcut. Analytic Jacobians; tests compare them with numerical ones.
+
+Two ways into gtsam: :func:`make_custom_factor`, one CustomFactor per correspondence (the
+reference, one Python call per correspondence and linearisation), and :func:`make_block_factor`,
+one CustomFactor for a block of correspondences whose residuals and Jacobians
+:meth:`PairSums.rows` forms at once (one Python call per block). The sums are formed per patch
+(a patch in several correspondences is summed once), then per correspondence.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import math
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
