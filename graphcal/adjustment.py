@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graphcal.config import ProjectConfig
-from graphcal.covariance import CliqueCovariance, information_diagonal
+from graphcal.covariance import CliqueCovariance, fill_reducing_ordering, information_diagonal
 from graphcal.errors import SolverError
 from graphcal.factors import (
     FactorKeys,
@@ -724,7 +724,7 @@ class Adjustment:
         """One iteration's solution: iSAM2 (one relinearisation) or batch LM."""
         if self.cfg.solver.optimizer == "lm":
             return gtsam.LevenbergMarquardtOptimizer(graph, self.values_of(est),
-                                                     self._lm_params()).optimize()
+                                                     self._lm_params(graph)).optimize()
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(1e-6)  # rad and m: 6e-5 deg, 1 micrometre
         params.relinearizeSkip = 1
@@ -978,7 +978,8 @@ class Adjustment:
 
             return block, lambda k: np.diag(info)[col[k]:col[k] + dims[k]]
         lin = graph.linearize(values)
-        tree = lin.eliminateMultifrontal(gtsam.Ordering.ColamdGaussianFactorGraph(lin))
+        mounting = [k for k, (kind, _, _, _) in zip(keys, blocks) if kind != "node"]
+        tree = lin.eliminateMultifrontal(fill_reducing_ordering(lin, mounting))
         return CliqueCovariance(tree, dims).block, lambda k: information_diagonal(lin, k, dims)
 
     @staticmethod
@@ -1002,12 +1003,14 @@ class Adjustment:
         correspondences): the two optimisers must agree on it.
         """
         values = gtsam.LevenbergMarquardtOptimizer(sol.graph, sol.initial_values,
-                                                   self._lm_params()).optimize()
+                                                   self._lm_params(sol.graph)).optimize()
         return self.estimate_of(values, sol.estimate)
 
-    @staticmethod
-    def _lm_params() -> gtsam.LevenbergMarquardtParams:
+    def _lm_params(self, graph: gtsam.NonlinearFactorGraph) -> gtsam.LevenbergMarquardtParams:
         params = gtsam.LevenbergMarquardtParams()
+        _, blocks = self.ordering()
+        params.setOrdering(fill_reducing_ordering(
+            graph, [_block_key(kind, i) for kind, i, _, _ in blocks if kind != "node"]))
         params.setRelativeErrorTol(1e-12)
         params.setAbsoluteErrorTol(1e-14)
         params.setMaxIterations(100)
@@ -1106,16 +1109,16 @@ class _SparseVariances:
         self.keys = [_block_key(kind, i) for kind, i, _, _ in blocks]
         self.dims = {k: d for k, (_, _, _, d) in zip(self.keys, blocks)}
         self.obs = obs.linearize(values)
-        self.mount = adj.prior_factors(chain=False).linearize(values)
+        mount = adj.prior_factors(chain=False).linearize(values)
         self.mount_AtA = []
-        for i in range(self.mount.size()):
-            factor = self.mount.at(i)
+        for i in range(mount.size()):
+            factor = mount.at(i)
             A, b = factor.jacobian()
             self.mount_AtA.append((int(factor.keys()[0]), A, b, A.T @ A))
         self.pairs = [[(node_key(int(a)), node_key(int(b))) for a, b in r.nodes[::6]]
                       for r in rows]
-        full = self._system(1.0, prior_variance)
-        self.ordering = gtsam.Ordering.ColamdGaussianFactorGraph(full)
+        mounting = [k for k, (kind, _, _, _) in zip(self.keys, blocks) if kind != "node"]
+        self.ordering = fill_reducing_ordering(self._system(1.0, prior_variance), mounting)
 
     def _system(self, f_obs: float, prior: Array) -> gtsam.GaussianFactorGraph:
         graph = gtsam.GaussianFactorGraph()

@@ -95,6 +95,11 @@ class CliqueCovariance:
         sigma = np.block([[sigma_ff, sigma_fs], [sigma_fs.T, sigma_ss]])
         return _Clique(keys, offset, sigma)
 
+    def clique_sizes(self) -> list[int]:
+        """Dimension of every clique (frontal and separator): cost and memory go as its cube
+        and square, summed over the cliques."""
+        return [c.sigma.shape[0] for c in self._cliques.values()]
+
     def block(self, k1: int, k2: int | None = None) -> Array:
         """cov(x_k1, x_k2) (d1, d2); cov(x_k1) when k2 is None."""
         k2 = k1 if k2 is None else k2
@@ -104,6 +109,27 @@ class CliqueCovariance:
                 i, j = c.offset[k1], c.offset[k2]
                 return c.sigma[i:i + self.dims[k1], j:j + self.dims[k2]]
         raise KeyError(f"variables {k1} and {k2} share no clique: their covariance was not kept")
+
+
+def fill_reducing_ordering(graph: gtsam.GaussianFactorGraph | gtsam.NonlinearFactorGraph,
+                           last: list[int]) -> gtsam.Ordering:
+    """COLAMD over every variable but ``last``, then those (for a linear or nonlinear graph).
+
+    ``last`` are the mounting variables, in every observation: a variable in every factor is a
+    dense column, which makes gtsam's COLAMD quadratic in the drive (1.2 s at 24,000 nodes,
+    0.05 s without it); they come last in any good ordering.
+    """
+    skip = set(last)
+    symbolic = gtsam.SymbolicFactorGraph()
+    for i in range(graph.size()):
+        keys = [int(k) for k in graph.at(i).keys() if int(k) not in skip]  # noqa: SIM118
+        if keys:
+            symbolic.push_back(gtsam.SymbolicFactor.FromKeys(keys))
+    order = (gtsam.Ordering.ColamdSymbolicFactorGraph(symbolic) if symbolic.size()
+             else gtsam.Ordering())
+    for key in last:
+        order.push_back(key)
+    return order
 
 
 def information_diagonal(graph: gtsam.GaussianFactorGraph, key: int, dims: dict[int, int]

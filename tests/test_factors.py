@@ -294,7 +294,7 @@ def test_clique_covariance_equals_the_dense_inverse(assoc):
     diagonal block, every consecutive pair and the boresight, to 1e-9 relative; and the
     boresight block against gtsam.Marginals."""
     from graphcal.adjustment import _block_key
-    from graphcal.covariance import CliqueCovariance
+    from graphcal.covariance import CliqueCovariance, fill_reducing_ordering
 
     adj, patches, corr, sums = assoc
     est = _random_estimate(adj, seed=19)
@@ -305,7 +305,7 @@ def test_clique_covariance_equals_the_dense_inverse(assoc):
     lin = graph.linearize(values)
     Q = np.linalg.inv(lin.hessian(order)[0])
     dims = {_block_key(k, i): d for k, i, _, d in blocks}
-    tree = lin.eliminateMultifrontal(gtsam.Ordering.ColamdGaussianFactorGraph(lin))
+    tree = lin.eliminateMultifrontal(fill_reducing_ordering(lin, [rpy_key(0)]))
     cov = CliqueCovariance(tree, dims)
     col = {_block_key(k, i): c for k, i, c, _ in blocks}
     n_nodes = int(adj.node_offset[-1])
