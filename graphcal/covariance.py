@@ -28,14 +28,18 @@ Array = NDArray[np.float64]
 class _Clique:
     keys: list[int]
     offset: dict[int, int]  # key -> first row of its block in sigma
-    sigma: Array  # joint covariance of the clique's frontal and separator variables
+    sigma: Array  # joint covariance of the clique's variables (once its children are done:
+    # the rows of its frontal variables only)
+    n_front: int  # dimension of the frontal variables
 
 
 class CliqueCovariance:
     """Covariance blocks from a GaussianBayesTree (see the module docstring).
 
     ``dims`` gives every variable's dimension; ``block(k1, k2)`` is cov(x_k1, x_k2) for any two
-    variables that share a clique (every pair that shares a factor does).
+    variables that share a clique (every pair that shares a factor does). A clique keeps its
+    whole joint covariance only until its children have taken their separators' from it, then
+    the rows of its frontal variables: memory about 8 x 6 x (clique dimension) bytes a node.
     """
 
     def __init__(self, tree: gtsam.GaussianBayesTree, dims: dict[int, int]) -> None:
@@ -51,9 +55,21 @@ class CliqueCovariance:
         for first, clique in nodes.items():
             up = clique.parent()
             parent[first] = None if up is None else up.conditional().firstFrontalKey()
+        waiting = dict.fromkeys(parent, 0)  # children still to take their separator
+        for up in parent.values():
+            if up is not None:
+                waiting[up] += 1
         self._cliques: dict[int, _Clique] = {}
         for first in self._top_down(parent):
             self._cliques[first] = self._clique(nodes[first].conditional(), parent[first])
+            for c in (first, parent[first]):
+                if c is None:
+                    continue
+                if c != first:
+                    waiting[c] -= 1
+                if waiting[c] == 0:
+                    done = self._cliques[c]
+                    done.sigma = done.sigma[:done.n_front].copy()
 
     @staticmethod
     def _top_down(parent: dict[int, int | None]) -> list[int]:
@@ -84,7 +100,7 @@ class CliqueCovariance:
         offset = {k: int(s) for k, s in zip(keys, starts[:-1])}
         n_front = R.shape[0]
         if parent is None or S.shape[1] == 0:
-            return _Clique(keys, offset, R_inv @ R_inv.T)
+            return _Clique(keys, offset, R_inv @ R_inv.T, n_front)
         up = self._cliques[parent]
         sep = [k for k in keys if offset[k] >= n_front]
         cols = np.concatenate([np.arange(up.offset[k], up.offset[k] + self.dims[k]) for k in sep])
@@ -93,21 +109,27 @@ class CliqueCovariance:
         sigma_fs = -X @ sigma_ss
         sigma_ff = R_inv @ R_inv.T - sigma_fs @ X.T
         sigma = np.block([[sigma_ff, sigma_fs], [sigma_fs.T, sigma_ss]])
-        return _Clique(keys, offset, sigma)
+        return _Clique(keys, offset, sigma, n_front)
 
     def clique_sizes(self) -> list[int]:
         """Dimension of every clique (frontal and separator): cost and memory go as its cube
         and square, summed over the cliques."""
-        return [c.sigma.shape[0] for c in self._cliques.values()]
+        return [c.sigma.shape[1] for c in self._cliques.values()]
+
+    @property
+    def nbytes(self) -> int:
+        """Memory the kept blocks take."""
+        return sum(c.sigma.nbytes for c in self._cliques.values())
 
     def block(self, k1: int, k2: int | None = None) -> Array:
         """cov(x_k1, x_k2) (d1, d2); cov(x_k1) when k2 is None."""
         k2 = k1 if k2 is None else k2
-        for k in (k1, k2):
-            c = self._cliques[self._clique_of[k]]
-            if k1 in c.offset and k2 in c.offset:
-                i, j = c.offset[k1], c.offset[k2]
-                return c.sigma[i:i + self.dims[k1], j:j + self.dims[k2]]
+        for row, col in ((k1, k2), (k2, k1)):  # the rows: a frontal variable of its clique
+            c = self._cliques[self._clique_of[row]]
+            if col in c.offset:
+                i, j = c.offset[row], c.offset[col]
+                out = c.sigma[i:i + self.dims[row], j:j + self.dims[col]]
+                return out if row == k1 else out.T
         raise KeyError(f"variables {k1} and {k2} share no clique: their covariance was not kept")
 
 

@@ -66,7 +66,7 @@ def scaling(sizes: tuple[int, ...] = (250, 500, 1000, 2000, 4000), runs: int = 6
         row = {"nodes": n, "unknowns": 6 * n + 3, "colamd_s": round(t1 - t0, 3),
                "eliminate_s": round(t2 - t1, 3), "covariance_blocks_s": round(t3 - t2, 3),
                "blocks_us_per_node": round(1e6 * (t3 - t2) / n, 1),
-               "largest_clique": max(cov.clique_sizes())}
+               "largest_clique": max(cov.clique_sizes()), "kept_bytes_per_node": cov.nbytes // n}
         if 6 * n <= 12000:
             t3 = time.perf_counter()
             order = gtsam.Ordering()
