@@ -85,6 +85,8 @@ def main() -> None:
     ap.add_argument("--scaling", action="store_true", help="time the covariance blocks only")
     ap.add_argument("--core", choices=["blocks", "custom"], default=None,
                     help="[solver] factor_core (default: the project's)")
+    ap.add_argument("--covariance", choices=["sparse", "dense"], default=None,
+                    help="[solver] covariance (default: the project's)")
     ap.add_argument("--optimizer", choices=["isam2", "lm"], default=None)
     ap.add_argument("--profile", type=Path, default=None, help="write a pyinstrument HTML here")
     args = ap.parse_args()
@@ -97,6 +99,8 @@ def main() -> None:
     solver: dict = {}
     if args.core:
         solver["factor_core"] = args.core
+    if args.covariance:
+        solver["covariance"] = args.covariance
     if args.optimizer:
         solver["optimizer"] = args.optimizer
     overrides = {"output": {"rerun": False}, **({"solver": solver} if solver else {})}
@@ -116,8 +120,8 @@ def main() -> None:
 
     sol, res = calib.solution, calib.result
     out: dict = {
-        "project": str(args.project), "core": project.config.solver.factor_core
-        if hasattr(project.config.solver, "factor_core") else "custom",
+        "project": str(args.project), "core": project.config.solver.factor_core,
+        "covariance": project.config.solver.covariance,
         "wall_s": round(wall, 2), "n_points": int(sum(len(r.t) for r in calib.problem.runs)),
         "timings_s": {k: round(v, 2) for k, v in sol.timings.items()},
         "iterations": [{"stage": h.stage, "n": h.n_correspondences, "s": round(h.runtime_s, 3),
