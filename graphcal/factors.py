@@ -49,6 +49,8 @@ class PairSums:
     p0 : (M,) m . sum_i c_i p_nav_i.  normal : (M, 3).  W : (M, J).  T0 : (M, S, 3, 3, 3),
     b0 : (M, S, 3, 3).  Tj : (M, J, S, 3, 3, 3), bj : (M, J, S, 3, 3).
     nodes : (M, J) global node index or -1.  scanners : (M, S) scanner index or -1.
+    The value-free products :meth:`rows` uses are formed on first use and kept (the arrays are
+    not to be changed afterwards; :meth:`subset` makes new sums).
     """
 
     p0: Array

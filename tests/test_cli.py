@@ -199,7 +199,7 @@ def test_interrupt_leaves_no_half_written_file(drive, tmp_path):
     deadline = time.time() + 120
     while not out.exists() and time.time() < deadline:  # wait until it is working
         time.sleep(0.1)
-    time.sleep(2.0)
+    time.sleep(0.3)  # calibrate writes its first file within ~2 s of making the folder
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
