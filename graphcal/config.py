@@ -2,15 +2,20 @@
 
 The keys of ../shared/CONVENTIONS.md ([frame], [trajectory], [[scanner]]) are accepted exactly as
 written there; graphcal's own stages ([patches], [matching], [solver], [output]) add keys that all
-have defaults. Unknown keys and bad values are a :class:`~graphcal.errors.ConfigError` naming the
-key. Paths in the project file are relative to the project file.
+have defaults. Every unknown key or section (with the closest known name), missing key and bad
+value of a file is reported at once, in one :class:`~graphcal.errors.ConfigError` line naming the
+file; a TOML syntax error names its line and column. Paths in the project file are relative to the
+project file.
 """
 
 from __future__ import annotations
 
+import difflib
+import re
 import tomllib
+import typing
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -19,7 +24,7 @@ from graphcal.errors import ConfigError
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 class FrameConfig(_Section):
@@ -157,25 +162,114 @@ class Project(BaseModel):
         return p if p.is_absolute() else (self.base_dir / p)
 
 
-def format_validation_error(source: str, exc: ValidationError, hint: str = "") -> str:
-    """One line naming the file and the first bad key, for a pydantic ValidationError."""
-    err = exc.errors()[0]
-    loc = [str(x) for x in err["loc"]]
-    key = ".".join(loc) if loc else "(root)"
-    if err["type"] == "extra_forbidden":
-        return f"{source}: unknown key '{key}'; remove it or check its spelling{hint}"
-    if err["type"] == "missing":
-        return f"{source}: missing key '{key}'"
-    return f"{source}: key '{key}': {err['msg']}"
+def _key(loc: tuple[int | str, ...]) -> str:
+    """A location as the user wrote it: ``scanner[0].lever_arm_m``, ``solver.mode``."""
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "(top level)"
+
+
+def _model_at(root: type[BaseModel], loc: tuple[int | str, ...]) -> type[BaseModel] | None:
+    """The model of the table at ``loc`` below ``root`` (list items included), or None."""
+    model: Any = root
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        info = model.model_fields.get(part) if isinstance(model, type) else None
+        if info is None:
+            return None
+        model = info.annotation
+        while typing.get_origin(model) is not None:  # list[ScannerConfig] -> ScannerConfig
+            args = [a for a in typing.get_args(model) if a is not type(None)]
+            if not args:
+                return None
+            model = args[0]
+    return model if isinstance(model, type) and issubclass(model, BaseModel) else None
+
+
+def _close(name: str, candidates: list[str]) -> str | None:
+    found = difflib.get_close_matches(name, candidates, n=1, cutoff=0.6)
+    return found[0] if found else None
+
+
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _problem(err: dict, root: type[BaseModel] | None, suggested: list[tuple]) -> str | None:
+    """One problem of a ValidationError as a short phrase; None for one already explained."""
+    loc = tuple(err["loc"])
+    kind, key = err["type"], _key(loc)
+    parent = _model_at(root, loc[:-1]) if root is not None else None
+    if kind == "extra_forbidden":
+        match = _close(str(loc[-1]), list(parent.model_fields)) if parent is not None else None
+        if match is not None:
+            suggested.append((*loc[:-1], match))
+        if len(loc) == 1 and isinstance(err["input"], dict | list):
+            brackets = "[[{}]]" if isinstance(err["input"], list) else "[{}]"
+            text = f"{brackets.format(key)}: unknown section"
+            return text + (f"; did you mean {brackets.format(match)}?" if match else "")
+        if match is not None:
+            return f"unknown key {key} (did you mean {match}?)"
+        return f"unknown key {key}"
+    if kind == "missing":
+        if loc in suggested:
+            return None
+        if len(loc) == 1:
+            return f"missing section [{'[scanner]' if key == 'scanner' else key}]"
+        return f"missing key {key}"
+    message = re.sub(r"^(Value|Assertion) error, ", "", err["msg"]).replace("\n", " ")
+    if key == "scanner" and kind == "list_type":
+        return f"{key}: {message}; write each scanner as a [[scanner]] table"
+    if kind in ("model_type", "model_attributes_type", "dict_type"):
+        message = "must be a table"
+    got = err.get("input")
+    shown = "" if isinstance(got, dict | list) or got is None else f" (got {_shown(got)})"
+    return f"{key}: {message}{shown}"
+
+
+def format_validation_error(source: str, exc: ValidationError, hint: str = "",
+                            model: type[BaseModel] | None = None) -> str:
+    """Every problem of a pydantic ValidationError in one line: ``source: a; b; c``.
+
+    Unknown keys name the closest key of their section (``unknown key scanner[0].lever_arm_mm
+    (did you mean lever_arm_m?)``) when ``model``, the validated root model, is given; a missing
+    key that such a suggestion already names is not repeated. ``hint`` ends the line when some
+    key is unknown without a close match.
+    """
+    errors = exc.errors()
+    suggested: list[tuple] = []
+    # unknown keys first: their suggestions decide which missing keys are already explained
+    errors = sorted(errors, key=lambda e: e["type"] != "extra_forbidden")
+    problems = [p for p in (_problem(e, model, suggested) for e in errors) if p is not None]
+    unmatched = sum(e["type"] == "extra_forbidden" for e in errors) > len(suggested)
+    return f"{source}: " + "; ".join(problems) + (hint if unmatched else "")
 
 
 def parse_config(data: dict, *, source: str = "config") -> ProjectConfig:
-    """Validate a configuration dictionary, raising ConfigError naming the key."""
+    """Validate a configuration dictionary, raising one ConfigError that lists every problem."""
     try:
         return ProjectConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(format_validation_error(
-            source, exc, " (graphcal config lists every key)")) from None
+            source, exc, " (`graphcal config` lists every key)", ProjectConfig)) from None
+
+
+def _syntax_error(path: Path, text: str, exc: tomllib.TOMLDecodeError) -> ConfigError:
+    """``path:line:column: not valid TOML: why``, for a TOML decode error."""
+    message = str(exc)
+    at = re.search(r" \(at line (\d+), column (\d+)\)$", message)
+    if at is not None:
+        line, column = int(at[1]), int(at[2])
+        message = message[:at.start()]
+    else:  # "(at end of document)": the last line, after its last character
+        message = re.sub(r" \(at end of document\)$", "", message)
+        lines = text.split("\n")
+        line, column = len(lines), len(lines[-1]) + 1
+        message += " at the end of the file"
+    return ConfigError(f"{path}:{line}:{column}: not valid TOML: {message}; fix the syntax there")
 
 
 def read_toml(path: str | Path, kind: str) -> dict:
@@ -184,11 +278,15 @@ def read_toml(path: str | Path, kind: str) -> dict:
     if not path.is_file():
         raise ConfigError(f"{path}: {kind} not found")
     try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+        text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not a text (UTF-8) TOML file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the {kind} ({exc.strerror})") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise _syntax_error(path, text, exc) from None
 
 
 def load_project(path: str | Path, overrides: dict | None = None) -> Project:
@@ -196,7 +294,8 @@ def load_project(path: str | Path, overrides: dict | None = None) -> Project:
     path = Path(path)
     data = read_toml(path, "project file")
     for section, values in (overrides or {}).items():
-        data.setdefault(section, {}).update(values)
+        if isinstance(data.setdefault(section, {}), dict):  # else validation names the section
+            data[section].update(values)
     return Project(config=parse_config(data, source=str(path)), path=path.resolve())
 
 
