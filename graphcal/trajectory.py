@@ -27,6 +27,10 @@ from graphcal.rotations import (
 Array = NDArray[np.float64]
 
 DEFAULT_GAP_FACTOR = 5.0
+# Plausibility limits of a navigation solution: beyond them a record is corrupt, not a vehicle.
+MAX_SPEED_MPS = 1000.0  # faster than any aircraft that carries a scanner
+HEIGHT_RANGE_M = (-2000.0, 100_000.0)  # ellipsoidal
+EARTH_RADIUS_M = 6_371_000.0
 
 
 @dataclass
@@ -113,6 +117,32 @@ class Trajectory:
                 f"{self.source}: record {i} has latitude {self.lat[i]:.6g} / longitude "
                 f"{self.lon[i]:.6g} outside the valid range (radians expected)"
             )
+        fix = "the trajectory file is corrupt, export it again"
+        bad = (self.height < HEIGHT_RANGE_M[0]) | (self.height > HEIGHT_RANGE_M[1])
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise InputError(f"{self.source}: record {i} has an ellipsoidal height of "
+                             f"{self.height[i]:.6g} m; {fix}")
+        for name in ("roll", "pitch", "heading", "wander"):
+            bad = np.abs(getattr(self, name)) > 2 * np.pi + 1e-9
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise InputError(f"{self.source}: record {i} has a {name} of "
+                                 f"{getattr(self, name)[i]:.6g} rad, beyond a full turn; {fix}")
+        self._check_speed(fix)
+
+    def _check_speed(self, fix: str) -> None:
+        """Refuse a step between records faster than MAX_SPEED_MPS (a corrupt position)."""
+        # Great-circle distance on a sphere and the height change: a bound, not geodesy.
+        dlat, dlon = np.diff(self.lat), np.angle(np.exp(1j * np.diff(self.lon)))
+        mid = (self.lat[1:] + self.lat[:-1]) / 2
+        step = np.hypot(EARTH_RADIUS_M * np.hypot(dlat, dlon * np.cos(mid)), np.diff(self.height))
+        speed = step / np.diff(self.time)
+        bad = speed > MAX_SPEED_MPS
+        if bad.any():
+            i = int(np.argmax(bad)) + 1
+            raise InputError(f"{self.source}: record {i} is {step[i - 1]:.6g} m from the one before "
+                             f"({speed[i - 1]:.6g} m/s); {fix}")
 
 
 def validate_epochs(time: Array, source: str) -> None:
@@ -150,13 +180,31 @@ class TrajectoryAccuracy:
     source: str = "accuracy"
 
     def at(self, t: Array) -> tuple[Array, Array]:
-        """Position RMS (N, 3, NED m) and attitude RMS (N, 3, rad) at times t, held at the ends."""
+        """Position RMS (N, 3, NED m) and attitude RMS (N, 3, rad) at times t, held at the ends.
+
+        Held for at most ``max(1 s, 10 sample steps)`` beyond either end: times further out mean
+        that the file does not cover the drive, an InputError naming it.
+        """
         t = np.asarray(t, np.float64)
+        self.check_covers(t)
         pos = np.stack([np.interp(t, self.time, self.position_rms[:, k]) for k in range(3)], -1)
         att = np.stack([np.interp(t, self.time, self.attitude_rms[:, k]) for k in range(3)], -1)
         return pos, att
 
+    def check_covers(self, t: Array) -> None:
+        """Raise an InputError naming the file if the times t reach beyond its ends (see at)."""
+        if t.size == 0:
+            return
+        reach = max(1.0, 10.0 * float(np.median(np.diff(self.time))))
+        if t.min() < self.time[0] - reach or t.max() > self.time[-1] + reach:
+            raise InputError(
+                f"{self.source}: the accuracy file covers {self.time[0]:.3f} .. "
+                f"{self.time[-1]:.3f} s but the runs need {t.min():.3f} .. {t.max():.3f} s; use "
+                "the smrmsg of this trajectory or remove [trajectory] accuracy"
+            )
+
     def validate(self) -> None:
+        """Refuse too few, non-increasing or non-finite epochs and negative or non-finite RMS."""
         validate_epochs(self.time, self.source)
         for name in ("position_rms", "velocity_rms", "attitude_rms"):
             values = getattr(self, name)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -34,12 +35,17 @@ from graphcal.trajectory import Trajectory
 Array = NDArray[np.float64]
 
 
+ENCODING = "utf-8-sig"  # UTF-8, with or without the byte order mark spreadsheets write
+
+
 def _read_header(path: Path, delimiter: str) -> list[str]:
     try:
-        with path.open(newline="", encoding="utf-8") as f:
+        with path.open(newline="", encoding=ENCODING) as f:
             row = next(csv.reader(f, delimiter=delimiter), None)
     except UnicodeDecodeError:
         raise InputError(f"{path}: not a text (UTF-8) CSV file") from None
+    except csv.Error as exc:
+        raise InputError(f"{path}: the header line is not CSV ({exc})") from None
     except OSError as exc:
         raise InputError(f"{path}: cannot read the trajectory ({exc.strerror})") from None
     if not row:
@@ -47,21 +53,38 @@ def _read_header(path: Path, delimiter: str) -> list[str]:
     return [name.strip() for name in row]
 
 
+def _shown_header(header: list[str]) -> str:
+    """The header's names for a message: printable characters only, at most 120 of them."""
+    text = ", ".join(header)
+    text = "".join(c if c.isprintable() else "?" for c in text)
+    return text if len(text) <= 120 else text[:117] + "..."
+
+
+def _is_number(cell: str) -> bool:
+    """What np.loadtxt reads as a float: Python's float() without '_' or non-ASCII digits."""
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return cell.isascii() and "_" not in cell
+
+
 def _locate_bad_value(path: Path, delimiter: str, usecols: list[int], names: list[str]) -> str:
     """Slow path, only after loadtxt failed: describe the first cell that is not a number."""
-    with path.open(newline="", encoding="utf-8") as f:
+    with path.open(newline="", encoding=ENCODING) as f:
         reader = csv.reader(f, delimiter=delimiter)
         next(reader, None)
-        for line_no, row in enumerate(reader, start=2):
-            if not row or all(not cell.strip() for cell in row):
-                continue
-            for col, name in zip(usecols, names):
-                if col >= len(row):
-                    return f"line {line_no} has {len(row)} fields, no column {name!r}"
-                try:
-                    float(row[col])
-                except ValueError:
-                    return f"line {line_no}, column {name!r}: {row[col]!r} is not a number"
+        try:
+            for line_no, row in enumerate(reader, start=2):
+                if not row or all(not cell.strip() for cell in row):
+                    continue
+                for col, name in zip(usecols, names):
+                    if col >= len(row):
+                        return f"line {line_no} has {len(row)} fields, no column {name!r}"
+                    if not _is_number(row[col]):
+                        return f"line {line_no}, column {name!r}: {row[col][:40]!r} is not a number"
+        except csv.Error as exc:
+            return f"line {reader.line_num} is not CSV ({exc})"
     return "a value could not be read as a number"
 
 
@@ -69,14 +92,17 @@ def _load_columns(path: Path, cfg: CsvTrajectoryConfig, names: list[str]) -> dic
     header = _read_header(path, cfg.delimiter)
     missing = [name for name in names if name not in header]
     if missing:
-        raise InputError(
-            f"{path}: no column {missing[0]!r} (the header has {', '.join(header)}); fix the file "
-            "or [trajectory.csv] in the project file"
-        )
+        others = [d for d in (";", "\t", "|", " ") if d != cfg.delimiter and d in header[0]]
+        fix = (f"set [trajectory.csv] delimiter = {others[0]!r}" if len(header) == 1 and others
+               else "fix the file or [trajectory.csv] in the project file")
+        raise InputError(f"{path}: no column {missing[0]!r} (the header has "
+                         f"{_shown_header(header)}); {fix}")
     usecols = [header.index(name) for name in names]
     try:
-        data = np.loadtxt(path, delimiter=cfg.delimiter, skiprows=1, usecols=usecols,
-                          dtype=np.float64, ndmin=2, encoding="utf-8")
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", ".*input contained no data")  # too few: said below
+            data = np.loadtxt(path, delimiter=cfg.delimiter, skiprows=1, usecols=usecols,
+                              dtype=np.float64, ndmin=2, encoding=ENCODING, quotechar='"')
     except ValueError:
         raise InputError(f"{path}: {_locate_bad_value(path, cfg.delimiter, usecols, names)}; "
                          "every value must be a number") from None
@@ -87,7 +113,7 @@ def _load_columns(path: Path, cfg: CsvTrajectoryConfig, names: list[str]) -> dic
         try:
             columns["__time_int__"] = np.loadtxt(
                 path, delimiter=cfg.delimiter, skiprows=1, usecols=usecols[0], dtype=np.int64,
-                ndmin=1, encoding="utf-8")
+                ndmin=1, encoding=ENCODING, quotechar='"')
         except (ValueError, OverflowError):
             pass
     for k, name in enumerate(names):

@@ -15,17 +15,20 @@ Everything is float64 and vectorised; laspy's chunk iterator keeps memory bounde
 from __future__ import annotations
 
 import os
+import struct
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
 import laspy
 import numpy as np
+from lazrs import LazrsError
 from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS
+from pyproj.exceptions import ProjError
 
 from graphcal.errors import InputError, OutputError
-from graphcal.geodesy import PointCrs, parse_crs
+from graphcal.geodesy import ECEF, PointCrs, parse_crs, transformer
 from graphcal.io.atomic import atomic_path
 
 Array = NDArray[np.float64]
@@ -33,6 +36,9 @@ Array = NDArray[np.float64]
 SECONDS_PER_WEEK = 604_800.0
 ADJUSTED_GPS_OFFSET = 1.0e9  # adjusted standard GPS time = GPS seconds since 1980-01-06 - 1e9
 _INT32 = np.iinfo(np.int32)
+# What laspy and its LAZ backend raise on a corrupt file. MemoryError: a corrupt header or VLR
+# length makes them ask for terabytes before reading a byte.
+_READ_ERRORS = (laspy.LaspyException, LazrsError, OSError, ValueError, EOFError, MemoryError)
 
 
 @dataclass
@@ -72,14 +78,57 @@ class PointCloud:
 # --------------------------------------------------------------------------------------- reading
 
 
+def _check_layout(path: Path) -> None:
+    """Refuse a header whose counts and offsets cannot fit the file, before laspy trusts them.
+
+    A corrupt VLR or EVLR count makes laspy loop billions of times (growing memory) and a corrupt
+    point count of an uncompressed file promises more points than its bytes hold; both are
+    InputErrors here. Offsets are those of the LAS 1.0-1.4 public header block.
+    """
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        head = f.read(375)
+    if len(head) < 227 or head[:4] != b"LASF":
+        return  # laspy names what is wrong
+    header_size, offset, n_vlrs, point_format, record = struct.unpack_from("<HIIBH", head, 94)
+    (count,) = struct.unpack_from("<I", head, 107)
+    fix = "the header is corrupt, export the run again"
+    if offset > size:
+        raise InputError(f"{path}: the file ends at byte {size}, before its points (byte "
+                         f"{offset}); it is truncated or its header corrupt, copy or export it "
+                         "again")
+    if n_vlrs * 54 > max(offset - header_size, 0):  # a VLR header alone is 54 bytes
+        raise InputError(f"{path}: the header counts {n_vlrs} VLRs, more than fit before the "
+                         f"points; {fix}")
+    if head[25] >= 4 and len(head) >= 255:
+        start_evlr, n_evlrs, count = struct.unpack_from("<QIQ", head, 235)
+        if n_evlrs and (start_evlr > size or n_evlrs * 60 > size - start_evlr):
+            raise InputError(f"{path}: the header counts {n_evlrs} extended VLRs, more than fit "
+                             f"in the file; {fix}")
+    compressed = bool(point_format & 0xC0)  # LAZ sets bit 7 (or 6) of the point format id
+    if not compressed and record > 0 and count * record > size - offset:
+        raise InputError(f"{path}: the header promises {count} points but the file holds at most "
+                         f"{(size - offset) // record}; the file is truncated, copy or export it "
+                         "again")
+
+
 def _open_reader(path: Path) -> laspy.LasReader:
     if not path.is_file():
         raise InputError(f"{path}: point file not found; check the scanner's runs in the "
                          "project file")
+    _check_layout(path)
     try:
         return laspy.open(path)
-    except (laspy.LaspyException, OSError, ValueError, EOFError) as exc:
-        raise InputError(f"{path}: not a readable LAS/LAZ file ({exc})") from None
+    except _READ_ERRORS as exc:
+        why = f" ({_one_line(exc)})" if str(exc) else ""
+        raise InputError(f"{path}: not a readable LAS/LAZ file{why}; the header is corrupt, "
+                         "export the run again") from None
+
+
+def _one_line(exc: BaseException) -> str:
+    """A library's error text, shortened to one line of at most 120 characters."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= 120 else text[:117] + "..."
 
 
 def _crs_label(crs: CRS) -> str:
@@ -99,14 +148,27 @@ def resolve_crs(header: laspy.LasHeader, path: Path, crs: str | CRS | None) -> P
     """The CRS of a file: its own CRS record wins; the project's ``crs`` is the fallback.
 
     A record laspy/pyproj cannot interpret (e.g. user-defined GeoTIFF keys) counts as none. If the
-    file has a record and the project names a different CRS, that is an InputError naming both.
+    file has a record and the project names a different CRS, that is an InputError naming both; so
+    is a record that parses but cannot be converted to ECEF (e.g. a corrupt one naming another
+    celestial body). Engineering CRSs (scanner-frame files) are never converted and pass.
     """
+    unreadable = ""
     try:
         file_crs = header.parse_crs()
-    except Exception:  # noqa: BLE001 - any parse failure of a foreign record means "unusable"
-        file_crs = None
+    except Exception as exc:  # noqa: BLE001 - any parse failure of a foreign record: "unusable"
+        file_crs, unreadable = None, _one_line(exc)
+    if file_crs is not None and not file_crs.is_engineering:
+        try:
+            transformer(file_crs.to_wkt(), ECEF)
+        except ProjError:
+            raise InputError(f"{path}: the file's CRS record ({_crs_label(file_crs)!r}) cannot "
+                             "be converted to WGS84; fix the record or export the run "
+                             "again") from None
     project_crs = None if crs is None else parse_crs(crs, source=f"{path}: [frame] crs")
     if file_crs is None and project_crs is None:
+        if unreadable:
+            raise InputError(f"{path}: its CRS record cannot be read ({unreadable}); set [frame] "
+                             "crs in the project file")
         raise InputError(f"{path} has no CRS record; set [frame] crs in the project file")
     if file_crs is not None and project_crs is not None and not _same_crs(file_crs, project_crs):
         raise InputError(
@@ -168,8 +230,9 @@ def read_points(path: str | os.PathLike[str], *, crs: str | CRS | None = None,
     Raises
     ------
     InputError
-        Missing, unreadable or truncated file, no gps_time in the point format, no CRS at all,
-        conflicting CRSs, or adjusted times of another week than ``gps_week``.
+        Missing, unreadable, corrupt or truncated file, no points, no gps_time in the point
+        format or no times in it (all zero, NaN), no CRS at all, conflicting CRSs, a CRS that
+        cannot be converted to WGS84, or adjusted times of another week than ``gps_week``.
     GeoreferenceError
         Coordinates impossible for the CRS (e.g. ECEF metres in a file labelled EPSG:4326).
     """
@@ -183,24 +246,26 @@ def read_points(path: str | os.PathLike[str], *, crs: str | CRS | None = None,
             )
         point_crs = resolve_crs(header, path, crs)
         n = int(header.point_count)
-        X = np.empty((n, 3), np.int32)
-        gps_time = np.empty(n, np.float64)
-        point_source_id = np.empty(n, np.uint16)
+        if n == 0:
+            raise InputError(f"{path}: holds no points (its header counts 0); export the run "
+                             "again or remove it from the scanner's runs in the project file")
+        # Chunks are kept and joined, not written into arrays of the header's count: a corrupt
+        # count would allocate terabytes before the first point is read.
+        X, gps_time, point_source_id = [], [], []
         done = 0
         try:
             for chunk in reader.chunk_iterator(max(int(chunk_size), 1)):
                 arr = chunk.array
-                m = len(arr)
-                if m == 0:
+                if len(arr) == 0:
                     break
-                sl = slice(done, done + m)
-                X[sl, 0], X[sl, 1], X[sl, 2] = arr["X"], arr["Y"], arr["Z"]
-                gps_time[sl] = arr["gps_time"]
-                point_source_id[sl] = arr["point_source_id"]
-                done += m
-        except (laspy.LaspyException, OSError, ValueError, EOFError) as exc:
-            raise InputError(f"{path}: cannot read the points after point {done} ({exc}); "
-                             "the file is truncated or corrupt") from None
+                X.append(np.column_stack([arr["X"], arr["Y"], arr["Z"]]).astype(np.int32))
+                gps_time.append(np.asarray(arr["gps_time"], np.float64))
+                point_source_id.append(np.asarray(arr["point_source_id"], np.uint16))
+                done += len(arr)
+        except _READ_ERRORS as exc:
+            raise InputError(f"{path}: cannot read the points after point {done} "
+                             f"({_one_line(exc)}); the file is truncated or corrupt, copy or "
+                             "export it again") from None
         if done < n:
             raise InputError(f"{path}: the header promises {n} points but only {done} could be "
                              "read; the file is truncated, copy or export it again")
@@ -208,12 +273,26 @@ def read_points(path: str | os.PathLike[str], *, crs: str | CRS | None = None,
         offsets = np.asarray(header.offsets, np.float64)
         encoding_adjusted = bool(header.global_encoding.value & 1)
 
+    X, gps_time = np.concatenate(X), np.concatenate(gps_time)
+    point_source_id = np.concatenate(point_source_id)
+    _check_times(gps_time, path)
     xyz = X * scales + offsets
     point_crs.check(xyz[:, 0], xyz[:, 1], xyz[:, 2], source=str(path))
     if encoding_adjusted:
         gps_time, week = adjusted_to_week_seconds(gps_time, gps_week, source=str(path))
         return PointCloud(path, xyz, gps_time, point_source_id, point_crs, week, "adjusted")
     return PointCloud(path, xyz, gps_time, point_source_id, point_crs, gps_week, "week")
+
+
+def _check_times(gps_time: Array, path: Path) -> None:
+    """Refuse NaN or infinite times and files whose times were never filled in (all zero)."""
+    bad = ~np.isfinite(gps_time)
+    if bad.any():
+        raise InputError(f"{path}: point {int(np.argmax(bad))} has a non-finite gps_time; the file "
+                         "is corrupt, export the run again")
+    if not gps_time.any():
+        raise InputError(f"{path}: gps_time is 0 for every point, the export wrote no times; "
+                         "export the run again with GPS time")
 
 
 def split_by_point_source_id(cloud: PointCloud) -> list[tuple[int, PointCloud]]:
