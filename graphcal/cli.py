@@ -1,4 +1,8 @@
-"""The graphcal command line: parse, call the library, render. Errors become one red line, exit 1."""
+"""The graphcal command line: parse, call the library, render. Errors become one red line, exit 1.
+
+Every text that carries user data (messages, paths, names) is printed literally: rich would read
+"[frame]" in a message as markup and drop it, so such text goes through :func:`escape`.
+"""
 
 from __future__ import annotations
 
@@ -13,7 +17,9 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+from rich.text import Text
 
 from graphcal import __version__
 from graphcal.errors import ConfigError, GraphcalError, OutputError
@@ -48,11 +54,13 @@ class _Ui:
         self.console = Console(quiet=quiet, highlight=False)
 
     def say(self, text: str) -> None:
+        """Print rich markup; escape() every user text inside it."""
         self.console.print(text)
 
     def detail(self, text: str) -> None:
+        """Print a plain text, dimmed, with --verbose."""
         if self.verbose:
-            self.console.print(f"[dim]{text}[/dim]")
+            self.console.print(Text(text, style="dim"))
 
     @contextmanager
     def progress(self, title: str) -> Iterator:
@@ -61,25 +69,36 @@ class _Ui:
             return
         with Progress(SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(),
                       TimeElapsedColumn(), console=self.console, transient=not self.verbose) as p:
-            task = p.add_task(title, total=1.0)
+            task = p.add_task(escape(title), total=1.0)
 
             def update(msg: str, frac: float) -> None:
-                p.update(task, description=f"{title}: {msg}", completed=min(max(frac, 0.0), 1.0))
+                p.update(task, description=escape(f"{title}: {msg}"),
+                         completed=min(max(frac, 0.0), 1.0))
                 if self.verbose:
-                    p.console.print(f"[dim]{msg}[/dim]")
+                    p.console.print(Text(msg, style="dim"))
 
             yield update
             p.update(task, completed=1.0)
 
 
+def _print_error(exc: GraphcalError) -> None:
+    """The one red line of a user error: "error:" in red, then the message exactly as written."""
+    err_console.print(Text.assemble(("error:", "red"), " ", str(exc)), highlight=False,
+                      soft_wrap=True)
+
+
 def _interruptible(command):
-    """Ctrl-C: say that nothing half-written was left (every output goes through a temporary
-    file that is renamed when whole), exit 130. Typer alone would exit silently."""
+    """How a command ends early. A GraphcalError: its one red line, exit 1. Ctrl-C: say that
+    nothing half-written was left (every output goes through a temporary file that is renamed
+    when whole), exit 130. Typer alone would print a traceback or exit silently."""
 
     @functools.wraps(command)
     def run(*args, **kwargs):
         try:
             return command(*args, **kwargs)
+        except GraphcalError as exc:
+            _print_error(exc)
+            raise typer.Exit(1) from None
         except KeyboardInterrupt:
             err_console.print("[red]interrupted:[/red] no partial output was left behind")
             raise typer.Exit(130) from None
@@ -192,9 +211,10 @@ def _print_protocol(ui: _Ui, calib) -> None:
 
 
 def _print_written(ui: _Ui, out: Path, written: list[Path]) -> None:
-    ui.say(f"[green]written to {out}[/green]: " + ", ".join(p.name for p in written))
+    ui.say(f"[green]written to {escape(str(out))}[/green]: "
+           + escape(", ".join(p.name for p in written)))
     if any(p.suffix == ".rrd" for p in written):
-        ui.say(f"open the recording with: rerun {out / 'graphcal.rrd'}")
+        ui.say(escape(f"open the recording with: rerun {out / 'graphcal.rrd'}"))
 
 
 _QUIET = typer.Option(False, "--quiet", "-q", help="Print nothing but errors.")
@@ -276,10 +296,11 @@ def simulate_cmd(
         progress(f"simulating {config.name}", 0.1)
         result = simulate(cfg, out)
     ui.say(f"[green]simulated {sum(result.points_per_run):,} points in "
-           f"{len(result.runs)} runs[/green] -> {result.project}")
+           f"{len(result.runs)} runs[/green] -> {escape(str(result.project))}")
 
 
 @app.command("report")
+@_interruptible
 def report_cmd(
     result_dir: Path = typer.Argument(..., help="Folder with calibration.json (or the file)."),
 ) -> None:
@@ -308,18 +329,43 @@ def demo_cmd(
     with ui.progress("graphcal demo") as progress:
         progress(f"simulating {config.name}", 0.0)
         sim = simulate(load_simulation_config(config), data_dir)
-    ui.say(f"simulated {sum(sim.points_per_run):,} points in {len(sim.runs)} runs -> {data_dir}")
+    ui.say(escape(f"simulated {sum(sim.points_per_run):,} points in {len(sim.runs)} runs -> "
+                  f"{data_dir}"))
     calib, written = run_calibration(sim.project, out / "calibration", "joint", ui, force=True,
                                      rerun=rerun)
     _print_protocol(ui, calib)
     cmp = compare_to_truth(calib, sim.truth_json)
     for name, err in cmp.boresight_error_deg.items():
         ratio = cmp.sigma_ratio[name]
-        ui.say(f"[bold]error against truth[/bold] {name}: roll {err[0]:+.4f}, pitch {err[1]:+.4f}, "
-               f"yaw {err[2]:+.4f} deg ({ratio[0]:.1f}, {ratio[1]:.1f}, {ratio[2]:.1f} sigma)")
+        ui.say(f"[bold]error against truth[/bold] {escape(name)}: roll {err[0]:+.4f}, pitch "
+               f"{err[1]:+.4f}, yaw {err[2]:+.4f} deg ({ratio[0]:.1f}, {ratio[1]:.1f}, "
+               f"{ratio[2]:.1f} sigma)")
     ui.say(f"trajectory RMS position error: navigation {cmp.trajectory_rms_before_m * 100:.2f} cm"
            f" -> corrected {cmp.trajectory_rms_after_m * 100:.2f} cm")
     _print_written(ui, out / "calibration", written)
+
+
+@app.command("check")
+@_interruptible
+def check_cmd(
+    project: Path = typer.Argument(..., help="Project file (TOML, see README)."),
+    quiet: bool = _QUIET, verbose: bool = _VERBOSE,
+) -> None:
+    """Read the project and every file it names, and set up the adjustment, without solving."""
+    from graphcal.config import load_project
+    from graphcal.pipeline import build_problem, load_drive
+
+    ui = _Ui(quiet, verbose)
+    loaded = load_project(project)
+    with ui.progress("graphcal check") as progress:
+        drive = load_drive(loaded, progress)
+        build_problem(drive, loaded.config.solver.mode)  # node priors: the accuracy file's span
+    t = drive.trajectory.time
+    accuracy = "" if drive.accuracy is None else f", accuracy of {len(drive.accuracy.time)} epochs"
+    ui.console.print(Text(
+        f"{project}: ok: trajectory of {len(t)} epochs ({t[0]:.3f} .. {t[-1]:.3f} s){accuracy}, "
+        f"{len(drive.runs)} runs of {len(loaded.config.scanner)} scanner(s) with "
+        f"{sum(len(r.t) for r in drive.runs):,} points"), soft_wrap=True)
 
 
 @app.command("config")
@@ -333,8 +379,8 @@ def config_cmd() -> None:
     table.add_column("key", style="cyan", no_wrap=True)
     table.add_column("default")
     table.add_column("description")
-    for key, default, description in describe_defaults():
-        table.add_row(key, default, description)
+    for key, default, description in describe_defaults():  # "[[scanner]].name": literal text
+        table.add_row(Text(key), Text(default), Text(description))
     Console(width=160).print(table)
 
 
@@ -342,8 +388,8 @@ def main() -> None:
     """Entry point: library errors are one red line and exit code 1, never a traceback."""
     try:
         app()
-    except GraphcalError as exc:
-        err_console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True, markup=True)
+    except GraphcalError as exc:  # raised outside a command (the commands print their own)
+        _print_error(exc)
         sys.exit(1)
 
 

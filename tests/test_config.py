@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -99,3 +101,14 @@ def test_a_binary_file_is_not_a_project(tmp_path: Path) -> None:
 def test_an_override_of_a_section_that_is_no_table_is_a_config_error(tmp_path: Path) -> None:
     message = problem(tmp_path, "solver = 3\n" + VALID, {"solver": {"mode": "joint"}})
     assert "solver: must be a table (got 3)" in message
+
+
+def test_section_names_reach_the_terminal_literally(tmp_path: Path) -> None:
+    """Through the real entry point: rich must not read "[frame]" in a message as markup."""
+    path = tmp_path / "project.toml"
+    path.write_text(VALID + '\n[frme]\ncrs = "EPSG:32633"\n')
+    out = subprocess.run([sys.executable, "-m", "graphcal.cli", "check", str(path)],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1
+    assert out.stderr.splitlines() == [
+        f"error: {path}: [frme]: unknown section; did you mean [frame]?"], out.stderr

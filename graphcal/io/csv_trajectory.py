@@ -160,15 +160,16 @@ def read_csv_trajectory(path: str | os.PathLike[str], cfg: CsvTrajectoryConfig,
     if not path.is_file():
         raise InputError(f"{path}: trajectory file not found; check [trajectory] path")
     if cfg.position == "local":
-        raise ConfigError("trajectory.csv.position: 'local' positions are not supported (a CSV "
-                          "has no origin to anchor them); export geodetic or ECEF positions")
+        raise ConfigError(f"{path}: [trajectory.csv] position = 'local' is not supported (a CSV "
+                          "has no origin to anchor it); export geodetic or ECEF positions")
     quaternion = cfg.attitude.startswith("quaternion")
     if len(cfg.attitude_columns) != (4 if quaternion else 3):
-        raise ConfigError(f"trajectory.csv.attitude_columns: attitude {cfg.attitude!r} needs "
-                          f"{4 if quaternion else 3} columns, got {len(cfg.attitude_columns)}")
+        raise ConfigError(f"{path}: [trajectory.csv] attitude = {cfg.attitude!r} needs "
+                          f"{4 if quaternion else 3} attitude_columns, got "
+                          f"{len(cfg.attitude_columns)}; fix attitude_columns")
     if cfg.wander_column is not None and cfg.attitude != "rph_ned":
-        raise ConfigError("trajectory.csv.wander_column: a wander angle only applies to "
-                          "attitude = 'rph_ned' (platform heading); remove it")
+        raise ConfigError(f"{path}: [trajectory.csv] wander_column only applies to attitude = "
+                          "'rph_ned' (platform heading); remove it")
 
     names = [cfg.time_column, *cfg.position_columns, *cfg.attitude_columns]
     if cfg.wander_column is not None:
@@ -223,4 +224,5 @@ def read_trajectory(path: str | os.PathLike[str], traj_cfg: TrajectoryConfig) ->
         return read_sbet(path, gps_week=traj_cfg.gps_week)
     if traj_cfg.format == "csv":
         return read_csv_trajectory(path, traj_cfg.csv, gps_week=traj_cfg.gps_week)
-    raise ConfigError(f"trajectory.format: unknown format {traj_cfg.format!r}; use 'sbet' or 'csv'")
+    raise ConfigError(f"{path}: [trajectory] format = {traj_cfg.format!r} is unknown; use 'sbet' "
+                      "or 'csv'")
