@@ -82,8 +82,10 @@ class _Ui:
 
 
 def _print_error(exc: GraphcalError) -> None:
-    """The one red line of a user error: "error:" in red, then the message exactly as written."""
-    err_console.print(Text.assemble(("error:", "red"), " ", str(exc)), highlight=False,
+    """The one red line of a user error: "error:" in red, then the message exactly as written
+    (control characters, e.g. of a file name, shown as escapes: the line stays one line)."""
+    message = "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(exc))
+    err_console.print(Text.assemble(("error:", "red"), " ", message), highlight=False,
                       soft_wrap=True)
 
 

@@ -31,6 +31,8 @@ DEFAULT_GAP_FACTOR = 5.0
 MAX_SPEED_MPS = 1000.0  # faster than any aircraft that carries a scanner
 HEIGHT_RANGE_M = (-2000.0, 100_000.0)  # ellipsoidal
 EARTH_RADIUS_M = 6_371_000.0
+# Largest RMS an smrmsg record can plausibly hold (position m, velocity m/s, attitude rad).
+MAX_RMS = {"position_rms": 1e5, "velocity_rms": 1e4, "attitude_rms": 2 * np.pi}
 
 
 @dataclass
@@ -206,12 +208,18 @@ class TrajectoryAccuracy:
     def validate(self) -> None:
         """Refuse too few, non-increasing or non-finite epochs and negative or non-finite RMS."""
         validate_epochs(self.time, self.source)
-        for name in ("position_rms", "velocity_rms", "attitude_rms"):
+        for name, largest in MAX_RMS.items():
             values = getattr(self, name)
             bad = ~np.isfinite(values).all(axis=1) | (values < 0).any(axis=1)
             if bad.any():
                 raise InputError(f"{self.source}: record {int(np.argmax(bad))} has a negative or "
                                  f"non-finite {name.replace('_', ' ')}")
+            bad = (values > largest).any(axis=1)
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise InputError(f"{self.source}: record {i} has a {name.replace('_', ' ')} of "
+                                 f"{values[i].max():.6g} (SI units), more than any navigation "
+                                 "solution; the accuracy file is corrupt, export it again")
 
 
 @dataclass

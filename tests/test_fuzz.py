@@ -284,3 +284,27 @@ def test_an_error_naming_a_section_prints_it(tiny: Path, tmp_path: Path) -> None
     result = CliRunner().invoke(app, ["check", str(folder / "project.toml")])
     assert result.exit_code == 1
     assert "give all of [frame] origin_lat_deg" in result.stderr, result.stderr
+
+
+@pytest.mark.parametrize("case", ["empty run", "run outside the trajectory", "other smrmsg"])
+def test_check_names_the_file_of_a_bad_drive(tiny: Path, tmp_path: Path, case: str) -> None:
+    """Issue 12: an empty LAS ended in a traceback of the node set-up; its siblings too."""
+    folder = tmp_path / "drive"
+    shutil.copytree(tiny, folder)
+    utm = "EPSG:32633"
+    if case == "empty run":
+        name = "run_2.laz"
+        write_points(folder / name, np.zeros((0, 3)), np.zeros(0), utm)
+    elif case == "run outside the trajectory":
+        name = "run_1.las"
+        cloud = read_points(tiny / name)
+        write_points(folder / name, cloud.xyz, cloud.gps_time + 3600.0, utm)
+    else:  # the accuracy of a drive a minute later
+        name = "smrmsg.out"
+        acc = read_smrmsg(tiny / name)
+        acc.time = acc.time + 60.0
+        write_smrmsg(folder / name, acc)
+    result = CliRunner().invoke(app, ["check", str(folder / "project.toml"), "--quiet"])
+    assert result.exit_code == 1, result.stdout
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {folder / name}: "), result.stderr

@@ -265,3 +265,81 @@ def test_point_crs_of_the_cloud_converts(tmp_path: Path, drive: dict) -> None:
         "EPSG:32633", source="test")))
     cloud = read_points(tmp_path / "a.las", chunk_size=777)  # many chunks
     np.testing.assert_allclose(cloud.xyz, drive["xyz"], atol=0.0005 + 1e-9)
+
+
+# ------------------------------------------------------------------ empty and corrupt files
+
+
+def _small_las(path: Path, drive: dict, n: int = 50) -> Path:
+    write_points(path, drive["xyz"][:n], drive["gps_time"][:n], drive["crs"])
+    return path
+
+
+def _patched(path: Path, offset: int, value: bytes) -> Path:
+    data = bytearray(path.read_bytes())
+    data[offset:offset + len(value)] = value
+    path.write_bytes(bytes(data))
+    return path
+
+
+@pytest.mark.parametrize("suffix", [".las", ".laz"])
+def test_a_file_without_points_is_one_line_naming_it(tmp_path: Path, suffix: str) -> None:
+    path = tmp_path / f"empty{suffix}"
+    write_points(path, np.zeros((0, 3)), np.zeros(0), "EPSG:32633")
+    with pytest.raises(InputError, match=rf"empty\{suffix}: holds no points") as info:
+        read_points(path)
+    assert "\n" not in str(info.value)
+
+
+def test_times_never_filled_in_are_refused(tmp_path: Path, drive: dict) -> None:
+    path = tmp_path / "zero.las"
+    write_points(path, drive["xyz"][:50], np.zeros(50), drive["crs"])
+    with pytest.raises(InputError, match=r"zero\.las: gps_time is 0 for every point"):
+        read_points(path)
+
+
+def test_a_nan_time_names_the_point(tmp_path: Path, drive: dict) -> None:
+    las = laspy.read(_small_las(tmp_path / "ok.las", drive))
+    las.gps_time[7] = np.nan
+    las.write(tmp_path / "nan.las")
+    with pytest.raises(InputError, match=r"nan\.las: point 7 has a non-finite gps_time"):
+        read_points(tmp_path / "nan.las")
+
+
+def test_a_vlr_count_beyond_the_file_is_refused_before_laspy_loops(tmp_path: Path,
+                                                                   drive: dict) -> None:
+    path = _patched(_small_las(tmp_path / "vlrs.las", drive), 100, (2**31).to_bytes(4, "little"))
+    with pytest.raises(InputError, match=r"vlrs\.las: the header counts 2147483648 VLRs"):
+        read_points(path)
+
+
+def test_an_evlr_count_beyond_the_file_is_refused(tmp_path: Path, drive: dict) -> None:
+    path = _patched(_small_las(tmp_path / "evlrs.las", drive), 243, (10**6).to_bytes(4, "little"))
+    with pytest.raises(InputError, match=r"evlrs\.las: .*extended VLRs"):
+        read_points(path)
+
+
+def test_a_point_count_beyond_the_file_is_truncation_not_terabytes(tmp_path: Path,
+                                                                   drive: dict) -> None:
+    path = _patched(_small_las(tmp_path / "count.las", drive), 247, (2**40).to_bytes(8, "little"))
+    with pytest.raises(InputError, match=r"count\.las: the header promises 1099511627776 points "
+                                         r"but the file holds at most 50; the file is truncated"):
+        read_points(path)
+
+
+def test_a_truncated_laz_is_one_line_naming_it(tmp_path: Path, drive: dict) -> None:
+    path = tmp_path / "cut.laz"
+    write_points(path, drive["xyz"], drive["gps_time"], drive["crs"])
+    path.write_bytes(path.read_bytes()[:-2000])
+    with pytest.raises(InputError, match=r"cut\.laz: .*truncated") as info:
+        read_points(path)
+    assert "\n" not in str(info.value)
+
+
+def test_a_crs_of_another_planet_is_refused(tmp_path: Path, drive: dict) -> None:
+    path = tmp_path / "mars.las"
+    write_points(path, drive["xyz"][:50] * 0 + [10.0, 20.0, 0.0], drive["gps_time"][:50],
+                 "IAU_2015:49900")  # Mars (2015) geographic
+    with pytest.raises(InputError, match=r"mars\.las: the file's CRS record .* cannot be "
+                                         r"converted to WGS84"):
+        read_points(path)

@@ -220,3 +220,71 @@ def test_csv_local_positions_are_refused(tmp_path: Path) -> None:
     path = _write_csv(tmp_path / "t.csv", "time,lat,lon,height,roll,pitch,heading", GOOD_ROWS)
     with pytest.raises(ConfigError, match="local"):
         read_csv_trajectory(path, CsvTrajectoryConfig(position="local"))
+
+
+# ------------------------------------------------------------- implausible and short files
+
+
+def test_an_sbet_of_one_record_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "one.out"
+    _sbet_records()[:1].tofile(path)
+    with pytest.raises(InputError, match=r"one\.out: holds 1 record\(s\); a trajectory needs"):
+        read_sbet(path)
+
+
+@pytest.mark.parametrize(("column", "value", "what"), [
+    (3, 1e30, "ellipsoidal height"),  # a flipped exponent bit
+    (7, 40.0, "roll of 40 rad"),
+    (1, 0.66, "m from the one before"),  # a jump of ~7 km in 5 ms
+])
+def test_an_implausible_sbet_record_is_named(tmp_path: Path, column: int, value: float,
+                                             what: str) -> None:
+    rec = _sbet_records()
+    rec[42, column] = value
+    path = tmp_path / "odd.out"
+    rec.tofile(path)
+    with pytest.raises(InputError, match=rf"odd\.out: record 42 .*{what}"):
+        read_sbet(path)
+
+
+def test_an_smrmsg_that_does_not_cover_the_runs_is_named(tmp_path: Path) -> None:
+    t = 400825.0 + np.arange(10.0)
+    acc = TrajectoryAccuracy(t, np.full((10, 3), 0.02), np.full((10, 3), 0.005),
+                             np.full((10, 3), 1e-4), source=str(tmp_path / "smrmsg.out"))
+    pos, _ = acc.at(np.array([t[0] - 0.5, t[-1] + 0.5]))  # held just beyond its ends
+    np.testing.assert_array_equal(pos, 0.02)
+    with pytest.raises(InputError, match=r"smrmsg\.out: the accuracy file covers .* but the "
+                                         r"runs need .*; use the smrmsg of this trajectory"):
+        acc.at(np.array([t[0], t[-1] + 60.0]))
+
+
+def test_csv_with_a_byte_order_mark_and_quotes_reads(tmp_path: Path) -> None:
+    rows = [f'"{r.split(",", 1)[0]}",{r.split(",", 1)[1]}' for r in GOOD_ROWS]
+    path = _write_csv(tmp_path / "t.csv", "\ufefftime,lat,lon,height,roll,pitch,heading", rows)
+    traj = read_csv_trajectory(path, CsvTrajectoryConfig())
+    np.testing.assert_allclose(traj.time, 100 + 0.01 * np.arange(5))
+
+
+def test_csv_with_another_delimiter_says_which(tmp_path: Path) -> None:
+    path = _write_csv(tmp_path / "semi.csv", "time;lat;lon;height;roll;pitch;heading",
+                      [r.replace(",", ";") for r in GOOD_ROWS])
+    with pytest.raises(InputError, match=r"semi\.csv: .*set \[trajectory.csv\] delimiter = ';'"):
+        read_csv_trajectory(path, CsvTrajectoryConfig())
+
+
+def test_csv_numbers_numpy_cannot_read_are_named(tmp_path: Path) -> None:
+    rows = list(GOOD_ROWS)
+    rows[1] = rows[1].replace("100.01", "100_01", 1)
+    path = _write_csv(tmp_path / "u.csv", "time,lat,lon,height,roll,pitch,heading", rows)
+    with pytest.raises(InputError, match=r"u\.csv: line 3, column 'time': '100_01' is not a"):
+        read_csv_trajectory(path, CsvTrajectoryConfig())
+
+
+def test_an_implausible_smrmsg_rms_is_named(tmp_path: Path) -> None:
+    t = 400825.0 + np.arange(10.0)
+    acc = TrajectoryAccuracy(t, np.full((10, 3), 0.02), np.full((10, 3), 0.005),
+                             np.full((10, 3), 1e-4))
+    acc.position_rms[4, 1] = 1e300  # a flipped exponent bit: squared, it overflows the priors
+    write_smrmsg(tmp_path / "odd.out", acc)
+    with pytest.raises(InputError, match=r"odd\.out: record 4 has a position rms of 1e\+300"):
+        read_smrmsg(tmp_path / "odd.out")
