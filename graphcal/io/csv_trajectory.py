@@ -85,6 +85,8 @@ def _locate_bad_value(path: Path, delimiter: str, usecols: list[int], names: lis
                         return f"line {line_no}, column {name!r}: {row[col][:40]!r} is not a number"
         except csv.Error as exc:
             return f"line {reader.line_num} is not CSV ({exc})"
+        except UnicodeDecodeError:
+            return f"the text after line {reader.line_num} is not UTF-8"
     return "a value could not be read as a number"
 
 

@@ -273,6 +273,7 @@ def read_points(path: str | os.PathLike[str], *, crs: str | CRS | None = None,
         offsets = np.asarray(header.offsets, np.float64)
         encoding_adjusted = bool(header.global_encoding.value & 1)
 
+    _check_scales(scales, offsets, path)
     X, gps_time = np.concatenate(X), np.concatenate(gps_time)
     point_source_id = np.concatenate(point_source_id)
     _check_times(gps_time, path)
@@ -282,6 +283,18 @@ def read_points(path: str | os.PathLike[str], *, crs: str | CRS | None = None,
         gps_time, week = adjusted_to_week_seconds(gps_time, gps_week, source=str(path))
         return PointCloud(path, xyz, gps_time, point_source_id, point_crs, week, "adjusted")
     return PointCloud(path, xyz, gps_time, point_source_id, point_crs, gps_week, "week")
+
+
+def _check_scales(scales: Array, offsets: Array, path: Path) -> None:
+    """Refuse coordinate scales and offsets no exporter writes (zero, NaN, astronomically large):
+    with them every int32 coordinate would become the same, NaN or infinite."""
+    ok = (np.all(np.isfinite(scales)) and np.all(np.isfinite(offsets))
+          and np.all(np.abs(scales) > 0) and np.all(np.abs(scales) <= 1e4)
+          and np.all(np.abs(offsets) <= 1e10))
+    if not ok:
+        raise InputError(f"{path}: the header's coordinate scales {scales.tolist()} and offsets "
+                         f"{offsets.tolist()} are impossible; the header is corrupt, export the "
+                         "run again")
 
 
 def _check_times(gps_time: Array, path: Path) -> None:
