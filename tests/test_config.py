@@ -108,7 +108,7 @@ def test_section_names_reach_the_terminal_literally(tmp_path: Path) -> None:
     path = tmp_path / "project.toml"
     path.write_text(VALID + '\n[frme]\ncrs = "EPSG:32633"\n')
     out = subprocess.run([sys.executable, "-m", "graphcal.cli", "check", str(path)],
-                         capture_output=True, text=True, timeout=300)
+                         capture_output=True, text=True, timeout=300, check=False)
     assert out.returncode == 1
     assert out.stderr.splitlines() == [
         f"error: {path}: [frme]: unknown section; did you mean [frame]?"], out.stderr

@@ -31,8 +31,8 @@ from graphcal.io.las import read_points, write_points
 from graphcal.io.sbet import read_sbet, read_smrmsg, write_sbet, write_smrmsg
 from graphcal.trajectory import Trajectory, TrajectoryAccuracy
 
-# GRAPHCAL_FUZZ_EXAMPLES=5000 for a long hunt; 60 keeps the file well under a minute.
-FUZZ = settings(max_examples=int(os.environ.get("GRAPHCAL_FUZZ_EXAMPLES", "60")), deadline=None,
+# GRAPHCAL_FUZZ_EXAMPLES=5000 for a long hunt; 150 keeps the file well under a minute.
+FUZZ = settings(max_examples=int(os.environ.get("GRAPHCAL_FUZZ_EXAMPLES", "150")), deadline=None,
                 database=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
@@ -183,9 +183,9 @@ def test_damaged_las_and_laz_are_one_line_or_valid_points(tiny: Path, data, name
 TRICKY_VALUES = [
     "0", "-1", "1e400", "nan", "-inf", "99999999999999999999999", "true", '""', '"x"',
     '"\\u0000"', "[]", "[1, 2]", "[[1, 0, 0], [0, 1, 0]]", '[[1, 0, 0], [0, 1, 0], [0, 0, "a"]]',
-    "[[1, 0, 0], [0, 1]]", "{}", "{ a = 1 }", '"EPSG:4978"', '"EPSG:99999"', '"."', '"sbet.out"',
-    '"run_1.las"', '"smrmsg.out"', '"trajectory.csv"', '"csv"', '"strip"', "1979-05-27",
-    '["run_1.las", "run_1.las"]', '["missing.las"]',
+    "[[1, 0, 0], [0, 1]]", "{}", "{ a = 1 }", '"EPSG:4978"', '"EPSG:99999"', '"IAU_2015:49900"',
+    '"."', '"sbet.out"', '"run_1.las"', '"smrmsg.out"', '"trajectory.csv"', '"csv"', '"strip"',
+    "1979-05-27", '["run_1.las", "run_1.las"]', '["missing.las"]',
 ]
 
 

@@ -11,7 +11,7 @@ import laspy.vlrs.vlrlist
 import numpy as np
 import pytest
 
-from graphcal.errors import GeoreferenceError, InputError, OutputError
+from graphcal.errors import ConfigError, GeoreferenceError, InputError, OutputError
 from graphcal.geodesy import PointCrs, parse_crs
 from graphcal.io.las import (
     SECONDS_PER_WEEK,
@@ -343,3 +343,13 @@ def test_a_crs_of_another_planet_is_refused(tmp_path: Path, drive: dict) -> None
     with pytest.raises(InputError, match=r"mars\.las: the file's CRS record .* cannot be "
                                          r"converted to WGS84"):
         read_points(path)
+
+
+def test_a_project_crs_of_another_planet_is_refused(tmp_path: Path, drive: dict) -> None:
+    header = laspy.LasHeader(point_format=3, version="1.2")  # no CRS record
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = np.array([10.0]), np.array([20.0]), np.array([0.0])
+    las.gps_time = np.array([1000.0])
+    las.write(tmp_path / "bare.las")
+    with pytest.raises(ConfigError, match=r"bare\.las: \[frame\] crs .* cannot be converted"):
+        read_points(tmp_path / "bare.las", crs="IAU_2015:49900")

@@ -27,7 +27,7 @@ from numpy.typing import ArrayLike, NDArray
 from pyproj import CRS
 from pyproj.exceptions import ProjError
 
-from graphcal.errors import InputError, OutputError
+from graphcal.errors import ConfigError, InputError, OutputError
 from graphcal.geodesy import ECEF, PointCrs, parse_crs, transformer
 from graphcal.io.atomic import atomic_path
 
@@ -144,6 +144,18 @@ def _same_crs(a: CRS, b: CRS) -> bool:
     return epsg_a is not None and epsg_a == epsg_b
 
 
+def _converts_to_ecef(crs: CRS) -> bool:
+    """Whether pyproj can convert ``crs`` to ECEF; engineering CRSs (scanner frames) pass, as
+    they are never converted."""
+    if crs.is_engineering:
+        return True
+    try:
+        transformer(crs.to_wkt(), ECEF)
+    except ProjError:
+        return False
+    return True
+
+
 def resolve_crs(header: laspy.LasHeader, path: Path, crs: str | CRS | None) -> PointCrs:
     """The CRS of a file: its own CRS record wins; the project's ``crs`` is the fallback.
 
@@ -157,14 +169,13 @@ def resolve_crs(header: laspy.LasHeader, path: Path, crs: str | CRS | None) -> P
         file_crs = header.parse_crs()
     except Exception as exc:  # noqa: BLE001 - any parse failure of a foreign record: "unusable"
         file_crs, unreadable = None, _one_line(exc)
-    if file_crs is not None and not file_crs.is_engineering:
-        try:
-            transformer(file_crs.to_wkt(), ECEF)
-        except ProjError:
-            raise InputError(f"{path}: the file's CRS record ({_crs_label(file_crs)!r}) cannot "
-                             "be converted to WGS84; fix the record or export the run "
-                             "again") from None
+    if file_crs is not None and not _converts_to_ecef(file_crs):
+        raise InputError(f"{path}: the file's CRS record ({_crs_label(file_crs)!r}) cannot be "
+                         "converted to WGS84; fix the record or export the run again")
     project_crs = None if crs is None else parse_crs(crs, source=f"{path}: [frame] crs")
+    if file_crs is None and project_crs is not None and not _converts_to_ecef(project_crs):
+        raise ConfigError(f"{path}: [frame] crs {_crs_label(project_crs)!r} cannot be converted "
+                          "to WGS84; give an Earth CRS such as 'EPSG:32633'")
     if file_crs is None and project_crs is None:
         if unreadable:
             raise InputError(f"{path}: its CRS record cannot be read ({unreadable}); set [frame] "
