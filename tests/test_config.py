@@ -112,3 +112,14 @@ def test_section_names_reach_the_terminal_literally(tmp_path: Path) -> None:
     assert out.returncode == 1
     assert out.stderr.splitlines() == [
         f"error: {path}: [frme]: unknown section; did you mean [frame]?"], out.stderr
+
+
+def test_graphcal_config_prints_section_names_literally() -> None:
+    from typer.testing import CliRunner
+
+    from graphcal.cli import app
+
+    result = CliRunner().invoke(app, ["config"])
+    assert result.exit_code == 0
+    assert "[[scanner]].lever_arm_m" in result.stdout
+    assert "without it the [solver] default" in result.stdout
