@@ -12,7 +12,7 @@
 
 Every function raises a :class:`graphcal.errors.GraphcalError` (one line naming the file and the
 fix) for bad input; nothing here prints, and nothing is written but by :func:`write_outputs` and
-:func:`simulate`.
+:func:`simulate_drive`.
 """
 
 from __future__ import annotations
@@ -142,7 +142,7 @@ def write_outputs(calib: Calibration, out_dir: PathLike, *, export_points: bool 
     return written
 
 
-def simulate(config: PathLike, out_dir: PathLike) -> SimulationOutput:
+def simulate_drive(config: PathLike, out_dir: PathLike) -> SimulationOutput:
     """Simulate a drive with known truth from a simulator config (configs/*.toml) into out_dir:
     SBET, smrmsg, one LAS/LAZ per run, project.toml, truth.json and truth.npz."""
     from graphcal.simulate.config import load_simulation_config

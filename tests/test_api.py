@@ -1,4 +1,4 @@
-"""The Python API (graphcal.load_project / calibrate / adjust / write_outputs / simulate), tested
+"""The Python API (graphcal.load_project / calibrate / adjust / write_outputs / simulate_drive), tested
 like the CLI: a known boresight recovered, the files of the conventions written, bad input a
 one-line GraphcalError, inputs untouched."""
 
@@ -37,7 +37,7 @@ def digests(folder: Path) -> dict[str, str]:
 def sim(tmp_path_factory):
     root = tmp_path_factory.mktemp("api")
     (root / "small.toml").write_text(SMALL_SIM)
-    return graphcal.simulate(root / "small.toml", root / "data")
+    return graphcal.simulate_drive(root / "small.toml", root / "data")
 
 
 @pytest.fixture(scope="module")
@@ -103,3 +103,9 @@ def test_a_spinning_lidar_project_is_refused_in_one_line(tmp_path):
     with pytest.raises(graphcal.GraphcalError, match="spinning") as info:
         graphcal.calibrate(tmp_path / "p.toml")
     assert "\n" not in str(info.value) and "p.toml" in str(info.value)
+
+
+def test_the_api_survives_importing_the_simulator_package():
+    import graphcal.simulate.config  # noqa: F401  (rebinds graphcal.simulate to the package)
+
+    assert callable(graphcal.simulate_drive) and callable(graphcal.calibrate)
