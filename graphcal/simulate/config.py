@@ -6,7 +6,9 @@ values are a :class:`~graphcal.errors.ConfigError` that names the key.
 Street frame (used throughout graphcal.simulate): u along the street towards ``street_azimuth_deg``
 (clockwise from true north), v to the left of +u, z up; its origin is the site origin at the
 centre of the street. "forward" runs drive towards +u, "reverse" runs towards -u; the "left" side
-of the street is +v (the left of a forward run).
+of the street is +v (the left of a forward run). In a ``[city]`` the same frame is the grid's:
+u along the grid's first street direction, its origin at the grid's centre; intersection
+[i, j] lies at u = (i - blocks[0] / 2) block_size_m[0], v = (j - blocks[1] / 2) block_size_m[1].
 """
 
 from __future__ import annotations
@@ -196,6 +198,88 @@ def _default_runs() -> list[RunConfig]:
              ("forward", 120), ("reverse", 300))]
 
 
+class CanyonConfig(_Section):
+    """One street of the city built up with tall buildings close to the road: GNSS degrades there."""
+
+    street: str = Field("u1", pattern=r"^[uv][0-9]+$", description="The canyon street: u<j> runs along u through the j-th row of intersections (u0 at the -v edge), v<i> along v through the i-th column (v0 at the -u edge)")
+    eave_height_m: Range = Field([16.0, 26.0], description="Wall height of its buildings, [min, max] m")
+    setback_m: Range = Field([7.5, 9.5], description="Distance street axis -> facade on the canyon street, [min, max] m")
+    building_gap_m: Range = Field([0.0, 1.5], description="Gap between its buildings (a closed row), [min, max] m")
+    turned_fraction: float = Field(0.0, ge=0, le=1, description="Fraction of its buildings turned in plan")
+    position_sigma_m: list[float] = Field([0.25, 0.25, 0.35], min_length=3, max_length=3, description="North/east/down navigation sigma while driving along the canyon, m")
+    attitude_sigma_deg: list[float] = Field([0.01, 0.01, 0.03], min_length=3, max_length=3, description="Roll/pitch/heading navigation sigma while driving along the canyon, deg")
+    ramp_s: float = Field(3.0, ge=0, description="Time over which the sigma ramps up after entering and down before leaving, s")
+
+    def world(self, base: WorldConfig) -> WorldConfig:
+        """The street settings of the canyon: ``base`` with this section's building keys."""
+        keys = ("eave_height_m", "setback_m", "building_gap_m", "turned_fraction")
+        return WorldConfig.model_validate({**base.model_dump(), **{k: getattr(self, k) for k in keys}})
+
+
+class CityRunConfig(_Section):
+    nodes: list[list[int]] = Field(..., min_length=2, description="Intersections [i, j] the run drives through in order (i along u, j along v, from 0 at the -u / -v edge); consecutive ones on one street; first = last: a loop")
+    frame_angle_deg: float = Field(..., ge=0, lt=360, description="Frame angle of the 2D line scan: 90 looks left, 270 right, 60 left-forward")
+
+    @model_validator(mode="after")
+    def _nodes(self) -> CityRunConfig:
+        for node in self.nodes:
+            if len(node) != 2:
+                raise ValueError(f"node {node} must be [i, j]")
+        for a, b in zip(self.nodes[:-1], self.nodes[1:]):
+            if (a[0] != b[0]) == (a[1] != b[1]):
+                raise ValueError(f"nodes {a} -> {b} are not on one street (change i or j, not both)")
+        for a, b, c in zip(self.nodes[:-2], self.nodes[1:-1], self.nodes[2:]):
+            if (b[0] - a[0]) * (c[0] - b[0]) + (b[1] - a[1]) * (c[1] - b[1]) < 0:
+                raise ValueError(f"the run turns back at node {b}; drive around a block instead")
+        return self
+
+
+def _default_city_runs() -> list[CityRunConfig]:
+    loop = [[1, 0], [2, 0], [2, 1], [1, 1], [1, 0]]
+    return [CityRunConfig(nodes=[[0, 1], [3, 1]], frame_angle_deg=90.0),
+            CityRunConfig(nodes=loop, frame_angle_deg=90.0),
+            CityRunConfig(nodes=loop[::-1], frame_angle_deg=270.0),
+            CityRunConfig(nodes=[[1, 2], [1, 0]], frame_angle_deg=60.0),
+            CityRunConfig(nodes=[[3, 1], [0, 1]], frame_angle_deg=240.0)]
+
+
+class CityConfig(_Section):
+    """A street grid: blocks with building rows along both sides of every street (see city.py)."""
+
+    blocks: list[int] = Field([3, 2], min_length=2, max_length=2, description="Blocks along u and along v; the streets run between them and around the grid")
+    block_size_m: list[float] = Field([110.0, 100.0], min_length=2, max_length=2, description="Distance between street axes along u and along v, m")
+    corner_clearance_m: float = Field(12.0, gt=0, description="No building or clutter of a street nearer to a crossing street's axis than this, m")
+    turn_radius_m: float = Field(9.0, gt=2, description="Radius of the turns at intersections, measured on the street axis (right turns are a lane tighter, left turns a lane wider), m")
+    lateral_acceleration_mps2: float = Field(2.0, gt=0, le=6, description="Largest lateral acceleration in turns (sets the turn speed), m/s^2")
+    acceleration_mps2: float = Field(1.0, gt=0, le=5, description="Largest acceleration and deceleration along the path, m/s^2")
+    body_lean_deg_per_mps2: float = Field(0.4, ge=0, le=3, description="Body roll per m/s^2 of lateral acceleration (outwards) and pitch per m/s^2 along the path (nose down when braking), deg")
+    canyon: CanyonConfig | None = Field(None, description="A street canyon (tall buildings, weak GNSS while driving along it): give a [city.canyon] section")
+    runs: list[CityRunConfig] = Field(default_factory=_default_city_runs, min_length=1, description="Runs in driving order; a run that does not start where the previous one ended is reached by the shortest transit (not scanned)")
+
+    @model_validator(mode="after")
+    def _grid(self) -> CityConfig:
+        n_u, n_v = self.blocks
+        if n_u < 1 or n_v < 1:
+            raise ValueError("blocks must be at least [1, 1]")
+        if min(self.block_size_m) < 2 * self.corner_clearance_m + 20.0:
+            raise ValueError("block_size_m must leave at least 20 m of built-up street between "
+                             "the corner clearances (2 corner_clearance_m + 20)")
+        if self.turn_radius_m > self.corner_clearance_m - 1.0:
+            raise ValueError("turn_radius_m must be at least 1 m below corner_clearance_m (the "
+                             "turn must not reach the parked cars)")
+        for k, run in enumerate(self.runs, start=1):
+            for i, j in run.nodes:
+                if not (0 <= i <= n_u and 0 <= j <= n_v):
+                    raise ValueError(f"runs[{k}]: node [{i}, {j}] is outside the grid "
+                                     f"(i in 0..{n_u}, j in 0..{n_v})")
+        if self.canyon is not None:
+            axis, index = self.canyon.street[0], int(self.canyon.street[1:])
+            if index > (n_v if axis == "u" else n_u):
+                raise ValueError(f"canyon.street {self.canyon.street} is not a street of the grid "
+                                 f"(u0..u{n_v}, v0..v{n_u})")
+        return self
+
+
 class OutputSimConfig(_Section):
     laz: bool = Field(False, description="Write LAZ instead of LAS")
     scanner_frame: bool = Field(False, description="Also write each run in the scanner frame (run_<k>_socs.las)")
@@ -215,16 +299,42 @@ class SimulationConfig(_Section):
     runs: list[RunConfig] = Field(default_factory=_default_runs, min_length=1, description="Runs in driving order")
     output: OutputSimConfig = Field(default_factory=OutputSimConfig, description="Output files")
     lidar: SpinningLidarSimConfig | None = Field(None, description="A spinning lidar instead of the line scanner: PCD scans of the whole drive (graphcal.simulate.spinning)")
+    city: CityConfig | None = Field(None, description="A street grid instead of one street (graphcal.simulate.city): the runs are [[city.runs]], site.street_azimuth_deg is the azimuth of the grid's u axis")
+
+    @property
+    def scan_runs(self) -> list[RunConfig] | list[CityRunConfig]:
+        """The runs that are scanned, in driving order: ``city.runs`` in a city, else ``runs``."""
+        return self.city.runs if self.city is not None else self.runs
 
     @model_validator(mode="after")
     def _weak_runs(self) -> SimulationConfig:
         nav = self.navigation
+        n_runs = len(self.scan_runs)
         for key, windows in (("weak_gnss", nav.weak_gnss),
                              ("random_walk_windows", nav.random_walk_windows)):
             for seg in windows:
-                if seg.run > len(self.runs):
+                if seg.run > n_runs:
                     raise ValueError(f"navigation.{key}: run {seg.run} does not exist "
-                                     f"({len(self.runs)} runs)")
+                                     f"({n_runs} runs)")
+        return self
+
+    @model_validator(mode="after")
+    def _city_keys(self) -> SimulationConfig:
+        if self.city is None:
+            return self
+        unused = ["[[runs]]"] if "runs" in self.model_fields_set else []
+        unused += [f"world.{k}" for k in ("street_length_m", "building_sides")
+                   if k in self.world.model_fields_set]
+        unused += [f"drive.{k}" for k in ("uturn_radius_m", "lane_changes", "lane_change_length_m",
+                                          "turn_speed_mps")
+                   if k in self.drive.model_fields_set]
+        if unused:
+            raise ValueError(f"{', '.join(unused)} do not apply to a [city] (its streets are "
+                             "built up on both sides, its runs are [[city.runs]], its turns "
+                             "follow [city]); remove them")
+        if self.city.turn_radius_m - self.drive.lane_offset_m < 3.0:
+            raise ValueError("city.turn_radius_m must exceed drive.lane_offset_m by 3 m (the "
+                             "radius of a right turn)")
         return self
 
 

@@ -183,6 +183,53 @@ def simulate_drive(drive: DriveConfig, world: WorldConfig, street_azimuth_deg: f
     dist[on_run] = 0.0
     w = 1.0 - _smooth_step(dist / (0.9 * drive.lead_m))
     speed = drive.turn_speed_mps + (drive.speed_mps - drive.turn_speed_mps) * w
+    headings = np.mod([street_azimuth_deg + (0.0 if directions[p] > 0 else 180.0)
+                       for p in run_pass], 360.0)
+    return drive_along_path(PathPlan(uv, s, speed, pass_id, on_run, run_pass), drive, world,
+                            street_azimuth_deg, rng, run_heading_deg=headings)
+
+
+@dataclass
+class PathPlan:
+    """A planned drive: the path in the street (site) frame and the speed along it.
+
+    Attributes
+    ----------
+    uv : (M, 2) dense path of the vehicle (lane centre), street frame metres.
+    s : (M,) distance along the path, metres.
+    speed : (M,) speed at each path sample, m/s.
+    pass_id : (M,) pass (leg) each sample belongs to.
+    on_run : (M,) whether the sample lies on a run stretch of its pass.
+    run_pass : pass (leg) index of each run, in run order.
+    curvature : (M,) signed curvature (1/m, positive turning left), or None: no body lean.
+    lean_deg_per_mps2 : body roll per lateral and pitch per longitudinal acceleration, deg.
+    """
+
+    uv: Array
+    s: Array
+    speed: Array
+    pass_id: NDArray[np.int64]
+    on_run: NDArray[np.bool_]
+    run_pass: list[int]
+    curvature: Array | None = None
+    lean_deg_per_mps2: float = 0.0
+
+
+_LEAN_TIME_CONSTANT_S = 0.3
+
+
+def drive_along_path(plan: PathPlan, drive: DriveConfig, world: WorldConfig,
+                     street_azimuth_deg: float, rng: np.random.Generator, *,
+                     run_heading_deg: Array | None = None) -> Drive:
+    """The true trajectory along a planned path, sampled at ``drive.rate_hz``.
+
+    The body follows the road plane and the path's tangent, sways on its suspension and (with a
+    curvature) leans out of turns and pitches with the acceleration, through a first-order lag of
+    ``_LEAN_TIME_CONSTANT_S``. Run windows are the time spans of each run's on-run samples;
+    ``run_heading_deg`` defaults to the driving azimuth at each run's start.
+    """
+    uv, s, speed = plan.uv, plan.s, plan.speed
+    step = np.linalg.norm(np.diff(uv, axis=0), axis=1)
     t_path = np.concatenate([[0.0], np.cumsum(step * 2.0 / (speed[1:] + speed[:-1]))])
 
     dt = 1.0 / drive.rate_hz
@@ -209,6 +256,8 @@ def simulate_drive(drive: DriveConfig, world: WorldConfig, street_azimuth_deg: f
     sway = np.sin(2 * np.pi * t_rel[:, None] / periods + phases)
     d_roll = amp[0] * (0.7 * sway[:, 0] + 0.3 * sway[:, 1])
     d_pitch = amp[1] * (0.7 * sway[:, 2] + 0.3 * sway[:, 3])
+    if plan.curvature is not None and plan.lean_deg_per_mps2 > 0:
+        d_roll, d_pitch = _lean(plan, s_k, dt, d_roll, d_pitch)
     R_street_body = R_street_road @ rpy_to_matrix(d_roll, d_pitch, 0.0)
 
     R_ls = R_local_street(street_azimuth_deg)
@@ -217,16 +266,32 @@ def simulate_drive(drive: DriveConfig, world: WorldConfig, street_azimuth_deg: f
     time = drive.start_time_s + t_rel
     v_local = np.gradient(p_local, time, axis=0)
 
-    pass_k = np.interp(s_k, s, pass_id.astype(float))
-    run_k = np.interp(s_k, s, on_run.astype(float)) > 0.5
-    windows, headings = [], []
-    for p in run_pass:
+    pass_k = np.interp(s_k, s, plan.pass_id.astype(float))
+    run_k = np.interp(s_k, s, plan.on_run.astype(float)) > 0.5
+    windows, starts = [], []
+    for p in plan.run_pass:
         sel = np.flatnonzero(run_k & (np.round(pass_k) == p))
         windows.append((time[sel[0]], time[sel[-1]]))
-        heading = street_azimuth_deg + (0.0 if directions[p] > 0 else 180.0)
-        headings.append(np.mod(heading, 360.0))
+        starts.append(sel[0])
+    if run_heading_deg is None:
+        v0 = v_local[starts]
+        run_heading_deg = np.mod(np.degrees(np.arctan2(v0[:, 0], v0[:, 1])), 360.0)
     return Drive(time, p_local, R_local_body, v_local, u, np.asarray(windows),
-                 np.asarray(headings))
+                 np.asarray(run_heading_deg, np.float64))
+
+
+def _lean(plan: PathPlan, s_k: Array, dt: float, d_roll: Array, d_pitch: Array
+          ) -> tuple[Array, Array]:
+    """Sway plus the body's lean: roll out of turns, pitch down when braking (lagged)."""
+    speed_k = np.interp(s_k, plan.s, plan.speed)
+    a_lateral = speed_k**2 * np.interp(s_k, plan.s, plan.curvature)      # towards the left
+    a_along = np.interp(s_k, plan.s, np.gradient(0.5 * plan.speed**2, plan.s))
+    phi = np.exp(-dt / _LEAN_TIME_CONSTANT_S)
+    a = np.stack([a_lateral, a_along], -1)
+    lagged = _ar1((1.0 - phi) * a, phi, a[0])
+    gain = np.radians(plan.lean_deg_per_mps2)
+    # body y is right and z down: positive roll lowers the right side, the outside of a left turn
+    return d_roll + gain * lagged[:, 0], d_pitch + gain * lagged[:, 1]
 
 
 def _ar1(u: Array, phi: float, state: Array, block: int = 1024) -> Array:

@@ -384,7 +384,8 @@ def write_truth(json_path: Path, npz_path: Path, config: SimulationConfig, crs: 
             "epochs": len(t.time),
         },
         "runs": runs,
-        "simulation_config": config.model_dump(mode="json"),
+        "simulation_config": config.model_dump(mode="json",
+                                               exclude=None if config.city else {"city"}),
     }
     write_text_atomic(json_path, json.dumps(truth, indent=2) + "\n")
 

@@ -2,7 +2,10 @@
 
 Everything is built in the street frame (u along the street, v to its left, z up; see
 :mod:`graphcal.simulate.config`) and then rotated once into the local ENU frame of the site. The
-ground is one tilted plane (``z = grade * u + cross_slope * v``). Buildings are boxes with facades
+ground is one tilted plane (``z = grade * u + cross_slope * v``). A street is built in its own
+segment frame and placed anywhere in the site frame with any direction (:class:`StreetPlacement`):
+one street through the site origin (:func:`build_world`), or the many street segments of a city
+grid (:func:`build_streets`, :mod:`graphcal.simulate.city`). Buildings are boxes with facades
 at varying set-backs, some turned in plan, with flat or gable roofs; their planar faces are listed
 in a plane table so that tests can measure how far a point lies from the surface it hit. Clutter
 (trees, parked cars, poles) is not planar: jittered spheres and cones, rounded boxes, cylinders.
@@ -93,10 +96,80 @@ class _MeshBuilder:
     def mesh(self, mesh: o3d.geometry.TriangleMesh, kind: Surface) -> None:
         self.add(np.asarray(mesh.vertices), np.asarray(mesh.triangles), kind)
 
+    def extend(self, other: _MeshBuilder, R_site_segment: Array, origin_site: Array) -> None:
+        """Append ``other``'s triangles and planes, mapped by x_site = R x_segment + origin."""
+        first_plane = len(self.plane_kinds)
+        for vertices, triangles, kind, plane in zip(other.vertices, other.triangles, other.kind,
+                                                    other.plane):
+            self.vertices.append(vertices @ R_site_segment.T + origin_site)
+            self.triangles.append(triangles + self.n_vertices)
+            self.kind.append(kind)
+            self.plane.append(np.where(plane >= 0, plane + first_plane, plane))
+        self.n_vertices += other.n_vertices
+        self.plane_points += [p @ R_site_segment.T + origin_site for p in other.plane_points]
+        self.plane_normals += [n @ R_site_segment.T for n in other.plane_normals]
+        self.plane_kinds += other.plane_kinds
+
+
+@dataclass(frozen=True)
+class StreetPlacement:
+    """Where one street (segment) lies in the site frame, and how it is built up.
+
+    Attributes
+    ----------
+    origin_uv : (2,) site-frame position of the segment frame's origin, metres.
+    direction_deg : angle from the site frame's +u to the segment's +u, counter-clockwise
+        (towards +v), deg.
+    u_range : (u_min, u_max) of the built-up stretch along the segment's u, metres.
+    sides : street sides with buildings and clutter: +1 left (+v of the segment), -1 right.
+    world : the street's settings (buildings, clutter, and the site-wide grade and cross slope).
+    name : a label (the city's street name), for the truth.
+    """
+
+    origin_uv: tuple[float, float]
+    direction_deg: float
+    u_range: tuple[float, float]
+    sides: tuple[int, ...]
+    world: WorldConfig
+    name: str = "street"
+
+    @property
+    def R_site_segment(self) -> Array:
+        """Rotation segment frame -> site frame (about z), (3, 3)."""
+        a = np.radians(self.direction_deg)
+        c, s = np.cos(a), np.sin(a)
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+    @property
+    def origin_site(self) -> Array:
+        return np.array([self.origin_uv[0], self.origin_uv[1], 0.0])
+
+    def ground(self) -> _Ground:
+        """The site's ground plane z = grade u + cross_slope v, in the segment frame."""
+        R, o = self.R_site_segment, self.origin_uv
+        g, c = self.world.grade, self.world.cross_slope
+        return _Ground(g * R[0, 0] + c * R[1, 0], g * R[0, 1] + c * R[1, 1],
+                       g * o[0] + c * o[1])
+
+
+@dataclass(frozen=True)
+class _Ground:
+    """A ground plane z = grade u + cross v + z0 in some street frame."""
+
+    grade: float
+    cross: float
+    z0: float = 0.0
+
+    def at(self, u, v):
+        return self.grade * u + self.cross * v + self.z0
+
+
+_SIDES = {"left": (1,), "right": (-1,), "both": (1, -1)}
+
 
 @dataclass
 class Building:
-    """One building, street frame: footprint corners (4, 2) facade-first, heights, roof type."""
+    """One building, site frame: footprint corners (4, 2) facade-first, heights, roof type."""
 
     corners_uv: Array
     z_bottom: float
@@ -109,7 +182,7 @@ class Building:
 
 @dataclass
 class World:
-    """Triangle meshes of the street in the local ENU frame, with a plane table.
+    """Triangle meshes of the street(s) in the local ENU frame, with a plane table.
 
     Attributes
     ----------
@@ -120,9 +193,9 @@ class World:
     plane_normal : (P, 3) unit normals, local ENU.
     plane_offset : (P,) offsets d of the planes n . p = d, metres.
     plane_kind : (P,) int8 :class:`Surface` of each plane.
-    R_local_street : (3, 3) street frame -> local ENU.
-    ground_coefficients : (grade, cross_slope): street-frame ground z = grade u + cross_slope v.
-    buildings : the buildings, street frame.
+    R_local_street : (3, 3) street (site) frame -> local ENU.
+    ground_coefficients : (grade, cross_slope): site-frame ground z = grade u + cross_slope v.
+    buildings : the buildings, street (site) frame.
     """
 
     vertices: Array
@@ -189,13 +262,13 @@ def _uniform(rng: np.random.Generator, value_range: list[float]) -> float:
     return float(rng.uniform(value_range[0], value_range[1]))
 
 
-def _buildings(cfg: WorldConfig, rng: np.random.Generator) -> list[Building]:
-    sides = {"left": [1], "right": [-1], "both": [1, -1]}[cfg.building_sides]
-    grade, cross = cfg.grade, cfg.cross_slope
-    half = cfg.street_length_m / 2
+def _buildings(street: StreetPlacement, rng: np.random.Generator) -> list[Building]:
+    """The building rows of a street, segment frame, in the order the generator draws them."""
+    cfg, ground = street.world, street.ground()
+    street_start, street_end = street.u_range
     out: list[Building] = []
-    for side in sides:
-        cursor = -half + _uniform(rng, cfg.building_gap_m)
+    for side in street.sides:
+        cursor = street_start + _uniform(rng, cfg.building_gap_m)
         while True:
             width = _uniform(rng, cfg.building_width_m)
             depth = _uniform(rng, cfg.building_depth_m)
@@ -213,13 +286,13 @@ def _buildings(cfg: WorldConfig, rng: np.random.Generator) -> list[Building]:
             setback = max(setback, cfg.setback_m[0] - float((side * rel[:, 1]).min()))
             u_lo = cursor - rel[:, 0].min()
             corners = rel + np.array([u_lo, side * setback])
-            if corners[:, 0].max() > half:
+            if corners[:, 0].max() > street_end:
                 break
             height = _uniform(rng, cfg.eave_height_m)
             roof = str(rng.choice(cfg.roof_types))
             pitch = np.tan(np.radians(_uniform(rng, cfg.roof_pitch_deg)))
-            g = grade * corners[:, 0] + cross * corners[:, 1]
-            z_eave = float(grade * corners[:, 0].mean() + cross * corners[:, 1].mean() + height)
+            g = ground.at(corners[:, 0], corners[:, 1])
+            z_eave = float(ground.at(corners[:, 0].mean(), corners[:, 1].mean()) + height)
             if roof == "gable_parallel":
                 z_ridge = z_eave + depth / 2 * pitch
             elif roof == "gable_perpendicular":
@@ -276,21 +349,19 @@ def _jitter(vertices: Array, rng: np.random.Generator, sigma: float) -> Array:
     return c + (vertices - c) * f[:, None]
 
 
-def _add_clutter(mb: _MeshBuilder, cfg: WorldConfig, rng: np.random.Generator) -> None:
-    sides = {"left": [1], "right": [-1], "both": [1, -1]}[cfg.building_sides]
-    half = cfg.street_length_m / 2
-    n_per = {k: int(round(getattr(cfg, f"{k}_per_100m") * cfg.street_length_m / 100))
+def _add_clutter(mb: _MeshBuilder, street: StreetPlacement, rng: np.random.Generator) -> None:
+    """Trees, parked cars and poles along a street, segment frame."""
+    cfg, ground = street.world, street.ground().at
+    u_lo, u_hi = street.u_range
+    n_per = {k: int(round(getattr(cfg, f"{k}_per_100m") * (u_hi - u_lo) / 100))
              for k in ("trees", "cars", "poles")}
     sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=8)
     unit_sphere = np.asarray(sphere.vertices)
     sphere_tri = np.asarray(sphere.triangles)
 
-    def ground(u: float, v: float) -> float:
-        return cfg.grade * u + cfg.cross_slope * v
-
-    for side in sides:
+    for side in street.sides:
         for _ in range(n_per["trees"]):
-            u = float(rng.uniform(-half, half))
+            u = float(rng.uniform(u_lo, u_hi))
             v = side * (cfg.sidewalk_offset_m + float(rng.uniform(-0.4, 0.4)))
             z0 = ground(u, v)
             trunk_h = float(rng.uniform(1.8, 3.0))
@@ -309,7 +380,7 @@ def _add_clutter(mb: _MeshBuilder, cfg: WorldConfig, rng: np.random.Generator) -
                 cv = _jitter(np.asarray(cone.vertices), rng, 0.08) + np.array([u, v, z0 + trunk_h])
                 mb.add(cv, np.asarray(cone.triangles), Surface.TREE)
         for _ in range(n_per["cars"]):
-            u = float(rng.uniform(-half, half))
+            u = float(rng.uniform(u_lo, u_hi))
             v = side * (cfg.parking_offset_m + float(rng.uniform(-0.2, 0.2)))
             length, width, height = rng.uniform(3.8, 4.9), rng.uniform(1.7, 1.9), rng.uniform(1.4, 1.7)
             rounded = np.sign(unit_sphere) * np.abs(unit_sphere) ** 0.45  # superellipsoid
@@ -320,13 +391,19 @@ def _add_clutter(mb: _MeshBuilder, cfg: WorldConfig, rng: np.random.Generator) -
             body = _jitter(body, rng, 0.01) + np.array([u, v, ground(u, v) + 0.15 + height / 2])
             mb.add(body, sphere_tri, Surface.CAR)
         for _ in range(n_per["poles"]):
-            u = float(rng.uniform(-half, half))
+            u = float(rng.uniform(u_lo, u_hi))
             v = side * (cfg.sidewalk_offset_m + float(rng.uniform(-0.3, 0.3)))
             h = float(rng.uniform(5.0, 8.0))
             pole = o3d.geometry.TriangleMesh.create_cylinder(radius=float(rng.uniform(0.07, 0.12)),
                                                              height=h, resolution=12, split=1)
             pv = np.asarray(pole.vertices) + np.array([u, v, ground(u, v) + h / 2 - 0.2])
             mb.add(pv, np.asarray(pole.triangles), Surface.POLE)
+
+
+def single_street(cfg: WorldConfig) -> StreetPlacement:
+    """The one street of a single-street world: through the site origin along +u."""
+    half = cfg.street_length_m / 2
+    return StreetPlacement((0.0, 0.0), 0.0, (-half, half), _SIDES[cfg.building_sides], cfg)
 
 
 def build_world(cfg: WorldConfig, street_azimuth_deg: float, rng: np.random.Generator,
@@ -340,17 +417,40 @@ def build_world(cfg: WorldConfig, street_azimuth_deg: float, rng: np.random.Gene
     rng : random generator (its state decides every building and every tree).
     ground_extent_m : half-size of the ground plane around the street, metres.
     """
+    half = cfg.street_length_m / 2
+    return build_streets([single_street(cfg)], cfg, street_azimuth_deg, rng,
+                         ground_half_size_m=(ground_extent_m + half, ground_extent_m + half))
+
+
+def build_streets(streets: list[StreetPlacement], cfg: WorldConfig, azimuth_deg: float,
+                  rng: np.random.Generator, *, ground_half_size_m: tuple[float, float]) -> World:
+    """Build the streets (buildings and clutter of each, in order) on one ground plane.
+
+    Parameters
+    ----------
+    streets : where each street lies and how it is built up.
+    cfg : the site-wide settings (the ground's grade and cross slope).
+    azimuth_deg : azimuth of the site frame's +u axis, deg clockwise from north.
+    rng : random generator (its state decides every building and every tree).
+    ground_half_size_m : half-size of the ground rectangle about the site origin, (u, v) metres.
+    """
     mb = _MeshBuilder()
-    e = ground_extent_m + cfg.street_length_m / 2
-    uv = np.array([[-e, -e], [e, -e], [e, e], [-e, e]])
+    eu, ev = ground_half_size_m
+    uv = np.array([[-eu, -ev], [eu, -ev], [eu, ev], [-eu, ev]])
     ground = np.column_stack([uv, cfg.grade * uv[:, 0] + cfg.cross_slope * uv[:, 1]])
     mb.polygon(ground, Surface.GROUND)
-    buildings = _buildings(cfg, rng)
-    for b in buildings:
-        _add_building(mb, b)
-    _add_clutter(mb, cfg, rng)
+    buildings = []
+    for street in streets:
+        segment = _MeshBuilder()
+        R, origin = street.R_site_segment, street.origin_site
+        for b in _buildings(street, rng):
+            _add_building(segment, b)
+            buildings.append(Building(b.corners_uv @ R[:2, :2].T + origin[:2], b.z_bottom,
+                                      b.z_eave, b.z_ridge, b.roof, b.side, b.turn_deg))
+        _add_clutter(segment, street, rng)
+        mb.extend(segment, R, origin)
 
-    R = R_local_street(street_azimuth_deg)
+    R = R_local_street(azimuth_deg)
     vertices = np.concatenate(mb.vertices) @ R.T
     normals = np.asarray(mb.plane_normals) @ R.T
     points = np.asarray(mb.plane_points) @ R.T
