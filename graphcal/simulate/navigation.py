@@ -430,12 +430,45 @@ def unit_error_process(time: Array, cfg: NavigationConfig, run_windows: Array, r
     return g, {}
 
 
-def sigma_profile(time: Array, cfg: NavigationConfig, run_windows: Array) -> Array:
+@dataclass(frozen=True)
+class WeakWindow:
+    """One weak-GNSS stretch in absolute time: the sigma ramps up to its plateau and back down.
+
+    Attributes
+    ----------
+    start_s, end_s : the stretch, GPS seconds of week.
+    ramp_s : time over which the sigma ramps up (after start) and down (before end), s.
+    position_sigma_m : (3,) north/east/down sigma on the plateau, m.
+    attitude_sigma_deg : (3,) roll/pitch/heading sigma on the plateau, deg.
+    run : the (1-based) run the stretch lies in, None outside the runs.
+    where : what caused it ("config", or the street canyon's name).
+    """
+
+    start_s: float
+    end_s: float
+    ramp_s: float
+    position_sigma_m: tuple[float, float, float]
+    attitude_sigma_deg: tuple[float, float, float]
+    run: int | None = None
+    where: str = "config"
+
+
+def weak_windows(cfg: NavigationConfig, run_windows: Array) -> list[WeakWindow]:
+    """The ``weak_gnss`` segments of a navigation config as absolute windows."""
+    out = []
+    for seg in cfg.weak_gnss:
+        t0, t1 = weak_window(seg.run, seg.start_fraction, seg.end_fraction, run_windows)
+        out.append(WeakWindow(t0, t1, seg.ramp_s, tuple(seg.position_sigma_m),
+                              tuple(seg.attitude_sigma_deg), seg.run))
+    return out
+
+
+def sigma_profile(time: Array, cfg: NavigationConfig, windows: list[WeakWindow]) -> Array:
     """Per-epoch sigma (N, 6): north, east, down (m), roll, pitch, heading (rad)."""
     nominal = np.concatenate([cfg.position_sigma_m, np.radians(cfg.attitude_sigma_deg)])
     sigma = np.broadcast_to(nominal, (len(time), 6)).copy()
-    for seg in cfg.weak_gnss:
-        t0, t1 = weak_window(seg.run, seg.start_fraction, seg.end_fraction, run_windows)
+    for seg in windows:
+        t0, t1 = seg.start_s, seg.end_s
         ramp = max(min(seg.ramp_s, (t1 - t0) / 2), 1e-9)
         w = np.minimum(_smooth_step((time - t0) / ramp), _smooth_step((t1 - time) / ramp))
         weak = np.concatenate([seg.position_sigma_m, np.radians(seg.attitude_sigma_deg)])
@@ -465,6 +498,7 @@ class Navigation:
     position_error_local : (N, 3) navigation minus true IMU position, local ENU metres.
     attitude_error_local : (N, 3) rotation vector of R_nav R_true^T, local ENU axes, radians.
     drawn : what the error model drew (:func:`unit_error_process`).
+    weak : the weak-GNSS stretches (config segments, then a city's canyon passages).
     """
 
     trajectory: Trajectory
@@ -475,12 +509,19 @@ class Navigation:
     position_error_local: Array
     attitude_error_local: Array
     drawn: dict = field(default_factory=dict)
+    weak: list[WeakWindow] = field(default_factory=list)
 
 
 def simulate_navigation(drive: Drive, frame: LocalFrame, cfg: NavigationConfig, rate_hz: float,
                         gps_week: int, wander_angle_deg: float,
-                        rng: np.random.Generator) -> Navigation:
-    """Truth + errors of ``cfg.error_model``, and the smrmsg (see the module docstring)."""
+                        rng: np.random.Generator,
+                        extra_weak: list[WeakWindow] | None = None) -> Navigation:
+    """Truth + errors of ``cfg.error_model``, and the smrmsg (see the module docstring).
+
+    The weak-GNSS stretches are ``cfg.weak_gnss`` and ``extra_weak`` (a city's street canyon);
+    all of them are in :attr:`Navigation.weak`.
+    """
+    weak = weak_windows(cfg, drive.run_windows) + list(extra_weak or [])
     time = drive.time
     n = len(time)
     lat, lon, h = frame.local_to_geodetic(drive.p_local)
@@ -492,7 +533,7 @@ def simulate_navigation(drive: Drive, frame: LocalFrame, cfg: NavigationConfig, 
     # the smrmsg file (TrajectoryAccuracy.at) gets exactly the sigma of the injected process.
     t_acc = np.arange(time[0], time[-1], 1.0 / cfg.smrmsg_rate_hz)
     t_acc = np.append(t_acc, time[-1]) if time[-1] - t_acc[-1] > 1e-6 else t_acc
-    sigma_acc = sigma_profile(t_acc, cfg, drive.run_windows)
+    sigma_acc = sigma_profile(t_acc, cfg, weak)
     sigma_nominal = np.stack([np.interp(time, t_acc, sigma_acc[:, k]) for k in range(6)], -1)
     g, drawn = unit_error_process(time, cfg, drive.run_windows, rate_hz, rng)
     error_nominal = sigma_nominal * g
@@ -530,8 +571,7 @@ def simulate_navigation(drive: Drive, frame: LocalFrame, cfg: NavigationConfig, 
                        gps_week=gps_week)
 
     # what the INS reports: the nominal-sigma profile (or the nominal sigma throughout), scaled
-    reported = (sigma_profile(t_acc, cfg.model_copy(update={"weak_gnss": []}), drive.run_windows)
-                if cfg.smrmsg_constant_in_weak else sigma_acc)
+    reported = sigma_profile(t_acc, cfg, []) if cfg.smrmsg_constant_in_weak else sigma_acc
     if cfg.smrmsg_scale != 1.0:
         reported = reported * cfg.smrmsg_scale
     # velocity RMS: the RMS rate of change of the unit process, times the position RMS
@@ -541,4 +581,4 @@ def simulate_navigation(drive: Drive, frame: LocalFrame, cfg: NavigationConfig, 
     accuracy = TrajectoryAccuracy(t_acc, reported[:, :3], velocity_rms, reported[:, 3:],
                                   source="smrmsg")
     return Navigation(nav, accuracy, truth, error, sigma, p_local_nav - drive.p_local,
-                      att_err_local, drawn)
+                      att_err_local, drawn, weak)

@@ -43,12 +43,12 @@ from graphcal.simulate.config import SimulationConfig
 from graphcal.simulate.navigation import (
     Drive,
     Navigation,
+    WeakWindow,
     simulate_drive,
     simulate_navigation,
-    weak_window,
 )
-from graphcal.simulate.scanner import Scan, scan_run
-from graphcal.simulate.world import World, build_world
+from graphcal.simulate.scanner import scan_run
+from graphcal.simulate.world import R_local_street, World, build_world
 
 Array = NDArray[np.float64]
 
@@ -126,9 +126,28 @@ def _rngs(seed: int, n_runs: int) -> tuple[np.random.Generator, ...]:
     return tuple(np.random.default_rng(c) for c in children)
 
 
-def make_world(config: SimulationConfig) -> World:
-    """The world of a config (the same as :func:`simulate` builds for its seed)."""
-    return build_world(config.world, config.site.street_azimuth_deg, _rngs(config.seed, 0)[0])
+def make_world(config: SimulationConfig, rng: np.random.Generator | None = None) -> World:
+    """The world of a config: one street or a city (the same as :func:`simulate` builds for its
+    seed, unless ``rng`` is given)."""
+    rng = _rngs(config.seed, 0)[0] if rng is None else rng
+    if config.city is not None:
+        from graphcal.simulate.city import build_city
+
+        return build_city(config.world, config.city, config.site.street_azimuth_deg, rng)
+    return build_world(config.world, config.site.street_azimuth_deg, rng)
+
+
+def make_drive(config: SimulationConfig, rng: np.random.Generator
+               ) -> tuple[Drive, list[WeakWindow]]:
+    """The true drive of a config, and the weak-GNSS stretches its route causes (a city's canyon)."""
+    if config.city is not None:
+        from graphcal.simulate.city import canyon_windows, simulate_city_drive
+
+        az = config.site.street_azimuth_deg
+        drive = simulate_city_drive(config.drive, config.world, config.city, az, rng)
+        return drive, canyon_windows(drive, config.city, az, config.drive.lane_offset_m)
+    return simulate_drive(config.drive, config.world, config.site.street_azimuth_deg,
+                          config.runs, rng), []
 
 
 def stopwatch() -> tuple[dict[str, float], Callable[[str], None]]:
@@ -164,25 +183,26 @@ def simulate(config: SimulationConfig, out_dir: str | Path) -> SimulationOutput:
         return simulate_spinning(config, out_dir)
     out_dir = Path(out_dir)
     timings, lap = stopwatch()
-    rng_world, rng_drive, rng_nav, *rng_runs = _rngs(config.seed, len(config.runs))
+    rng_world, rng_drive, rng_nav, *rng_runs = _rngs(config.seed, len(config.scan_runs))
     frame = site_frame(config)
     crs_name = config.site.crs or utm_crs(config.site.lat_deg, config.site.lon_deg)
     point_crs = PointCrs(CRS.from_user_input(crs_name))
 
-    world = build_world(config.world, config.site.street_azimuth_deg, rng_world)
+    world = make_world(config, rng_world)
     lap("world")
-    drive = simulate_drive(config.drive, config.world, config.site.street_azimuth_deg,
-                           config.runs, rng_drive)
+    drive, route_weak = make_drive(config, rng_drive)
     nav = simulate_navigation(drive, frame, config.navigation, config.drive.rate_hz,
-                              config.drive.gps_week, config.drive.wander_angle_deg, rng_nav)
+                              config.drive.gps_week, config.drive.wander_angle_deg, rng_nav,
+                              route_weak)
     truth_local = drive.local_trajectory()
     nav_local = nav.trajectory.in_frame(frame)
     lap("trajectory")
 
+    # one run at a time: scanned, georeferenced, written and dropped before the next
     m_true, m_nominal = true_mounting(config), nominal_mounting(config)
     ext = ".laz" if config.output.laz else ".las"
-    runs, socs_runs, counts, scans = [], [], [], []
-    for k, (run, rng) in enumerate(zip(config.runs, rng_runs), start=1):
+    runs, socs_runs, counts = [], [], []
+    for k, (run, rng) in enumerate(zip(config.scan_runs, rng_runs), start=1):
         scan = scan_run(world, truth_local, m_true, config.scanner, run.frame_angle_deg,
                         tuple(drive.run_windows[k - 1]), rng)
         lap("scan")
@@ -201,7 +221,7 @@ def simulate(config: SimulationConfig, out_dir: str | Path) -> SimulationOutput:
                          intensity=intensity, scale=config.output.scale_m, laz=config.output.laz)
             socs_runs.append(socs)
         counts.append(len(scan.time))
-        scans.append(scan)
+        del scan, p_local, xyz, intensity
         lap("write points")
 
     sbet, smrmsg = out_dir / "sbet.out", out_dir / "smrmsg.out"
@@ -213,7 +233,7 @@ def simulate(config: SimulationConfig, out_dir: str | Path) -> SimulationOutput:
         write_text_atomic(out_dir / "project_socs.toml",
                           project_toml(config, crs_name, [p.name for p in socs_runs], "scanner"))
     truth_json, truth_npz = out_dir / "truth.json", out_dir / "truth.npz"
-    write_truth(truth_json, truth_npz, config, crs_name, drive, nav, scans,
+    write_truth(truth_json, truth_npz, config, crs_name, drive, nav, counts,
                 [p.name for p in runs])
     lap("write trajectory and truth")
     return SimulationOutput(out_dir, project, sbet, smrmsg, runs, socs_runs, truth_json,
@@ -291,7 +311,8 @@ def write_npz_deterministic(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 def write_truth(json_path: Path, npz_path: Path, config: SimulationConfig, crs: str,
-                drive: Drive, nav: Navigation, scans: list[Scan], run_files: list[str]) -> None:
+                drive: Drive, nav: Navigation, points_per_run: list[int],
+                run_files: list[str]) -> None:
     """Write truth.json and truth.npz.
 
     truth.npz holds, at every SBET epoch (N = number of SBET records, same times):
@@ -331,23 +352,29 @@ def write_truth(json_path: Path, npz_path: Path, config: SimulationConfig, crs: 
     })
     s, n = config.scanner, config.navigation
     weak = []
-    for seg in n.weak_gnss:
-        t0, t1 = weak_window(seg.run, seg.start_fraction, seg.end_fraction, drive.run_windows)
+    for seg in nav.weak:
+        t0, t1 = seg.start_s, seg.end_s
         weak.append({"run": seg.run, "start_time_s": t0, "end_time_s": t1,
                      "ramp_s": min(seg.ramp_s, (t1 - t0) / 2),
                      "position_sigma_m": list(seg.position_sigma_m),
-                     "attitude_sigma_deg": list(seg.attitude_sigma_deg)})
+                     "attitude_sigma_deg": list(seg.attitude_sigma_deg)}
+                    | ({} if seg.where == "config" else {"where": seg.where}))
     runs = []
-    for k, (run, scan) in enumerate(zip(config.runs, scans), start=1):
-        looking, side = _describe_view(run.direction, run.frame_angle_deg)
+    for k, (run, points) in enumerate(zip(config.scan_runs, points_per_run), start=1):
         t0, t1 = drive.run_windows[k - 1]
-        runs.append({
-            "name": f"run_{k}", "file": run_files[k - 1], "point_source_id": k,
-            "start_time_s": float(t0), "end_time_s": float(t1),
-            "frame_angle_deg": run.frame_angle_deg, "direction": run.direction,
-            "heading_deg": float(drive.run_heading_deg[k - 1]),
-            "looking": looking, "street_side": side, "points": len(scan.time),
-        })
+        entry = {"name": f"run_{k}", "file": run_files[k - 1], "point_source_id": k,
+                 "start_time_s": float(t0), "end_time_s": float(t1),
+                 "frame_angle_deg": run.frame_angle_deg}
+        if config.city is None:
+            looking, side = _describe_view(run.direction, run.frame_angle_deg)
+            entry |= {"direction": run.direction,
+                      "heading_deg": float(drive.run_heading_deg[k - 1]),
+                      "looking": looking, "street_side": side}
+        else:
+            from graphcal.simulate.city import describe_run
+
+            entry |= {"heading_deg": float(drive.run_heading_deg[k - 1])} | describe_run(run)
+        runs.append(entry | {"points": points})
     truth = {
         "format": "graphcal-simulation-truth/1",
         "seed": config.seed,
@@ -384,10 +411,32 @@ def write_truth(json_path: Path, npz_path: Path, config: SimulationConfig, crs: 
             "epochs": len(t.time),
         },
         "runs": runs,
+        **({"city": city_truth(config)} if config.city is not None else {}),
         "simulation_config": config.model_dump(mode="json",
                                                exclude=None if config.city else {"city"}),
     }
     write_text_atomic(json_path, json.dumps(truth, indent=2) + "\n")
+
+
+def city_truth(config: SimulationConfig) -> dict:
+    """truth.json's ``city``: the grid, its streets and intersections in the local frame."""
+    from graphcal.simulate.city import node_uv, plan_route
+
+    city = config.city
+    R = R_local_street(config.site.street_azimuth_deg)[:2, :2]
+    n_u, n_v = city.blocks
+    nodes = [{"node": [i, j], "east_north_m": (R @ node_uv(city, (i, j))).tolist()}
+             for i in range(n_u + 1) for j in range(n_v + 1)]
+    streets = [f"u{j}" for j in range(n_v + 1)] + [f"v{i}" for i in range(n_u + 1)]
+    return {
+        "blocks": list(city.blocks), "block_size_m": list(city.block_size_m),
+        "azimuth_u_deg": config.site.street_azimuth_deg,
+        "streets": streets,
+        "canyon_street": city.canyon.street if city.canyon is not None else None,
+        "intersections": nodes,
+        "legs": [{"run": leg.run, "nodes": [list(n) for n in leg.nodes]}
+                 for leg in plan_route(city)],
+    }
 
 
 def _drawn_for_json(drawn: dict) -> dict:

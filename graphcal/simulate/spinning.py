@@ -36,19 +36,21 @@ from graphcal.io.pcd import write_pcd
 from graphcal.io.sbet import write_sbet, write_smrmsg
 from graphcal.rotations import rpy_to_matrix
 from graphcal.simulate.config import SimulationConfig, SpinningLidarSimConfig
-from graphcal.simulate.navigation import Drive, simulate_drive, simulate_navigation
+from graphcal.simulate.navigation import Drive, simulate_navigation
 from graphcal.simulate.run import (
     SimulationOutput,
     _rngs,
     _toml_list,
     _toml_value,
+    make_drive,
+    make_world,
     site_frame,
     stopwatch,
     utm_crs,
     write_truth,
 )
 from graphcal.simulate.scanner import _MAX_INCIDENCE_DEG, return_intensity
-from graphcal.simulate.world import World, build_world
+from graphcal.simulate.world import World
 from graphcal.trajectory import LocalTrajectory
 
 Array = NDArray[np.float64]
@@ -163,11 +165,8 @@ def scan_revolutions(world: World, trajectory: LocalTrajectory, truth: LidarTrut
 
 def true_drive(config: SimulationConfig) -> tuple[World, Drive]:
     """The world and true drive of a config, from the same seed streams as :func:`simulate`."""
-    rng_world, rng_drive, *_ = _rngs(config.seed, len(config.runs))
-    world = build_world(config.world, config.site.street_azimuth_deg, rng_world)
-    drive = simulate_drive(config.drive, config.world, config.site.street_azimuth_deg,
-                           config.runs, rng_drive)
-    return world, drive
+    rng_world, rng_drive, *_ = _rngs(config.seed, len(config.scan_runs))
+    return make_world(config, rng_world), make_drive(config, rng_drive)[0]
 
 
 def simulate_spinning(config: SimulationConfig, out_dir: str | Path) -> SimulationOutput:
@@ -187,11 +186,13 @@ def simulate_spinning(config: SimulationConfig, out_dir: str | Path) -> Simulati
         raise ValueError("simulate_spinning needs a config with a [lidar] section")
     cfg, out_dir = config.lidar, Path(out_dir)
     timings, lap = stopwatch()
-    _, _, rng_nav, *rng_runs = _rngs(config.seed, len(config.runs))
-    world, drive = true_drive(config)
+    rng_world, rng_drive, rng_nav, *rng_runs = _rngs(config.seed, len(config.scan_runs))
+    world = make_world(config, rng_world)
+    drive, route_weak = make_drive(config, rng_drive)
     frame = site_frame(config)
     nav = simulate_navigation(drive, frame, config.navigation, config.drive.rate_hz,
-                              config.drive.gps_week, config.drive.wander_angle_deg, rng_nav)
+                              config.drive.gps_week, config.drive.wander_angle_deg, rng_nav,
+                              route_weak)
     lap("world and trajectory")
     truth = lidar_truth(cfg)
     stamps = revolution_stamps(drive.time, cfg, truth.time_offset_s)

@@ -353,7 +353,7 @@ def _add_clutter(mb: _MeshBuilder, street: StreetPlacement, rng: np.random.Gener
     """Trees, parked cars and poles along a street, segment frame."""
     cfg, ground = street.world, street.ground().at
     u_lo, u_hi = street.u_range
-    n_per = {k: int(round(getattr(cfg, f"{k}_per_100m") * (u_hi - u_lo) / 100))
+    n_per = {k: round(getattr(cfg, f"{k}_per_100m") * (u_hi - u_lo) / 100)
              for k in ("trees", "cars", "poles")}
     sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=8)
     unit_sphere = np.asarray(sphere.vertices)
