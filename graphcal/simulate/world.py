@@ -169,7 +169,8 @@ _SIDES = {"left": (1,), "right": (-1,), "both": (1, -1)}
 
 @dataclass
 class Building:
-    """One building, site frame: footprint corners (4, 2) facade-first, heights, roof type."""
+    """One building, site frame: footprint corners (4, 2) facade-first, heights, roof type, the
+    street side (+1 left, -1 right of its street's +u) and the street it stands on."""
 
     corners_uv: Array
     z_bottom: float
@@ -178,6 +179,7 @@ class Building:
     roof: str
     side: int
     turn_deg: float
+    street: str = "street"
 
 
 @dataclass
@@ -446,7 +448,8 @@ def build_streets(streets: list[StreetPlacement], cfg: WorldConfig, azimuth_deg:
         for b in _buildings(street, rng):
             _add_building(segment, b)
             buildings.append(Building(b.corners_uv @ R[:2, :2].T + origin[:2], b.z_bottom,
-                                      b.z_eave, b.z_ridge, b.roof, b.side, b.turn_deg))
+                                      b.z_eave, b.z_ridge, b.roof, b.side, b.turn_deg,
+                                      street.name))
         _add_clutter(segment, street, rng)
         mb.extend(segment, R, origin)
 
