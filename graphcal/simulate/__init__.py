@@ -5,7 +5,8 @@ a project file) plus the truth (truth.json, truth.npz). See :mod:`graphcal.simul
 navigation error models are described in :mod:`graphcal.simulate.navigation`, and
 ``random_drive_config(seed)`` (:mod:`graphcal.simulate.variety`) draws varied drives.
 A config with a ``[lidar]`` section simulates a spinning lidar instead, written as PCD scans
-(:mod:`graphcal.simulate.spinning`).
+(:mod:`graphcal.simulate.spinning`); one with a ``[city]`` section drives through a street grid
+instead of along one street (:mod:`graphcal.simulate.city`, configs/city.toml).
 """
 
 from graphcal.simulate.config import (

@@ -7,7 +7,9 @@ True trajectory
     ``turn_speed_mps`` in the turns. The body follows the road plane (roll and pitch from the
     cross-slope and grade) plus a small suspension sway; heading is along the path. The IMU is
     ``imu_height_m`` above the road along its normal. Each run is the time window of one pass while
-    the vehicle is over the built-up street, |u| <= street_length / 2.
+    the vehicle is over the built-up street, |u| <= street_length / 2. A city's drive through a
+    street grid (:mod:`graphcal.simulate.city`) plans its own path and speed
+    (:class:`PathPlan`) and shares the rest (:func:`drive_along_path`).
 
 Navigation errors (an Applanix POS LV 420-like post-processed solution, and variations on it)
     Six independent correlated processes (north, east, down position; roll, pitch, heading),
@@ -38,7 +40,7 @@ Navigation errors (an Applanix POS LV 420-like post-processed solution, and vari
         variance 1 at every epoch and stays bounded.
 
     ``sigma(t)`` is the nominal sigma, raised smoothly (raised-cosine ramps) to the weak-GNSS
-    plateau inside weak segments, sampled at the smrmsg records and linearly interpolated between
+    plateau inside weak segments (``weak_gnss``, and a city's canyon passages: :class:`WeakWindow`), sampled at the smrmsg records and linearly interpolated between
     them (so that interpolating the smrmsg file gives the process sigma exactly; ramps shorter
     than a few smrmsg intervals are therefore smoothed).
     The smrmsg reports ``smrmsg_scale * sigma(t)`` (``smrmsg_scale`` < 1: optimistic, it claims

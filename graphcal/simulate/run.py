@@ -2,11 +2,14 @@
 
 Steps (each a function of :mod:`graphcal.simulate`):
 
-1. world      build the street (buildings, ground, clutter) from the seed;
-2. drive      the true trajectory, back and forth along the street;
+1. world      build the street, or a city's street grid (buildings, ground, clutter), from the
+              seed;
+2. drive      the true trajectory, back and forth along the street (or through the city:
+              :mod:`graphcal.simulate.city`);
 3. navigation truth + errors (:mod:`graphcal.simulate.navigation`) = the navigation solution
               and its smrmsg;
-4. scan       each run's line scans, ray-cast with the TRUE trajectory and TRUE mounting;
+4. scan       each run's line scans, ray-cast with the TRUE trajectory and TRUE mounting in
+              chunks of lines; one run at a time is held, written and dropped;
 5. export     each run georeferenced "as exported" (NAVIGATION solution, NOMINAL mounting), local
               -> ECEF -> UTM, written with graphcal's own writers; plus the project file and the
               truth.
