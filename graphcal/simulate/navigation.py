@@ -7,7 +7,9 @@ True trajectory
     ``turn_speed_mps`` in the turns. The body follows the road plane (roll and pitch from the
     cross-slope and grade) plus a small suspension sway; heading is along the path. The IMU is
     ``imu_height_m`` above the road along its normal. Each run is the time window of one pass while
-    the vehicle is over the built-up street, |u| <= street_length / 2.
+    the vehicle is over the built-up street, |u| <= street_length / 2. A city's drive through a
+    street grid (:mod:`graphcal.simulate.city`) plans its own path and speed
+    (:class:`PathPlan`) and shares the rest (:func:`drive_along_path`).
 
 Navigation errors (an Applanix POS LV 420-like post-processed solution, and variations on it)
     Six independent correlated processes (north, east, down position; roll, pitch, heading),
@@ -38,7 +40,7 @@ Navigation errors (an Applanix POS LV 420-like post-processed solution, and vari
         variance 1 at every epoch and stays bounded.
 
     ``sigma(t)`` is the nominal sigma, raised smoothly (raised-cosine ramps) to the weak-GNSS
-    plateau inside weak segments, sampled at the smrmsg records and linearly interpolated between
+    plateau inside weak segments (``weak_gnss``, and a city's canyon passages: :class:`WeakWindow`), sampled at the smrmsg records and linearly interpolated between
     them (so that interpolating the smrmsg file gives the process sigma exactly; ramps shorter
     than a few smrmsg intervals are therefore smoothed).
     The smrmsg reports ``smrmsg_scale * sigma(t)`` (``smrmsg_scale`` < 1: optimistic, it claims
@@ -183,6 +185,53 @@ def simulate_drive(drive: DriveConfig, world: WorldConfig, street_azimuth_deg: f
     dist[on_run] = 0.0
     w = 1.0 - _smooth_step(dist / (0.9 * drive.lead_m))
     speed = drive.turn_speed_mps + (drive.speed_mps - drive.turn_speed_mps) * w
+    headings = np.mod([street_azimuth_deg + (0.0 if directions[p] > 0 else 180.0)
+                       for p in run_pass], 360.0)
+    return drive_along_path(PathPlan(uv, s, speed, pass_id, on_run, run_pass), drive, world,
+                            street_azimuth_deg, rng, run_heading_deg=headings)
+
+
+@dataclass
+class PathPlan:
+    """A planned drive: the path in the street (site) frame and the speed along it.
+
+    Attributes
+    ----------
+    uv : (M, 2) dense path of the vehicle (lane centre), street frame metres.
+    s : (M,) distance along the path, metres.
+    speed : (M,) speed at each path sample, m/s.
+    pass_id : (M,) pass (leg) each sample belongs to.
+    on_run : (M,) whether the sample lies on a run stretch of its pass.
+    run_pass : pass (leg) index of each run, in run order.
+    curvature : (M,) signed curvature (1/m, positive turning left), or None: no body lean.
+    lean_deg_per_mps2 : body roll per lateral and pitch per longitudinal acceleration, deg.
+    """
+
+    uv: Array
+    s: Array
+    speed: Array
+    pass_id: NDArray[np.int64]
+    on_run: NDArray[np.bool_]
+    run_pass: list[int]
+    curvature: Array | None = None
+    lean_deg_per_mps2: float = 0.0
+
+
+_LEAN_TIME_CONSTANT_S = 0.3
+
+
+def drive_along_path(plan: PathPlan, drive: DriveConfig, world: WorldConfig,
+                     street_azimuth_deg: float, rng: np.random.Generator, *,
+                     run_heading_deg: Array | None = None) -> Drive:
+    """The true trajectory along a planned path, sampled at ``drive.rate_hz``.
+
+    The body follows the road plane and the path's tangent, sways on its suspension and (with a
+    curvature) leans out of turns and pitches with the acceleration, through a first-order lag of
+    ``_LEAN_TIME_CONSTANT_S``. Run windows are the time spans of each run's on-run samples;
+    ``run_heading_deg`` defaults to the driving azimuth at each run's start.
+    """
+    uv, s, speed = plan.uv, plan.s, plan.speed
+    step = np.linalg.norm(np.diff(uv, axis=0), axis=1)
     t_path = np.concatenate([[0.0], np.cumsum(step * 2.0 / (speed[1:] + speed[:-1]))])
 
     dt = 1.0 / drive.rate_hz
@@ -209,6 +258,8 @@ def simulate_drive(drive: DriveConfig, world: WorldConfig, street_azimuth_deg: f
     sway = np.sin(2 * np.pi * t_rel[:, None] / periods + phases)
     d_roll = amp[0] * (0.7 * sway[:, 0] + 0.3 * sway[:, 1])
     d_pitch = amp[1] * (0.7 * sway[:, 2] + 0.3 * sway[:, 3])
+    if plan.curvature is not None and plan.lean_deg_per_mps2 > 0:
+        d_roll, d_pitch = _lean(plan, s_k, dt, d_roll, d_pitch)
     R_street_body = R_street_road @ rpy_to_matrix(d_roll, d_pitch, 0.0)
 
     R_ls = R_local_street(street_azimuth_deg)
@@ -217,16 +268,32 @@ def simulate_drive(drive: DriveConfig, world: WorldConfig, street_azimuth_deg: f
     time = drive.start_time_s + t_rel
     v_local = np.gradient(p_local, time, axis=0)
 
-    pass_k = np.interp(s_k, s, pass_id.astype(float))
-    run_k = np.interp(s_k, s, on_run.astype(float)) > 0.5
-    windows, headings = [], []
-    for p in run_pass:
+    pass_k = np.interp(s_k, s, plan.pass_id.astype(float))
+    run_k = np.interp(s_k, s, plan.on_run.astype(float)) > 0.5
+    windows, starts = [], []
+    for p in plan.run_pass:
         sel = np.flatnonzero(run_k & (np.round(pass_k) == p))
         windows.append((time[sel[0]], time[sel[-1]]))
-        heading = street_azimuth_deg + (0.0 if directions[p] > 0 else 180.0)
-        headings.append(np.mod(heading, 360.0))
+        starts.append(sel[0])
+    if run_heading_deg is None:
+        v0 = v_local[starts]
+        run_heading_deg = np.mod(np.degrees(np.arctan2(v0[:, 0], v0[:, 1])), 360.0)
     return Drive(time, p_local, R_local_body, v_local, u, np.asarray(windows),
-                 np.asarray(headings))
+                 np.asarray(run_heading_deg, np.float64))
+
+
+def _lean(plan: PathPlan, s_k: Array, dt: float, d_roll: Array, d_pitch: Array
+          ) -> tuple[Array, Array]:
+    """Sway plus the body's lean: roll out of turns, pitch down when braking (lagged)."""
+    speed_k = np.interp(s_k, plan.s, plan.speed)
+    a_lateral = speed_k**2 * np.interp(s_k, plan.s, plan.curvature)      # towards the left
+    a_along = np.interp(s_k, plan.s, np.gradient(0.5 * plan.speed**2, plan.s))
+    phi = np.exp(-dt / _LEAN_TIME_CONSTANT_S)
+    a = np.stack([a_lateral, a_along], -1)
+    lagged = _ar1((1.0 - phi) * a, phi, a[0])
+    gain = np.radians(plan.lean_deg_per_mps2)
+    # body y is right and z down: positive roll lowers the right side, the outside of a left turn
+    return d_roll + gain * lagged[:, 0], d_pitch + gain * lagged[:, 1]
 
 
 def _ar1(u: Array, phi: float, state: Array, block: int = 1024) -> Array:
@@ -365,12 +432,45 @@ def unit_error_process(time: Array, cfg: NavigationConfig, run_windows: Array, r
     return g, {}
 
 
-def sigma_profile(time: Array, cfg: NavigationConfig, run_windows: Array) -> Array:
+@dataclass(frozen=True)
+class WeakWindow:
+    """One weak-GNSS stretch in absolute time: the sigma ramps up to its plateau and back down.
+
+    Attributes
+    ----------
+    start_s, end_s : the stretch, GPS seconds of week.
+    ramp_s : time over which the sigma ramps up (after start) and down (before end), s.
+    position_sigma_m : (3,) north/east/down sigma on the plateau, m.
+    attitude_sigma_deg : (3,) roll/pitch/heading sigma on the plateau, deg.
+    run : the (1-based) run the stretch lies in, None outside the runs.
+    where : what caused it ("config", or the street canyon's name).
+    """
+
+    start_s: float
+    end_s: float
+    ramp_s: float
+    position_sigma_m: tuple[float, float, float]
+    attitude_sigma_deg: tuple[float, float, float]
+    run: int | None = None
+    where: str = "config"
+
+
+def weak_windows(cfg: NavigationConfig, run_windows: Array) -> list[WeakWindow]:
+    """The ``weak_gnss`` segments of a navigation config as absolute windows."""
+    out = []
+    for seg in cfg.weak_gnss:
+        t0, t1 = weak_window(seg.run, seg.start_fraction, seg.end_fraction, run_windows)
+        out.append(WeakWindow(t0, t1, seg.ramp_s, tuple(seg.position_sigma_m),
+                              tuple(seg.attitude_sigma_deg), seg.run))
+    return out
+
+
+def sigma_profile(time: Array, cfg: NavigationConfig, windows: list[WeakWindow]) -> Array:
     """Per-epoch sigma (N, 6): north, east, down (m), roll, pitch, heading (rad)."""
     nominal = np.concatenate([cfg.position_sigma_m, np.radians(cfg.attitude_sigma_deg)])
     sigma = np.broadcast_to(nominal, (len(time), 6)).copy()
-    for seg in cfg.weak_gnss:
-        t0, t1 = weak_window(seg.run, seg.start_fraction, seg.end_fraction, run_windows)
+    for seg in windows:
+        t0, t1 = seg.start_s, seg.end_s
         ramp = max(min(seg.ramp_s, (t1 - t0) / 2), 1e-9)
         w = np.minimum(_smooth_step((time - t0) / ramp), _smooth_step((t1 - time) / ramp))
         weak = np.concatenate([seg.position_sigma_m, np.radians(seg.attitude_sigma_deg)])
@@ -400,6 +500,7 @@ class Navigation:
     position_error_local : (N, 3) navigation minus true IMU position, local ENU metres.
     attitude_error_local : (N, 3) rotation vector of R_nav R_true^T, local ENU axes, radians.
     drawn : what the error model drew (:func:`unit_error_process`).
+    weak : the weak-GNSS stretches (config segments, then a city's canyon passages).
     """
 
     trajectory: Trajectory
@@ -410,12 +511,19 @@ class Navigation:
     position_error_local: Array
     attitude_error_local: Array
     drawn: dict = field(default_factory=dict)
+    weak: list[WeakWindow] = field(default_factory=list)
 
 
 def simulate_navigation(drive: Drive, frame: LocalFrame, cfg: NavigationConfig, rate_hz: float,
                         gps_week: int, wander_angle_deg: float,
-                        rng: np.random.Generator) -> Navigation:
-    """Truth + errors of ``cfg.error_model``, and the smrmsg (see the module docstring)."""
+                        rng: np.random.Generator,
+                        extra_weak: list[WeakWindow] | None = None) -> Navigation:
+    """Truth + errors of ``cfg.error_model``, and the smrmsg (see the module docstring).
+
+    The weak-GNSS stretches are ``cfg.weak_gnss`` and ``extra_weak`` (a city's street canyon);
+    all of them are in :attr:`Navigation.weak`.
+    """
+    weak = weak_windows(cfg, drive.run_windows) + list(extra_weak or [])
     time = drive.time
     n = len(time)
     lat, lon, h = frame.local_to_geodetic(drive.p_local)
@@ -427,7 +535,7 @@ def simulate_navigation(drive: Drive, frame: LocalFrame, cfg: NavigationConfig, 
     # the smrmsg file (TrajectoryAccuracy.at) gets exactly the sigma of the injected process.
     t_acc = np.arange(time[0], time[-1], 1.0 / cfg.smrmsg_rate_hz)
     t_acc = np.append(t_acc, time[-1]) if time[-1] - t_acc[-1] > 1e-6 else t_acc
-    sigma_acc = sigma_profile(t_acc, cfg, drive.run_windows)
+    sigma_acc = sigma_profile(t_acc, cfg, weak)
     sigma_nominal = np.stack([np.interp(time, t_acc, sigma_acc[:, k]) for k in range(6)], -1)
     g, drawn = unit_error_process(time, cfg, drive.run_windows, rate_hz, rng)
     error_nominal = sigma_nominal * g
@@ -465,8 +573,7 @@ def simulate_navigation(drive: Drive, frame: LocalFrame, cfg: NavigationConfig, 
                        gps_week=gps_week)
 
     # what the INS reports: the nominal-sigma profile (or the nominal sigma throughout), scaled
-    reported = (sigma_profile(t_acc, cfg.model_copy(update={"weak_gnss": []}), drive.run_windows)
-                if cfg.smrmsg_constant_in_weak else sigma_acc)
+    reported = sigma_profile(t_acc, cfg, []) if cfg.smrmsg_constant_in_weak else sigma_acc
     if cfg.smrmsg_scale != 1.0:
         reported = reported * cfg.smrmsg_scale
     # velocity RMS: the RMS rate of change of the unit process, times the position RMS
@@ -476,4 +583,4 @@ def simulate_navigation(drive: Drive, frame: LocalFrame, cfg: NavigationConfig, 
     accuracy = TrajectoryAccuracy(t_acc, reported[:, :3], velocity_rms, reported[:, 3:],
                                   source="smrmsg")
     return Navigation(nav, accuracy, truth, error, sigma, p_local_nav - drive.p_local,
-                      att_err_local, drawn)
+                      att_err_local, drawn, weak)
