@@ -3,6 +3,7 @@
     drive = load_drive(project)                     # graphcal.drive: runs in the scanner frame
     problem = build_problem(drive, mode)            # graphcal.problem: geometry, node priors
     solution = Adjustment(problem).solve()          # graphcal.adjustment: patches, matches, graph
+    spread = jackknife_boresight(drive, problem, solution)  # graphcal.jackknife (optional)
     result = to_result(drive, problem, solution)    # graphcal.summary: sigmas, verdicts, history
     record_before / record_after(recorder, ...)     # graphcal.recording: what a developer sees
 
@@ -22,6 +23,7 @@ from numpy.typing import NDArray
 from graphcal.adjustment import Adjustment, Problem, Solution
 from graphcal.config import Project
 from graphcal.drive import Drive, Progress, load_drive, no_progress
+from graphcal.jackknife import jackknife_boresight
 from graphcal.problem import build_problem
 from graphcal.recording import Recorder, record_after, record_before
 from graphcal.result import CalibrationResult
@@ -65,7 +67,9 @@ def calibrate(project: Project, mode: str | None = None, *, recorder: Recorder |
 
     adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration)
     solution = adjustment.solve()
-    result = to_result(drive, problem, solution, time.perf_counter() - start)
+    spread = (jackknife_boresight(drive, problem, solution, progress)
+              if mode == "joint" and project.config.solver.jackknife_runs else None)
+    result = to_result(drive, problem, solution, time.perf_counter() - start, spread)
     record_after(recorder, problem, solution, clouds_before, output.cross_section_width_m,
                  output.max_points_per_run, drive)
     return Calibration(result, drive, problem, solution)

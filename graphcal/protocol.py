@@ -147,6 +147,15 @@ def scanner_rows(s: Mapping[str, Any]) -> list[tuple[str, str, str, str, str, st
     return rows
 
 
+def sigma_origin(s: Mapping[str, Any]) -> str | None:
+    """Where the 1-sigma column comes from, when a jackknife ran ([solver] jackknife_runs)."""
+    if not s.get("boresight_sigma_jackknife_deg"):
+        return None
+    return ("1-sigma: the larger of the formal (" + format_vector(
+        s.get("boresight_sigma_formal_deg"), "{:.4f}") + ") and the leave-one-run-out ("
+        + format_vector(s.get("boresight_sigma_jackknife_deg"), "{:.4f}") + ") per angle, deg")
+
+
 def format_vector(values: Any, fmt: str) -> str:
     if not values:
         return "-"
@@ -207,6 +216,9 @@ def protocol_from_json(data: Mapping[str, Any]) -> str:
         obs = s.get("observability") or {}
         notes = [f"{a}: {obs[a]['note']}" for a in ANGLES if (obs.get(a) or {}).get("note")]
         lines += [f"  note  {n}" for n in notes]
+        origin = sigma_origin(s)
+        if origin:
+            lines.append(f"  {origin}")
         lever = f"  Lever arm [m]:  {format_vector(s.get('lever_arm_m'), '{:+.4f}')}"
         if s.get("lever_arm_sigma_m"):
             lever += f"   (1-sigma {format_vector(s.get('lever_arm_sigma_m'), '{:.4f}')})"

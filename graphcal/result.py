@@ -38,6 +38,8 @@ class ScannerResult:
     nominal_boresight_rpy_deg: Array | None = None
     estimated: bool = True
     observability: list[AngleObservability] = field(default_factory=list)
+    formal_sigma_deg: Array | None = None  # the covariance's, when a jackknife widened the sigma
+    jackknife_sigma_deg: Array | None = None  # leave-one-run-out ([solver] jackknife_runs)
 
 
 @dataclass

@@ -12,6 +12,7 @@ import numpy as np
 
 from graphcal.adjustment import Problem, Solution
 from graphcal.drive import Drive
+from graphcal.jackknife import Jackknife
 from graphcal.observability import boresight_verdicts
 from graphcal.result import (
     CalibrationResult,
@@ -22,14 +23,20 @@ from graphcal.result import (
 )
 
 
-def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float) -> CalibrationResult:
-    """The CalibrationResult of a solution: values, sigmas, verdicts, noise model and history."""
+def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
+              jackknife: Jackknife | None = None) -> CalibrationResult:
+    """The CalibrationResult of a solution: values, sigmas, verdicts, noise model and history.
+
+    With a ``jackknife`` each angle's sigma is the larger of the formal and the jackknife one.
+    """
     cfg = problem.config
     mode = cfg.solver.mode
     scanners: dict[str, ScannerResult] = {}
     warnings: list[str] = []
     for s, sc in enumerate(problem.scanners):
-        sigma = np.degrees(np.sqrt(np.clip(np.diag(sol.boresight_cov[s]), 0, None)))
+        formal = np.degrees(np.sqrt(np.clip(np.diag(sol.boresight_cov[s]), 0, None)))
+        spread = jackknife.sigma_deg[s] if jackknife is not None else None
+        sigma = formal if spread is None else np.maximum(formal, spread)
         cond = np.degrees(sol.boresight_cond_sigma[s])
         obs = boresight_verdicts(sigma, cond, cfg.solver.boresight_prior_sigma_deg, mode,
                                  [r for r in problem.runs if r.scanner == s]) \
@@ -41,7 +48,9 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float) -
             boresight_sigma_deg=sigma if sc.estimate_boresight else np.full(3, np.nan),
             lever_arm_m=sol.estimate.lever_arm[s].copy(), lever_arm_sigma_m=lever_sigma,
             nominal_boresight_rpy_deg=np.degrees(sc.boresight_rpy),
-            estimated=sc.estimate_boresight, observability=obs)
+            estimated=sc.estimate_boresight, observability=obs,
+            formal_sigma_deg=formal if spread is not None else None,
+            jackknife_sigma_deg=spread)
         for o in obs:
             if o.verdict != "determined":
                 warnings.append(f"{sc.name} {o.angle}: {o.verdict} ({o.note})")

@@ -18,6 +18,7 @@ from graphcal.protocol import (
     other_settings_rows,
     results_rows,
     scanner_rows,
+    sigma_origin,
 )
 from graphcal.result import ANGLES, CalibrationResult
 
@@ -56,6 +57,9 @@ def render_protocol(result: CalibrationResult | Mapping[str, Any], console: Any)
             table.add_row(*row[:-1], f"[{color}]{escape(row[-1])}[/{color}]")
         console.print(table)
         lever = format_vector(s.get("lever_arm_m"), "{:+.4f}")
+        origin = sigma_origin(s)
+        if origin:
+            console.print(escape(f"  {origin}"), highlight=False)
         console.print(escape(f"  Lever arm [m]: {lever}"), highlight=False)
         obs = s.get("observability") or {}
         for angle in ANGLES:

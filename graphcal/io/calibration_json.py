@@ -89,6 +89,9 @@ def result_json(result: CalibrationResult) -> dict[str, Any]:
         }
         if s.lever_arm_sigma_m is not None:
             entry["lever_arm_sigma_m"] = _floats(s.lever_arm_sigma_m)
+        if s.jackknife_sigma_deg is not None:
+            entry["boresight_sigma_formal_deg"] = _floats(s.formal_sigma_deg)
+            entry["boresight_sigma_jackknife_deg"] = _floats(s.jackknife_sigma_deg)
         if s.nominal_boresight_rpy_deg is not None:
             entry["nominal_boresight_rpy_deg"] = _floats(s.nominal_boresight_rpy_deg)
         entry["estimated"] = bool(s.estimated)

@@ -1,0 +1,78 @@
+"""Leave-one-run-out sigmas ([solver] jackknife_runs): the reported sigma is the larger of the
+formal and the jackknife one, both are in calibration.json and the protocol says so."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import graphcal
+from graphcal.io.calibration_json import result_json
+from graphcal.protocol import protocol_text
+
+SMALL_SIM = """
+seed = 7
+[world]
+street_length_m = 70.0
+[drive]
+speed_mps = 8.0
+[scanner]
+line_rate_hz = 50.0
+angular_step_deg = 0.6
+true_boresight_rpy_deg = [0.03, -0.02, 0.08]
+[navigation]
+error_model = "sinusoids"
+"""
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    root = tmp_path_factory.mktemp("jackknife")
+    (root / "sim.toml").write_text(SMALL_SIM)
+    sim = graphcal.simulate_drive(root / "sim.toml", root / "data")
+    project = graphcal.load_project(sim.project, {"solver": {"jackknife_runs": True}})
+    return graphcal.calibrate(project), sim
+
+
+def test_the_sigma_is_the_larger_of_formal_and_jackknife(calibrated):
+    calib, sim = calibrated
+    s = calib.result.scanners["VZ-400"]
+    assert s.jackknife_sigma_deg is not None and np.all(np.isfinite(s.jackknife_sigma_deg))
+    assert np.all(s.jackknife_sigma_deg > 0)
+    np.testing.assert_allclose(s.boresight_sigma_deg,
+                               np.maximum(s.formal_sigma_deg, s.jackknife_sigma_deg))
+    formal = np.degrees(np.sqrt(np.diag(calib.solution.boresight_cov[0])))
+    np.testing.assert_allclose(s.formal_sigma_deg, formal)
+
+
+def test_the_jackknife_is_the_spread_of_drop_one_solves(calibrated):
+    """sigma_J = sqrt((n-1)/n sum_k (b_k - mean)^2), recomputed from n drop-one solves made here
+    through the public pieces (each from the full solution's boresight, no held first stage)."""
+    from graphcal.adjustment import Adjustment
+    from graphcal.problem import build_problem
+
+    calib, _ = calibrated
+    n = len(calib.problem.runs)
+    start = {"VZ-400": calib.result.scanners["VZ-400"].boresight_rpy_deg}
+    b = []
+    for k in range(n):
+        sub = build_problem(calib.drive, "joint", start, only=[i for i in range(n) if i != k])
+        sub.config.solver.coarse_to_fine = False
+        b.append(np.degrees(Adjustment(sub).solve().estimate.boresight_rpy[0]))
+    b = np.array(b)
+    expected = np.sqrt((n - 1) / n * ((b - b.mean(axis=0)) ** 2).sum(axis=0))
+    np.testing.assert_allclose(calib.result.scanners["VZ-400"].jackknife_sigma_deg, expected,
+                               rtol=1e-6, atol=1e-9)
+
+
+def test_the_result_file_and_protocol_carry_both(calibrated):
+    calib, _ = calibrated
+    entry = result_json(calib.result)["scanners"]["VZ-400"]
+    assert len(entry["boresight_sigma_formal_deg"]) == 3
+    assert len(entry["boresight_sigma_jackknife_deg"]) == 3
+    assert "leave-one-run-out" in protocol_text(calib.result)
+
+
+def test_without_the_option_there_is_no_jackknife(calibrated):
+    calib, sim = calibrated
+    assert graphcal.load_project(sim.project).config.solver.jackknife_runs is False
