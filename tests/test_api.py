@@ -10,23 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sims import small_street
 
 import graphcal
 from graphcal.evaluation import compare_to_truth
 
-SMALL_SIM = """
-seed = 11
-[world]
-street_length_m = 70.0
-[drive]
-speed_mps = 8.0
-[scanner]
-line_rate_hz = 50.0
-angular_step_deg = 0.6
-true_boresight_rpy_deg = [-0.05, 0.04, 0.12]
-[navigation]
-zero_errors = true  # perfect navigation: a boresight-only solve must hit the truth
-"""
+SMALL_SIM = small_street(11, (-0.05, 0.04, 0.12),
+                         "zero_errors = true  # perfect navigation: boresight-only must hit the truth")
 
 
 def digests(folder: Path) -> dict[str, str]:

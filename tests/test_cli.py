@@ -11,18 +11,9 @@ from pathlib import Path
 import laspy
 import numpy as np
 import pytest
+from sims import small_street
 
-SMALL_SIM = """
-seed = 5
-[world]
-street_length_m = 70.0
-[drive]
-speed_mps = 8.0
-[scanner]
-line_rate_hz = 50.0
-angular_step_deg = 0.6
-true_boresight_rpy_deg = [0.04, -0.03, 0.1]
-"""
+SMALL_SIM = small_street(5, (0.04, -0.03, 0.1))
 
 
 def graphcal(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:

@@ -5,24 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from sims import small_street
 
 import graphcal
 from graphcal.io.calibration_json import result_json
 from graphcal.protocol import protocol_text
 
-SMALL_SIM = """
-seed = 7
-[world]
-street_length_m = 70.0
-[drive]
-speed_mps = 8.0
-[scanner]
-line_rate_hz = 50.0
-angular_step_deg = 0.6
-true_boresight_rpy_deg = [0.03, -0.02, 0.08]
-[navigation]
-error_model = "sinusoids"
-"""
+SMALL_SIM = small_street(7, (0.03, -0.02, 0.08), 'error_model = "sinusoids"')
 
 
 @pytest.fixture(scope="module")
