@@ -20,19 +20,24 @@ with R_s = R_bore(rpy_s) C-free (u = C x_scanner), a_s the lever arm, and T, b s
 c_i w_ij R_nav_i (x) u_i and c_i w_ij R_nav_i over the points i (coefficient c_i = -1/n_A or
 +1/n_B, node weight w_ij). Each point still has its own pose: this is exact for the small-angle
 model, not a rigid-patch shortcut. Analytic Jacobians; tests compare them with numerical ones.
+
+Two ways into gtsam: :func:`make_custom_factor`, one CustomFactor per correspondence (the
+reference, one Python call per correspondence and linearisation), and :func:`make_block_factor`,
+one CustomFactor for a block of correspondences whose residuals and Jacobians
+:meth:`PairSums.rows` forms at once (one Python call per block). The sums are formed per patch
+(a patch in several correspondences is summed once), then per correspondence.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
 from graphcal.model import RunGeometry
-from graphcal.rotations import rpy_to_matrix
 
 Array = NDArray[np.float64]
 
@@ -44,6 +49,8 @@ class PairSums:
     p0 : (M,) m . sum_i c_i p_nav_i.  normal : (M, 3).  W : (M, J).  T0 : (M, S, 3, 3, 3),
     b0 : (M, S, 3, 3).  Tj : (M, J, S, 3, 3, 3), bj : (M, J, S, 3, 3).
     nodes : (M, J) global node index or -1.  scanners : (M, S) scanner index or -1.
+    The value-free products :meth:`rows` uses are formed on first use and kept (the arrays are
+    not to be changed afterwards; :meth:`subset` makes new sums).
     """
 
     p0: Array
@@ -55,25 +62,108 @@ class PairSums:
     bj: Array
     nodes: NDArray[np.int64]
     scanners: NDArray[np.int64]
+    _cache: dict | None = field(default=None, init=False, repr=False, compare=False)
 
     def __len__(self) -> int:
         return len(self.p0)
 
     def residuals(self, all_nodes: Array, rpy: Array, lever: Array) -> Array:
         """(M,) residuals, vectorised; all_nodes (G, 6), rpy and lever (n_scanners, 3)."""
-        valid_s = self.scanners >= 0
-        s = np.where(valid_s, self.scanners, 0)
-        R = rpy_to_matrix(rpy[:, 0], rpy[:, 1], rpy[:, 2])[s] * valid_s[..., None, None]
-        a = lever[s] * valid_s[..., None]
-        Y0 = np.einsum("msakl,mskl->ma", self.T0, R) + np.einsum("msak,msk->ma", self.b0, a)
-        Yj = np.einsum("mjsakl,mskl->mja", self.Tj, R) + np.einsum("mjsak,msk->mja", self.bj, a)
-        valid_j = self.nodes >= 0
-        V = all_nodes[np.where(valid_j, self.nodes, 0)] * valid_j[..., None]
-        theta, d = V[..., :3], V[..., 3:]
+        return self.rows(all_nodes, rpy, lever, jacobians=False)[0]
+
+    def rows(self, all_nodes: Array, rpy: Array, lever: Array, jacobians: bool = True
+             ) -> tuple[Array, Array | None, Array | None, Array | None]:
+        """Residuals and Jacobians of every correspondence at once (the vectorised evaluate).
+
+        all_nodes (G, 6) indexed by ``nodes``; rpy and lever (n_scanners, 3) indexed by
+        ``scanners``. Returns r (M,) and, with ``jacobians``, J_nodes (M, J, 6) per node slot,
+        J_rpy (M, S, 3) and J_lever (M, S, 3) per scanner slot (zero in unused slots).
+        With m the normal, the parts that do not depend on the values are formed once
+        (:meth:`_constants`); the rest are matrix products with each scanner's R and lever.
+        """
+        c = self._constants()
+        M, J = self.W.shape
+        V = all_nodes[c["node_index"]]  # unused slots: any node, their sums are zero
+        theta = V[..., :3].reshape(M, 1, 3 * J)
+        mY0 = self.p0.copy()
+        Ym = np.zeros((M, 3 * J))  # Yj x m, node slots flattened
+        J_rpy = np.zeros((M, self.scanners.shape[1], 3)) if jacobians else None
+        J_lever = np.zeros_like(J_rpy) if jacobians else None
+        for s, k, on in c["slots"]:
+            v = np.concatenate((_rpy_matrix(rpy[k]).ravel(), lever[k]))  # R flattened, lever
+            TX = c["TX"][:, s]
+            part_Ym = TX @ v
+            part_mY0 = c["m0"][:, s] @ v
+            if jacobians:
+                # d/dv of theta . (Yj x m) + m . Y0: theta . (TX) + m0
+                G = c["m0"][:, s] + (theta @ TX)[:, 0]
+                part_rpy = G[:, :9] @ _rpy_matrix_derivatives(rpy[k]).reshape(3, 9).T
+                part_lever = G[:, 9:]
+            if on is not None:
+                part_Ym, part_mY0 = part_Ym * on[:, None], part_mY0 * on
+                if jacobians:
+                    part_rpy, part_lever = part_rpy * on[:, None], part_lever * on[:, None]
+            Ym += part_Ym
+            mY0 += part_mY0
+            if jacobians:
+                J_rpy[:, s] += part_rpy
+                J_lever[:, s] += part_lever
+        r = (mY0 + np.einsum("mja,mja->m", c["Wm"], V[..., 3:])
+             + np.einsum("mk,mk->m", theta[:, 0], Ym))
+        if not jacobians:
+            return r, None, None, None
+        return r, np.concatenate([Ym.reshape(M, J, 3), c["Wm"]], axis=-1), J_rpy, J_lever
+
+    def _constants(self) -> dict:
+        """What :meth:`rows` needs that depends on the sums alone (made once per PairSums).
+
+        Per scanner slot, the sums are contracted with v = [R flattened, lever] (12,):
+        TX : [Tj, bj] crossed with m, node slots and the point axis flattened,
+        (M, S, 3 J, 12), so Yj x m = TX v and, as theta . (Y x m) = Y . (m x theta), the
+        Jacobian of theta . (Yj x m) by v is theta . TX; m0 : m . [T0, b0], (M, S, 12), so
+        m . Y0 = m0 v; Wm : W m (M, J, 3); slots : (scanner slot, scanner, row mask or None
+        when every row has it); node_index : the node of every slot (0 where unused).
+        """
+        if self._cache is None:
+            self._cache = self._products()
+        if "slots" not in self._cache:
+            slots = []
+            for s in range(self.scanners.shape[1]):
+                for k in np.unique(self.scanners[:, s]):
+                    if k >= 0:
+                        on = self.scanners[:, s] == k
+                        slots.append((s, int(k), None if on.all() else on.astype(np.float64)))
+            self._cache["slots"] = slots
+            self._cache["node_index"] = np.where(self.nodes >= 0, self.nodes, 0)
+        return self._cache
+
+    def _products(self) -> dict[str, Array]:
+        """The per-row products of :meth:`_constants` (rows of a subset are rows of these)."""
+        M, J, S = self.Tj.shape[:3]
         m = self.normal
-        return (self.p0 + np.einsum("ma,ma->m", m, Y0)
-                + np.einsum("ma,mj,mja->m", m, self.W, d)
-                + np.einsum("mja,mja->m", theta, np.cross(Yj, m[:, None, :])))
+        T = np.concatenate([self.Tj.reshape(M, J, S, 3, 9), self.bj], axis=-1)  # (M,J,S,3,12)
+        mj = m[:, None, None, :, None]
+        # (T x m)[..., a, :] = T[..., b, :] m_c - T[..., c, :] m_b, (a, b, c) cyclic
+        TX = np.stack([T[..., 1, :] * mj[..., 2, :] - T[..., 2, :] * mj[..., 1, :],
+                       T[..., 2, :] * mj[..., 0, :] - T[..., 0, :] * mj[..., 2, :],
+                       T[..., 0, :] * mj[..., 1, :] - T[..., 1, :] * mj[..., 0, :]], axis=3)
+        T0 = np.concatenate([self.T0.reshape(M, S, 3, 9), self.b0], axis=-1)  # (M, S, 3, 12)
+        return {
+            "TX": np.ascontiguousarray(TX.transpose(0, 2, 1, 3, 4).reshape(M, S, 3 * J, 12)),
+            "m0": np.einsum("ma,msak->msk", m, T0),
+            "Wm": self.W[..., None] * m[:, None, :],
+        }
+
+    def subset(self, index: NDArray[np.int64], nodes: NDArray[np.int64] | None = None
+               ) -> PairSums:
+        """The sums of the correspondences ``index`` (rows of every array), with their node
+        slots renumbered to ``nodes`` (len(index), J) when given (e.g. a block's own nodes)."""
+        out = PairSums(self.p0[index], self.normal[index], self.W[index], self.T0[index],
+                       self.b0[index], self.Tj[index], self.bj[index],
+                       self.nodes[index] if nodes is None else nodes, self.scanners[index])
+        if self._cache is not None:
+            out._cache = {k: self._cache[k][index] for k in ("TX", "m0", "Wm")}
+        return out
 
     def factor(self, c: int) -> PairFactorData:
         """The data of correspondence c, trimmed to its real node and scanner slots."""
@@ -176,89 +266,106 @@ def _rpy_matrix_derivatives(rpy: Array) -> Array:
     return np.array([d_roll, d_pitch, d_yaw])
 
 
-def _scatter_sum(index: NDArray[np.int64], values: Array, size: int) -> Array:
-    """out[k] = sum of values[i] with index[i] == k, for (P, ...) values; sort + reduceat."""
-    out = np.zeros((size,) + values.shape[1:])
-    if len(index) == 0:
-        return out
-    order = np.argsort(index, kind="stable")
-    idx = index[order]
-    starts = np.r_[0, np.flatnonzero(np.diff(idx)) + 1]
-    out[idx[starts]] = np.add.reduceat(values[order], starts, axis=0)
-    return out
+def _ranks(group: NDArray[np.int64], value: NDArray[np.int64], size: int
+           ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64],
+                      NDArray[np.int64], int]:
+    """Slots of (group, value) pairs: the rank of each value among its group's distinct values.
 
-
-def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64], n_nodes: int,
-              point_index: list[NDArray[np.int64]],
-              point_coef: list[Array], point_factor: list[NDArray[np.int64]],
-              normal: Array) -> PairSums:
-    """Form the sums of all correspondences at once.
-
-    ``run_node_offset[r]`` is the global index of run r's first node (of its node group) and
-    ``n_nodes`` the number of nodes in all. The points of every correspondence come as flat
-    arrays, one block per run: for run r,
-    ``point_index[r]`` are shot indices, ``point_coef[r]`` their coefficients (-1/n_A or +1/n_B)
-    and ``point_factor[r]`` the correspondence each belongs to. ``normal`` (M, 3).
+    Returns the slot of every pair; per distinct pair its group, value and slot; and the most
+    slots of any group (values below ``size``).
     """
-    M = len(normal)
-    fac = np.concatenate(point_factor)
-    coef = np.concatenate(point_coef)
-    run_of = np.concatenate([np.full(len(i), r, np.int64) for r, i in enumerate(point_index)])
-    idx = np.concatenate(point_index)
-    seg = np.concatenate([runs[r].seg[i] for r, i in enumerate(point_index)])
-    alpha = np.concatenate([runs[r].alpha[i] for r, i in enumerate(point_index)])
-    scanner = np.concatenate([np.full(len(i), runs[r].scanner, np.int64)
-                              for r, i in enumerate(point_index)])
-    R_nav = np.concatenate([runs[r].R_nav[i] for r, i in enumerate(point_index)])
-    p_nav = np.concatenate([runs[r].p_nav[i] for r, i in enumerate(point_index)])
-    u = np.concatenate([runs[r].u[i] for r, i in enumerate(point_index)])
-    del idx
-
-    g0 = run_node_offset[run_of] + seg
-    # Node slots: rank of each (factor, node) among the factor's distinct nodes.
-    nodes_fp = np.concatenate([g0, g0 + 1])
-    fac2 = np.concatenate([fac, fac])
-    w2 = np.concatenate([1.0 - alpha, alpha])
-    pair_key = fac2.astype(np.int64) * (n_nodes + 1) + nodes_fp
-    uniq, inverse = np.unique(pair_key, return_inverse=True)
-    u_fac = uniq // (n_nodes + 1)
-    first = np.r_[0, np.flatnonzero(np.diff(u_fac)) + 1]
+    uniq, inverse = np.unique(group * size + value, return_inverse=True)
+    u_group = uniq // size
+    first = np.r_[0, np.flatnonzero(np.diff(u_group)) + 1]
     rank = np.arange(len(uniq)) - np.repeat(first, np.diff(np.r_[first, len(uniq)]))
-    J = int(rank.max()) + 1
-    slot2 = rank[inverse]
+    return rank[inverse.ravel()], u_group, uniq % size, rank, int(rank.max()) + 1
+
+
+def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64],
+              patch_run: NDArray[np.int64], patch_count: NDArray[np.int64],
+              point_index: NDArray[np.int64], side_a: NDArray[np.int64],
+              side_b: NDArray[np.int64], normal: Array) -> PairSums:
+    """Form the sums of all correspondences at once, each patch's points summed once.
+
+    U patches, sorted by run: ``patch_run`` (U,) their runs, ``patch_count`` (U,) their
+    points, ``point_index`` the shot indices of every patch's points, patch after patch.
+    ``run_node_offset[r]`` is the global index of run r's first node (of its node group).
+    Correspondence c joins patch ``side_a[c]`` (coefficient -1/n_A) and ``side_b[c]``
+    (+1/n_B) along ``normal`` (M, 3). A patch seen by several correspondences is summed once:
+    per patch and node the sums of w R_nav (x) u, w R_nav, w and p_nav over its points (w the
+    interpolation weight of the node), then per correspondence their signed, scaled sum.
+    """
+    M, U = len(normal), len(patch_run)
+    starts = np.r_[0, np.cumsum(patch_count)]
+    patch_of = np.repeat(np.arange(U), patch_count)
+    run_of = patch_run[patch_of]
+    bounds = np.searchsorted(run_of, np.arange(len(runs) + 1))
+    parts = [(runs[r], point_index[bounds[r]:bounds[r + 1]]) for r in range(len(runs))]
+    seg = np.concatenate([run.seg[i] for run, i in parts])
+    alpha = np.concatenate([run.alpha[i] for run, i in parts])
+    R_nav = np.concatenate([run.R_nav[i] for run, i in parts])
+    p_nav = np.concatenate([run.p_nav[i] for run, i in parts])
+    u = np.concatenate([run.u[i] for run, i in parts])
+
+    # Per patch: node slots from its first node on; each point feeds slots seg and seg + 1.
+    seg_min = np.minimum.reduceat(seg, starts[:-1])
+    n_slots = np.maximum.reduceat(seg, starts[:-1]) - seg_min + 2
+    Jp = int(n_slots.max())
+    key = patch_of * Jp + seg - seg_min[patch_of]
+    size = U * Jp
+    w0, w1 = 1.0 - alpha, alpha
+
+    def per_slot(values: Array) -> Array:
+        return np.bincount(key, w0 * values, size) + np.bincount(key + 1, w1 * values, size)
+
+    Tp = np.empty((size, 3, 3, 3))
+    bp = np.empty((size, 3, 3))
+    for a in range(3):
+        for k in range(3):
+            Rak = R_nav[:, a, k]
+            bp[:, a, k] = per_slot(Rak)
+            for m in range(3):
+                Tp[:, a, k, m] = per_slot(Rak * u[:, m])
+    Wp = per_slot(np.ones(len(seg)))
+    pn = np.stack([np.bincount(patch_of, p_nav[:, k], U) for k in range(3)], -1)
+
+    # Per correspondence: both patches' node entries, ranked into the correspondence's slots.
+    sides = []
+    for side, sign in ((side_a, -1.0), (side_b, 1.0)):
+        n = n_slots[side]
+        c = np.repeat(np.arange(M), n)
+        j = np.arange(len(c)) - np.repeat(np.cumsum(n) - n, n)
+        patch = side[c]
+        node = run_node_offset[patch_run[patch]] + seg_min[patch] + j
+        sides.append((c, patch * Jp + j, node, sign / patch_count[side]))
+    n_nodes = int(max(s[2].max() for s in sides)) + 1
+    slot, u_corr, u_node, u_rank, J = _ranks(np.concatenate([sides[0][0], sides[1][0]]),
+                                     np.concatenate([sides[0][2], sides[1][2]]), n_nodes + 1)
     nodes = np.full((M, J), -1, np.int64)
-    nodes[u_fac, rank] = uniq % (n_nodes + 1)
-
-    sc_key = fac * 1024 + scanner
-    s_uniq, s_inv = np.unique(sc_key, return_inverse=True)
-    s_fac = s_uniq // 1024
-    s_first = np.r_[0, np.flatnonzero(np.diff(s_fac)) + 1]
-    s_rank = np.arange(len(s_uniq)) - np.repeat(s_first, np.diff(np.r_[s_first, len(s_uniq)]))
-    S = int(s_rank.max()) + 1
-    s_slot = s_rank[s_inv]
+    nodes[u_corr, u_rank] = u_node
+    scanner_of_run = np.array([run.scanner for run in runs], np.int64)
+    sc_a, sc_b = scanner_of_run[patch_run[side_a]], scanner_of_run[patch_run[side_b]]
+    S = 1 if np.all(sc_a == sc_b) else 2
     scanners = np.full((M, S), -1, np.int64)
-    scanners[s_fac, s_rank] = s_uniq % 1024
+    scanners[:, 0] = np.minimum(sc_a, sc_b)
+    if S == 2:
+        scanners[:, 1] = np.where(sc_a != sc_b, np.maximum(sc_a, sc_b), -1)
+    scanner_slot = [(sc_a > sc_b).astype(np.int64), (sc_b > sc_a).astype(np.int64)]
 
-    p0 = np.einsum("ma,ma->m", _scatter_sum(fac, coef[:, None] * p_nav, M), normal)
-
-    Ru = R_nav[:, :, :, None] * u[:, None, None, :]  # (P, 3, 3, 3): R_nav[:, a, k] u[l]
-    # Each point feeds its two node slots with weights (1 - alpha) and alpha; the node-free sums
-    # T0, b0 are the sums over the slots (the weights add up to one).
-    P = len(fac)
-    cw = np.concatenate([coef, coef]) * w2
-    W = _scatter_sum(fac2 * J + slot2, cw, M * J).reshape(M, J)
-    size = M * J * S
-    Tj = np.zeros((size, 27))
-    bj = np.zeros((size, 9))
-    for half in (slice(0, P), slice(P, 2 * P)):
-        fjs = (fac2[half] * J + slot2[half]) * S + s_slot
-        Tj += _scatter_sum(fjs, cw[half, None] * Ru.reshape(P, 27), size)
-        bj += _scatter_sum(fjs, cw[half, None] * R_nav.reshape(P, 9), size)
-    Tj = Tj.reshape(M, J, S, 3, 3, 3)
-    bj = bj.reshape(M, J, S, 3, 3)
-    T0 = Tj.sum(axis=1)
-    b0 = bj.sum(axis=1)
-    return PairSums(p0, normal, W, T0, b0, Tj, bj, nodes, scanners)
+    Tj = np.zeros((M, J, S, 3, 3, 3))
+    bj = np.zeros((M, J, S, 3, 3))
+    W = np.zeros((M, J))
+    n_a = len(sides[0][0])
+    for h, (c, flat, _, coef) in enumerate(sides):
+        sl = slot[:n_a] if h == 0 else slot[n_a:]
+        ss = scanner_slot[h][c]
+        # slots are distinct within one side of a correspondence: plain fancy-index adds
+        Tj[c, sl, ss] += coef[c][:, None, None, None] * Tp[flat]
+        bj[c, sl, ss] += coef[c][:, None, None] * bp[flat]
+        W[c, sl] += coef[c] * Wp[flat]
+    coef_a, coef_b = sides[0][3], sides[1][3]
+    p0 = np.einsum("ma,ma->m", coef_a[:, None] * pn[side_a] + coef_b[:, None] * pn[side_b], normal)
+    return PairSums(p0, normal, W, Tj.sum(axis=1), bj.sum(axis=1), Tj, bj, nodes, scanners)
 
 
 @dataclass
@@ -316,3 +423,60 @@ def make_custom_factor(data: PairFactorData, keys: FactorKeys, noise: gtsam.nois
         return np.array([r])
 
     return gtsam.CustomFactor(noise, ordered, error)
+
+
+def make_block_factor(sums: PairSums, keys: FactorKeys, sigmas: Array) -> gtsam.CustomFactor:
+    """One gtsam.CustomFactor for a block of correspondences: a stacked residual (B,).
+
+    ``sums.nodes`` index the block's own nodes (``keys.node_keys``, or the rows of
+    ``keys.node_values`` when the trajectory is held); ``sums.scanners`` and the rpy and lever
+    lists of ``keys`` are per scanner of the whole problem (None: held, or not in the block).
+    ``sigmas`` (B,) are the rows' sigmas, robust weights folded in. One Python call per block and
+    linearisation, the Jacobians from :meth:`PairSums.rows`, in the order of ``keys.ordered()``.
+    """
+    ordered = keys.ordered()
+    rpy_var = [(s, k) for s, k in enumerate(keys.rpy_keys) if k is not None]
+    lever_var = [(s, k) for s, k in enumerate(keys.lever_keys) if k is not None]
+    on_scanner = {s: (sums.scanners == s).astype(np.float64) for s, _ in rpy_var + lever_var}
+    rows, slots = np.nonzero(sums.nodes >= 0)
+    local = sums.nodes[rows, slots]
+    n_keys = len(keys.node_keys) if keys.node_keys is not None else 0
+
+    def error(_: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None
+              ) -> np.ndarray:
+        nodes = (keys.node_values if keys.node_keys is None
+                 else np.stack([values.atVector(k) for k in keys.node_keys]))
+        rpy = keys.rpy_values.copy()
+        for s, k in rpy_var:
+            rpy[s] = values.atVector(k)
+        lever = keys.lever_values.copy()
+        for s, k in lever_var:
+            lever[s] = values.atVector(k)
+        r, J_nodes, J_rpy, J_lever = sums.rows(nodes, rpy, lever, jacobians=H is not None)
+        if H is not None:
+            i = 0
+            if n_keys:
+                per_key = np.zeros((n_keys, len(r), 6))
+                per_key[local, rows] = J_nodes[rows, slots]
+                for j in range(n_keys):
+                    H[i] = per_key[j]
+                    i += 1
+            for s, _k in rpy_var:
+                H[i] = np.einsum("bs,bsq->bq", on_scanner[s], J_rpy)
+                i += 1
+            for s, _k in lever_var:
+                H[i] = np.einsum("bs,bsq->bq", on_scanner[s], J_lever)
+                i += 1
+        return r
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Diagonal.Sigmas(sigmas), ordered, error)
+
+
+def robust_weights(u: Array, kernel: str, k: float) -> Array:
+    """IRLS weights of whitened residuals u for the Huber or Cauchy kernel of width k (gtsam's)."""
+    a = np.abs(u)
+    if kernel == "huber":
+        return np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
+    if kernel == "cauchy":
+        return 1.0 / (1.0 + (a / k) ** 2)
+    return np.ones_like(a)

@@ -1,4 +1,4 @@
-"""The Python API (graphcal.load_project / calibrate / adjust / write_outputs / simulate), tested
+"""The Python API (graphcal.load_project / calibrate / adjust / write_outputs / simulate_drive), tested
 like the CLI: a known boresight recovered, the files of the conventions written, bad input a
 one-line GraphcalError, inputs untouched."""
 
@@ -10,23 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sims import small_street
 
 import graphcal
 from graphcal.evaluation import compare_to_truth
 
-SMALL_SIM = """
-seed = 11
-[world]
-street_length_m = 70.0
-[drive]
-speed_mps = 8.0
-[scanner]
-line_rate_hz = 50.0
-angular_step_deg = 0.6
-true_boresight_rpy_deg = [-0.05, 0.04, 0.12]
-[navigation]
-zero_errors = true  # perfect navigation: a boresight-only solve must hit the truth
-"""
+SMALL_SIM = small_street(11, (-0.05, 0.04, 0.12),
+                         "zero_errors = true  # perfect navigation: boresight-only must hit the truth")
 
 
 def digests(folder: Path) -> dict[str, str]:
@@ -37,7 +27,7 @@ def digests(folder: Path) -> dict[str, str]:
 def sim(tmp_path_factory):
     root = tmp_path_factory.mktemp("api")
     (root / "small.toml").write_text(SMALL_SIM)
-    return graphcal.simulate(root / "small.toml", root / "data")
+    return graphcal.simulate_drive(root / "small.toml", root / "data")
 
 
 @pytest.fixture(scope="module")
@@ -107,3 +97,9 @@ def test_a_spinning_lidar_beside_a_line_scanner_is_refused_in_one_line(tmp_path)
     with pytest.raises(graphcal.GraphcalError, match="spinning") as info:
         graphcal.calibrate(tmp_path / "p.toml")
     assert "\n" not in str(info.value) and "p.toml" in str(info.value)
+
+
+def test_the_api_survives_importing_the_simulator_package():
+    import graphcal.simulate.config  # noqa: F401  (rebinds graphcal.simulate to the package)
+
+    assert callable(graphcal.simulate_drive) and callable(graphcal.calibrate)

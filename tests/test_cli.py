@@ -11,18 +11,9 @@ from pathlib import Path
 import laspy
 import numpy as np
 import pytest
+from sims import small_street
 
-SMALL_SIM = """
-seed = 5
-[world]
-street_length_m = 70.0
-[drive]
-speed_mps = 8.0
-[scanner]
-line_rate_hz = 50.0
-angular_step_deg = 0.6
-true_boresight_rpy_deg = [0.04, -0.03, 0.1]
-"""
+SMALL_SIM = small_street(5, (0.04, -0.03, 0.1))
 
 
 def graphcal(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
@@ -232,7 +223,7 @@ def test_interrupt_leaves_no_half_written_file(drive, tmp_path):
     deadline = time.time() + 120
     while not out.exists() and time.time() < deadline:  # wait until it is working
         time.sleep(0.1)
-    time.sleep(2.0)
+    time.sleep(0.3)  # calibrate writes its first file within ~2 s of making the folder
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
