@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from graphcal.config import Project
 from graphcal.errors import ConfigError, InputError
-from graphcal.geodesy import LocalFrame
+from graphcal.geodesy import LocalFrame, PointCrs
 from graphcal.georeference import Mounting, ungeoreference
 from graphcal.io.csv_trajectory import read_trajectory
 from graphcal.io.las import PointCloud, read_points, split_by_point_source_id
@@ -44,7 +44,7 @@ class Run:
     path: Path
     x_scanner: Array  # (N, 3) SOCS metres
     t: Array  # (N,) GPS seconds of week
-    cloud: PointCloud | None  # None for a spinning lidar's chunk (no LAS file behind it)
+    crs: PointCrs | None  # of the file, to write it back; None for a spinning lidar's chunk
     file_index: NDArray[np.int64] | None = None  # indices in the file when split by source id
 
 
@@ -128,7 +128,8 @@ def load_drive(project: Project, progress: Progress = no_progress) -> Drive:
                                                source=str(path))
                 index = (np.flatnonzero(cloud.point_source_id == source_id)
                          if source_id is not None else None)
-                runs.append(Run(name, s, path, x_scanner, part.gps_time, part, index))
+                # Only the CRS of the file is kept: its coordinates are not needed again.
+                runs.append(Run(name, s, path, x_scanner, part.gps_time, part.crs, index))
                 t_georef += time.perf_counter() - tb
             done += 1
     if len({r.name for r in runs}) != len(runs):  # e.g. run_1.las of two scanners

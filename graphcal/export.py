@@ -99,7 +99,7 @@ def write_corrected_points(calib: Calibration, out_dir: Path, fmt: str = "same")
         for i in members:
             run = drive.runs[i]
             p_local = georeference_run(problem.runs[i], est)
-            new = run.cloud.crs.from_ecef(drive.frame.local_to_ecef(p_local))
+            new = run.crs.from_ecef(drive.frame.local_to_ecef(p_local))
             xyz[slice(None) if run.file_index is None else run.file_index] = new
         stem = path.stem
         if stems.count(stem) > 1:

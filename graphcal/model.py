@@ -56,9 +56,9 @@ class RunGeometry:
     trajectory) and the index of its scanner.
     t : (N,) shot times.  u : (N, 3) scanner points rotated by the nominal C (``C x_scanner``).
     p_nav : (N, 3) navigation IMU position at each shot (local ENU).
-    R_nav : (N, 3, 3) navigation body-to-local rotation at each shot.
+    R_nav : (N, 3, 3) float32, navigation body-to-local rotation at each shot.
     node_times : (K,) times of the correction nodes.  seg : (N,) index k of the node before each
-    shot.  alpha : (N,) fraction of the way from node k to node k + 1.
+    shot (int32).  alpha : (N,) fraction of the way from node k to node k + 1.
     """
 
     name: str
@@ -69,11 +69,16 @@ class RunGeometry:
     p_nav: Array
     R_nav: Array
     node_times: Array
-    seg: NDArray[np.int64] = field(init=False)
+    seg: NDArray[np.int32] = field(init=False)
     alpha: Array = field(init=False)
 
     def __post_init__(self) -> None:
-        self.seg, self.alpha = node_segments(self.node_times, self.t)
+        # The per-shot rotation is the largest array of a drive (72 B a point in float64): stored
+        # in float32 it errs by 6e-8 rad, 3 um at 50 m. Every product with it is taken with a
+        # float64 operand (points, weights), so the arithmetic stays in float64.
+        self.R_nav = np.asarray(self.R_nav, dtype=np.float32)
+        seg, self.alpha = node_segments(self.node_times, self.t)
+        self.seg = seg.astype(np.int32)
 
     def __len__(self) -> int:
         return len(self.t)
