@@ -10,8 +10,11 @@ moves a point stamped s by ``exp((s - 1) log(last_delta))``: it assumes one scan
 between two consecutive scans, and refers the deskewed scan to its LAST point's time. When scans
 were recorded sparsely (the Leo drive keeps one 0.1 s revolution every 0.7 s) that motion is
 several times too large, so the relative motion handed to kiss-icp's own deskew is scaled to the
-scan's duration (:class:`_DurationScaledDeskew`). The reference time of a pose is therefore the
-time of the scan's last point (its mid-time when deskew is off).
+scan's duration (:class:`_DurationScaledDeskew`).
+
+The reference time of a pose is the scan's mid-time, as measured: on the simulated spinning demo
+(configs/spinning_demo.toml, the lidar clock 7 ms late) the hand-eye's clock offset comes out
++69.5 ms with the poses at the scans' last points and +19.6 ms (sigma 13.3) at their mid-times.
 """
 
 from __future__ import annotations
@@ -164,7 +167,7 @@ def run_odometry(scans: Sequence[Scan], config: OdometryConfig | None = None, *,
     Returns
     -------
     LidarOdometry
-        Pose of the lidar at each scan's reference time (its last point's time with deskew on).
+        Pose of the lidar at each scan's reference time (its mid-time).
 
     Raises
     ------
@@ -179,7 +182,7 @@ def run_odometry(scans: Sequence[Scan], config: OdometryConfig | None = None, *,
     empty = [s.source for s in scans if len(s) == 0]
     if empty:
         raise InputError(f"{empty[0]}: the scan holds no point; remove it or re-export the scans")
-    t_ref = t_last if config.deskew else 0.5 * (t_first + t_last)
+    t_ref = 0.5 * (t_first + t_last)
     if predicted_motion is not None and np.shape(predicted_motion) != (len(scans), 4, 4):
         raise InputError(f"predicted_motion has shape {np.shape(predicted_motion)}; expected "
                          f"({len(scans)}, 4, 4), one motion per scan")
