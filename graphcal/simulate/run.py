@@ -257,22 +257,21 @@ def _toml_value(v) -> str:
     return repr(float(v)) if isinstance(v, float) else repr(v)
 
 
+def project_header(config: SimulationConfig, crs: str, comment: list[str]) -> list[str]:
+    """The lines of a simulated project file up to its [[scanner]]: comment, frame, trajectory."""
+    return [*comment, "[frame]", f"crs = {_toml_value(crs)}", "", "[trajectory]",
+            'path = "sbet.out"', 'accuracy = "smrmsg.out"', f"gps_week = {config.drive.gps_week}",
+            "", "[[scanner]]"]
+
+
 def project_toml(config: SimulationConfig, crs: str, runs: list[str], points_frame: str) -> str:
     """The project file (../shared/CONVENTIONS.md) for the written runs."""
     s = config.scanner
     rotation = [[float(x) for x in row] for row in s.rotation]
     return "\n".join([
-        f"# graphcal project written by graphcal simulate (seed {config.seed}); the truth is in",
-        "# truth.json, which graphcal calibrate does not read.",
-        "[frame]",
-        f"crs = {_toml_value(crs)}",
-        "",
-        "[trajectory]",
-        'path = "sbet.out"',
-        'accuracy = "smrmsg.out"',
-        f"gps_week = {config.drive.gps_week}",
-        "",
-        "[[scanner]]",
+        *project_header(config, crs, [
+            f"# graphcal project written by graphcal simulate (seed {config.seed}); the truth is in",
+            "# truth.json, which graphcal calibrate does not read."]),
         f"name = {_toml_value(s.name)}",
         f"lever_arm_m = {_toml_list([float(x) for x in s.lever_arm_m])}",
         f"rotation = {_toml_list(rotation)}",

@@ -44,6 +44,7 @@ from graphcal.simulate.run import (
     _toml_value,
     make_drive,
     make_world,
+    project_header,
     site_frame,
     stopwatch,
     utm_crs,
@@ -247,17 +248,9 @@ def spinning_project_toml(config: SimulationConfig, crs: str, truth: LidarTruth)
     cfg = config.lidar
     assert cfg is not None
     lines = [
-        f"# graphcal project written by graphcal simulate (seed {config.seed}, spinning lidar);",
-        "# the truth is in truth.json, which graphcal calibrate does not read.",
-        "[frame]",
-        f"crs = {_toml_value(crs)}",
-        "",
-        "[trajectory]",
-        'path = "sbet.out"',
-        'accuracy = "smrmsg.out"',
-        f"gps_week = {config.drive.gps_week}",
-        "",
-        "[[scanner]]",
+        *project_header(config, crs, [
+            f"# graphcal project written by graphcal simulate (seed {config.seed}, spinning lidar);",
+            "# the truth is in truth.json, which graphcal calibrate does not read."]),
         f"name = {_toml_value(cfg.name)}",
         'scans = "scans"',
         f"lever_arm_m = {_toml_list([round(float(x), 6) for x in truth.nominal_lever_arm])}",
