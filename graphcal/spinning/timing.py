@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 from graphcal.adjustment import Adjustment, Problem, Solution
 from graphcal.drive import Drive
 from graphcal.errors import SolverError
+from graphcal.factors import robust_weights
 from graphcal.matching import Correspondences
 from graphcal.model import Estimate, interpolate_nodes, node_segments, rotate_vectors
 from graphcal.patches import Patches
@@ -80,16 +81,6 @@ class OffsetStep:
             if k == kind and s == scanner:
                 return self.covariance[c:c + d, c:c + d]
         return None
-
-
-def robust_weights(e: Array, kernel: str, k: float) -> Array:
-    """gtsam's robust weights of whitened errors ``e`` (Huber, Cauchy or none)."""
-    a = np.abs(e)
-    if kernel == "huber":
-        return np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
-    if kernel == "cauchy":
-        return 1.0 / (1.0 + (e / k) ** 2)
-    return np.ones_like(e)
 
 
 @dataclass
