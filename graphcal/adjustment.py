@@ -27,6 +27,7 @@ enough to change the patches, until the RMS, the last three iterations and the c
 
 from __future__ import annotations
 
+import copy
 import itertools
 import time
 from collections.abc import Callable
@@ -51,6 +52,7 @@ from graphcal.factors import (
 from graphcal.matching import Correspondences, match_patches
 from graphcal.model import Estimate, RunGeometry, georeference_run
 from graphcal.patches import Patches, extract_patches
+from graphcal.result import PRIOR_COMPONENTS
 
 Array = NDArray[np.float64]
 
@@ -109,10 +111,15 @@ class Problem:
 # form one factor (graphcal.factors.make_block_factor).
 BLOCK_NODES = 2
 
-# Variance components of the navigation prior: the whitened channels roll, pitch, heading, east,
-# north, up map to four components per node group (tilt, heading, horizontal, vertical).
-PRIOR_COMPONENTS = ("tilt", "heading", "horizontal", "vertical")
-_CHANNEL_COMPONENT = np.array([0, 0, 1, 2, 2, 3])
+# The shortest correlation time the evidence may choose, in node intervals.
+MIN_TAU_NODE_INTERVALS = 2.5
+
+# Variance components of the navigation prior: the whitened channels roll, pitch, heading,
+# along-track, cross-track, up map to five components per node group. Along- and cross-track
+# are apart because the patches see them so differently (facades and ground fix cross-track and
+# height; along-track only the few surfaces across the street do), and so are their errors'
+# correlation times as the evidence chooses them.
+_CHANNEL_COMPONENT = np.array([0, 0, 1, 2, 3, 4])
 
 
 @dataclass
@@ -129,7 +136,7 @@ class IterationRecord:
     gate_m: float = 0.0  # largest |residual| admitted into this iteration's association
     n_outliers: int = 0  # correspondences beyond the gate after the solve
     observation_variance: float = 1.0  # variance component of the observations
-    prior_variance: Array | None = None  # (G, 4) components of the navigation prior
+    prior_variance: Array | None = None  # (G, 5) components of the navigation prior
 
 
 @dataclass
@@ -152,7 +159,8 @@ class Solution:
     iterations: int = 0
     graph: gtsam.NonlinearFactorGraph | None = None  # priors + the last correspondences
     initial_values: gtsam.Values | None = None  # where the adjustment started
-    prior_variance: Array | None = None  # (G, 4) final components of the navigation prior
+    prior_variance: Array | None = None  # (G, 5) final components of the navigation prior
+    correlation_time_s: Array | None = None  # (5,) the prior chain's, per component
     predicted_std_m: float = 0.0  # residual std the patch noise alone predicts
     inliers: NDArray[np.bool_] | None = None  # (M,) final correspondences within the gate
     converged: bool = True
@@ -188,17 +196,19 @@ class PriorRows:
 
     nodes: NDArray[np.int64]  # (L, 2) global node index of the two nodes of each row
     coef: Array  # (L, 12) coefficients of [v_k0, v_k1]
-    component: NDArray[np.int64]  # (L,) 0..3, PRIOR_COMPONENTS
+    component: NDArray[np.int64]  # (L,) 0..4, PRIOR_COMPONENTS
 
     @staticmethod
-    def chain(first_node: int, times: Array, whitening: Array, tau: float) -> PriorRows:
+    def chain(first_node: int, times: Array, whitening: Array, tau: float | Array) -> PriorRows:
+        """``tau``: one correlation time, or one per component (PRIOR_COMPONENTS), s."""
         K = len(times)
-        rho = np.exp(-np.diff(times) / tau)
+        tau_channel = np.broadcast_to(np.asarray(tau, float), (len(PRIOR_COMPONENTS),))[_CHANNEL_COMPONENT]
+        rho = np.exp(-np.diff(times)[:, None] / tau_channel)  # (K-1, 6) per channel
         scale = 1.0 / np.sqrt(np.maximum(1.0 - rho**2, 1e-12))
         coef = np.zeros((K, 6, 12))
         coef[0, :, 6:] = whitening[0]  # the first node: absolute prior (its pair is itself)
-        coef[1:, :, :6] = -(rho * scale)[:, None, None] * whitening[:-1]
-        coef[1:, :, 6:] = scale[:, None, None] * whitening[1:]
+        coef[1:, :, :6] = -(rho * scale)[:, :, None] * whitening[:-1]
+        coef[1:, :, 6:] = scale[:, :, None] * whitening[1:]
         k = np.arange(K)
         nodes = np.stack([np.r_[0, k[:-1]], k], -1) + first_node
         return PriorRows(np.repeat(nodes, 6, axis=0), coef.reshape(K * 6, 12),
@@ -207,6 +217,16 @@ class PriorRows:
     def columns(self) -> NDArray[np.int64]:
         """(L, 12) columns of each coefficient in the ordering (nodes first, 6 each)."""
         return (6 * self.nodes[:, :, None] + np.arange(6)).reshape(-1, 12)
+
+    def log_det_information(self, variance: Array) -> float:
+        """log det of the chain's information A^T A with the components ``variance`` (5,).
+
+        The rows are square and block lower-bidiagonal over the nodes (each node's block of
+        its own rows is the coefficient of that node), so det A is the product of those blocks.
+        """
+        own = self.coef.reshape(-1, 6, 12)[:, :, 6:]
+        _, log_abs = np.linalg.slogdet(own)
+        return float(2.0 * np.sum(log_abs) - np.sum(np.log(variance[self.component])))
 
 
 class Adjustment:
@@ -232,6 +252,8 @@ class Adjustment:
         # Whether the trajectory is a variable in the current stage (held in the first stage of
         # a joint solve).
         self.trajectory_free = problem.estimate_trajectory
+        # Correlation time of each prior component (PRIOR_COMPONENTS), s.
+        self.tau = np.full(len(PRIOR_COMPONENTS), float(self.cfg.solver.correlation_time_s))
         self.timings: dict[str, float] = {"patches": 0.0, "matching": 0.0, "factors": 0.0,
                                           "solve": 0.0, "covariance": 0.0}
 
@@ -295,7 +317,9 @@ class Adjustment:
     # ------------------------------------------------------------------------------- priors
     def prior_rows(self) -> list[PriorRows]:
         """The navigation prior of every node group, unit-variance rows (see PriorRows)."""
-        tau = self.cfg.solver.correlation_time_s
+        return self._rows_for(self.tau)
+
+    def _rows_for(self, tau: Array) -> list[PriorRows]:
         return [PriorRows.chain(int(self.node_offset[g]), times, prior.whitening, tau)
                 for g, (times, prior) in enumerate(zip(self.node_times, self.p.node_priors))]
 
@@ -306,7 +330,7 @@ class Adjustment:
         solver = self.cfg.solver
         if self.trajectory_free and chain:
             G = len(self.node_times)
-            comps = np.ones((G, 4)) if prior_variance is None else prior_variance
+            comps = np.ones((G, len(PRIOR_COMPONENTS))) if prior_variance is None else prior_variance
             for g, rows in enumerate(self.prior_rows()):
                 self._chain_factors(graph, rows, np.sqrt(comps[g][rows.component]))
         for s, sc in enumerate(self.p.scanners):
@@ -574,7 +598,7 @@ class Adjustment:
             raise SolverError("nothing to estimate: every boresight is held and the trajectory too")
         start = time.perf_counter()
         state = _SolveState(est=self.initial_estimate(), obs_variance=1.0,
-                            prior_variance=np.ones((len(self.node_times), 4)))
+                            prior_variance=np.ones((len(self.node_times), len(PRIOR_COMPONENTS))))
         stages = self.stages()
         for stage in stages:
             self.trajectory_free = stage != "boresight"
@@ -692,7 +716,7 @@ class Adjustment:
                     state.converged = True
                     break
             else:
-                settled = (prev_log_var is not None and float(
+                settled = (prev_log_var is not None and not state.tau_changed and float(
                     np.max(np.abs(log_var - prev_log_var))) < cfg.variance_tolerance)
                 stage_rms.append(rms)
                 last3 = stage_rms[-3:]
@@ -773,15 +797,84 @@ class Adjustment:
         rows = self.prior_rows() if self.trajectory_free else []
         kind = _SparseVariances if cfg.covariance == "sparse" else _DenseVariances
         system = kind(self, rows, priors, obs, values, order, x0, state.prior_variance)
+        if rows and cfg.select_correlation_time:
+            full = state.tau_selections == 0
+            tau = self._select_correlation_times(system, data, sigmas, inliers, state.est,
+                                                 state.prior_variance, full)
+            state.tau_changed = bool(np.any(tau != self.tau))
+            state.tau_selections += 1
+            self.tau = tau
+            system = system.with_rows(self.prior_rows())
+        f_obs, prior, _, sigma0 = self._variance_iteration(system, data, sigmas, inliers,
+                                                           state.est, state.prior_variance)
+        state.obs_variance = float(np.clip(state.obs_variance * f_obs, 1e-6, 1e4))
+        state.prior_variance = prior
+        return sigma0
+
+    def _select_correlation_times(self, system: _SparseVariances | _DenseVariances,
+                                  data: PairSums, sigmas: Array, inliers: NDArray[np.bool_],
+                                  est: Estimate, prior: Array, full: bool) -> Array:
+        """The correlation time of each prior component with the largest evidence.
+
+        The navigation's error process is an input, never quite the truth: a chain whose
+        correlation time is too long for the errors (sums of sinusoids of 6-60 s, random-walk
+        stretches) cannot follow them, and the data's lateral offsets go into the yaw. The
+        evidence (marginal likelihood of the linearised observations, each candidate with its
+        own variance components) chooses from [solver] correlation_time_grid_s, component by
+        component: over the whole grid at a stage's first choice (``full``), afterwards among
+        the neighbours of the current choice; a candidate must gain more than
+        ``correlation_time_margin`` (log-likelihood) to replace it, so the choice settles.
+        """
+        cfg = self.cfg.solver
+        grid = np.asarray(cfg.correlation_time_grid_s, float)
+        # The nodes are interpolated linearly: a process much faster than their spacing is not
+        # what they can represent (the chain would call them independent, the interpolation
+        # smooth), so the grid starts at 2.5 node intervals.
+        usable = grid[grid >= MIN_TAU_NODE_INTERVALS * cfg.node_interval_s]
+        grid = usable if len(usable) else grid[-1:]
+        n_obs = float(inliers.sum())
+
+        def evidence(tau: Array) -> float:
+            trial = system.with_rows(self._rows_for(tau))
+            f_obs, comps, _, _ = self._variance_iteration(trial, data, sigmas, inliers, est,
+                                                          prior, steps=cfg.variance_iterations)
+            return trial.log_evidence(f_obs, comps, n_obs)
+
+        best_tau = self.tau.copy()
+        best = evidence(best_tau)
+        for c in [PRIOR_COMPONENTS.index(n) for n in cfg.correlation_time_components]:
+            i = int(np.argmin(np.abs(np.log(grid / best_tau[c]))))
+            for t in (grid if full else grid[max(i - 1, 0):i + 2]):
+                if t == best_tau[c]:
+                    continue
+                cand = best_tau.copy()
+                cand[c] = t
+                ev = evidence(cand)
+                if ev > best + cfg.correlation_time_margin:
+                    best, best_tau = ev, cand
+        return best_tau
+
+    def _variance_iteration(self, system: _SparseVariances | _DenseVariances, data: PairSums,
+                            sigmas: Array, inliers: NDArray[np.bool_], est: Estimate,
+                            prior: Array, steps: int | None = None
+                            ) -> tuple[float, Array, Array, float]:
+        """Foerstner's iteration on one linearised system from the components ``prior``.
+
+        Returns the observations' factor on their current variance, the prior components, the
+        step from the linearisation point, and sigma0 at the first step's weights.
+        """
+        cfg = self.cfg.solver
+        rows = system.rows
+        x0 = system.x0
         f_obs = 1.0
-        prior = state.prior_variance.copy()
+        prior = prior.copy()
         n_obs = float(inliers.sum())
         share = inliers.mean()
         sigma0 = 1.0
-        for step in range(cfg.variance_iterations):
+        delta = np.zeros_like(x0)
+        for step in range(steps or cfg.variance_iterations):
             delta, q, tr_obs = system.solve(f_obs, prior)
-            est = self._from_vector(x0 + delta, state.est)
-            res = self.residuals(data, est)
+            res = self.residuals(data, self._from_vector(x0 + delta, est))
             omega = float(np.sum((res[inliers] / sigmas[inliers]) ** 2)) / f_obs
             r_obs = n_obs - tr_obs * share
             ratio_obs = omega / max(r_obs, 1.0)
@@ -796,13 +889,11 @@ class Adjustment:
             f_obs, prior = new_f, new_prior
             if change < 1e-2:
                 break
-        state.obs_variance = float(np.clip(state.obs_variance * f_obs, 1e-6, 1e4))
-        state.prior_variance = prior
-        return sigma0
+        return f_obs, prior, delta, sigma0
 
     def _prior_components(self, rows: list[PriorRows], x: Array, q: list[Array], prior: Array
                           ) -> Array:
-        """One Foerstner step for the navigation prior's components (G, 4).
+        """One Foerstner step for the navigation prior's components (G, 5).
 
         ``q[g]`` holds a^T Q a of every unit row a of group g. Per run and component
         s^2 = v'Pv / r; a run has only a few dozen nodes, so its own
@@ -812,7 +903,7 @@ class Adjustment:
         scale the same navigation shows where it is seen, not the smrmsg's word.
         """
         G = len(rows)
-        omega, red = np.zeros((G, 4)), np.zeros((G, 4))
+        omega, red = np.zeros((G, len(PRIOR_COMPONENTS))), np.zeros((G, len(PRIOR_COMPONENTS)))
         for g, rg in enumerate(rows):
             e2 = np.einsum("lc,lc->l", rg.coef, x[rg.columns()]) ** 2
             w = 1.0 / prior[g][rg.component]
@@ -938,6 +1029,7 @@ class Adjustment:
             iterations=len(state.history), graph=self._graph(last.priors, last.obs),
             initial_values=self.values_of(self.initial_estimate()),
             prior_variance=state.prior_variance if self.trajectory_free else None,
+            correlation_time_s=self.tau.copy() if self.trajectory_free else None,
             predicted_std_m=predicted, inliers=last.inliers, converged=state.converged,
             warnings=warnings,
         )
@@ -1044,12 +1136,14 @@ class _SolveState:
 
     est: Estimate
     obs_variance: float
-    prior_variance: Array  # (G, 4)
+    prior_variance: Array  # (G, 5)
     history: list[IterationRecord] = field(default_factory=list)
     residuals_before: Array | None = None
     last: _Last | None = None
     converged: bool = False
     gate: float | None = None  # the residual gate the last stage ended with, m
+    tau_selections: int = 0  # how often the correlation times were chosen
+    tau_changed: bool = False  # whether the last choice changed them
     warnings: list[str] = field(default_factory=list)
 
 
@@ -1064,7 +1158,7 @@ class _DenseVariances:
     def __init__(self, adj: Adjustment, rows: list[PriorRows], priors: gtsam.NonlinearFactorGraph,
                  obs: gtsam.NonlinearFactorGraph, values: gtsam.Values, order: gtsam.Ordering,
                  x0: Array, prior_variance: Array) -> None:
-        self.x0 = x0
+        self.x0, self.rows = x0, rows
         self.N_m, self.eta_m = adj._mount_prior_system(values, len(x0))
         self.A = [adj._dense_rows(r, len(x0)) for r in rows]  # (L, P) per node group
         self.comp = [r.component for r in rows]
@@ -1077,15 +1171,42 @@ class _DenseVariances:
             N_obs -= (Ag.T * w) @ Ag
             eta_obs += (Ag.T * w) @ (Ag @ x0)
         self.N_obs, self.eta_obs = N_obs, eta_obs
+        # chi2 of the observations and of the mounting priors at the linearisation point
+        self.c_obs = 2.0 * obs.error(values)
+        self.c_m = 2.0 * adj.prior_factors(chain=False).error(values)
 
-    def solve(self, f_obs: float, prior: Array) -> tuple[Array, list[Array], float]:
-        """The step, a^T Q a of every chain row per group, and tr(N_obs Q) / f_obs."""
+    def with_rows(self, rows: list[PriorRows]) -> _DenseVariances:
+        other = copy.copy(self)
+        other.rows = rows
+        other.A = [Adjustment._dense_rows(r, len(self.x0)) for r in rows]
+        other.comp = [r.component for r in rows]
+        return other
+
+    def _normal_equations(self, f_obs: float, prior: Array) -> tuple[Array, Array]:
+        """Information and right-hand side of the step with the components ``prior``."""
         N = self.N_obs / f_obs + self.N_m
         rhs = self.eta_obs / f_obs + self.eta_m
         for g, Ag in enumerate(self.A):
             w = 1.0 / prior[g][self.comp[g]]
             N = N + (Ag.T * w) @ Ag
             rhs = rhs - (Ag.T * w) @ (Ag @ self.x0)
+        return N, rhs
+
+    def log_evidence(self, f_obs: float, prior: Array, n_obs: float) -> float:
+        """As _SparseVariances.log_evidence, from the dense information matrix."""
+        N, rhs = self._normal_equations(f_obs, prior)
+        delta = np.linalg.solve(N, rhs)
+        # chi2 at the step relative to the linearisation point: constant + quadratic form
+        chi2 = self.c_obs / f_obs + self.c_m - float(rhs @ delta)
+        chi2 += sum(float(np.sum((Ag @ self.x0) ** 2 / prior[g][self.comp[g]]))
+                    for g, Ag in enumerate(self.A))
+        log_det_N = np.linalg.slogdet(N)[1]
+        log_det_P = sum(r.log_det_information(prior[g]) for g, r in enumerate(self.rows))
+        return -0.5 * (chi2 + log_det_N - log_det_P + n_obs * np.log(f_obs))
+
+    def solve(self, f_obs: float, prior: Array) -> tuple[Array, list[Array], float]:
+        """The step, a^T Q a of every chain row per group, and tr(N_obs Q) / f_obs."""
+        N, rhs = self._normal_equations(f_obs, prior)
         Q = np.linalg.inv(N)
         q = [np.sum((Ag @ Q) * Ag, axis=1) for Ag in self.A]
         return Q @ rhs, q, float(np.sum(self.N_obs * Q)) / f_obs
@@ -1119,6 +1240,24 @@ class _SparseVariances:
                       for r in rows]
         mounting = [k for k, (kind, _, _, _) in zip(self.keys, blocks) if kind != "node"]
         self.ordering = fill_reducing_ordering(self._system(1.0, prior_variance), mounting)
+
+    def with_rows(self, rows: list[PriorRows]) -> _SparseVariances:
+        """The same linearised observations under other chain rows (same nodes)."""
+        other = copy.copy(self)
+        other.rows = rows
+        return other
+
+    def log_evidence(self, f_obs: float, prior: Array, n_obs: float) -> float:
+        """Log marginal likelihood of the observations under the linearised model, up to a
+        constant that depends on neither the components nor the correlation times:
+        -1/2 (chi2 + log det N - log det P + n_obs log f_obs), with N the posterior and P the
+        prior information (the chain's; the mounting priors' is constant)."""
+        graph = self._system(f_obs, prior)
+        tree = graph.eliminateMultifrontal(self.ordering)
+        chi2 = 2.0 * graph.error(tree.optimize()) / f_obs
+        log_det_N = 2.0 * tree.logDeterminant() - len(self.x0) * np.log(f_obs)
+        log_det_P = sum(r.log_det_information(prior[g]) for g, r in enumerate(self.rows))
+        return -0.5 * (chi2 + log_det_N - log_det_P + n_obs * np.log(f_obs))
 
     def _system(self, f_obs: float, prior: Array) -> gtsam.GaussianFactorGraph:
         graph = gtsam.GaussianFactorGraph()

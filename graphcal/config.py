@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, ValidationError, field_validator, model_validator
 
 from graphcal.errors import ConfigError
 
@@ -122,6 +122,10 @@ class SolverConfig(_Section):
     min_change_m: float = Field(0.0001, gt=0, description="Stop when the RMS changes by less than this, m")
     node_interval_s: float = Field(1.0, gt=0, description="Spacing of trajectory correction nodes, s (well below the navigation errors' shortest period)")
     correlation_time_s: float = Field(60.0, gt=0, description="Correlation time of the first-order Gauss-Markov chain over the nodes: set so that exp(-dt/tau) matches the navigation error's correlation over one node interval (a smoothed INS/GNSS error of ~15 s is ~0.98 correlated over 1 s: tau ~ 60 s)")
+    select_correlation_time: bool = Field(True, description="Choose each prior component's correlation time (tilt, heading, horizontal, vertical) from correlation_time_grid_s by the evidence of the data (marginal likelihood), starting from correlation_time_s: the navigation's error process is an input, not truth")
+    correlation_time_grid_s: list[PositiveFloat] = Field([2.0, 5.0, 15.0, 60.0, 240.0], min_length=1, description="Candidate correlation times of the prior chain, s (those below 2.5 node intervals are skipped: the linearly interpolated nodes cannot represent them)")
+    correlation_time_components: list[Literal["tilt", "heading", "along", "cross", "vertical"]] = Field(["cross", "vertical"], description="Prior components whose correlation time the evidence chooses (the others keep correlation_time_s)")
+    correlation_time_margin: float = Field(1.0, ge=0, description="Log-likelihood a candidate correlation time must gain to replace the current one (the choice settles instead of flipping)")
     default_position_sigma_m: list[float] = Field([0.02, 0.02, 0.03], min_length=3, max_length=3, description="North/east/down position sigma without smrmsg, m")
     default_attitude_sigma_deg: list[float] = Field([0.005, 0.005, 0.015], min_length=3, max_length=3, description="Roll/pitch/heading sigma without smrmsg, deg")
     boresight_prior_sigma_deg: float = Field(1.0, gt=0, description="Weak prior of the boresight around the nominal, deg")
@@ -165,6 +169,7 @@ class SpinningConfig(_Section):
     patch_max_rms_m: float = Field(0.05, gt=0, description="Largest patch RMS for spinning-lidar chunks (range noise 1-3 cm); replaces [patches] max_rms_m for them")
     patch_max_flatness: float = Field(0.15, gt=0, lt=1, description="Largest flatness (smallest / middle eigenvalue's square root) of a spinning-lidar patch; replaces [patches] max_flatness for them (a wall seen head-on carries the whole range noise across its plane)")
     boresight_prior_sigma_deg: float = Field(5.0, gt=0, description="Weak prior of a spinning lidar's boresight around its nominal, deg (the nominal may be degrees off)")
+    select_correlation_time: bool = Field(False, description="Let the evidence choose the prior's correlation times for a spinning lidar too (replaces [solver] select_correlation_time for it). Off: measured on the simulated spinning drive, it chose 5 s cross-track and the lever arm's y went from -0.4 mm (sigma 17.5) to 7.2 mm (sigma 3.3)")
     time_offset_rounds: int = Field(5, ge=1, description="Most Gauss-Newton steps of the clock offset (with the graph's unknowns) before the graph solves again")
     round_iterations: int = Field(3, ge=1, description="Most outer iterations of the graph's solve after the clock offset settled (it starts from the steps' estimate)")
     time_offset_tolerance_s: float = Field(0.0001, gt=0, description="The clock offset has settled when a step moves it less than this (or half its sigma), s")

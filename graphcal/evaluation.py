@@ -26,13 +26,17 @@ class RunRms(NamedTuple):
     """RMS 3D position error of one run: navigation (before) and corrected trajectory (after).
 
     kind is "weak" when the run has a weak-GNSS stretch, "good" otherwise; rms_after_m is None
-    where the truth does not say (:func:`compare_to_independent_truth`).
+    where the truth does not say (:func:`compare_to_independent_truth`). axes_before_m /
+    axes_after_m: the same RMS per axis along-track, cross-track (of the run's mean heading) and
+    up, where the truth has per-epoch errors (the patches see the three very differently).
     """
 
     name: str
     kind: str
     rms_before_m: float
     rms_after_m: float | None
+    axes_before_m: tuple[float, float, float] | None = None
+    axes_after_m: tuple[float, float, float] | None = None
 
 
 @dataclass
@@ -86,7 +90,9 @@ def compare_to_truth(calib: Calibration, truth_json: str | Path) -> TruthCompari
         before.append(e)
         after.append(e + _correction_at(run, est, t))  # corrected = nav + d; error = nav + d - true
         is_weak.append(w)
-        runs.append(RunRms(run.name, "weak" if w.any() else "good", _rms(e), _rms(after[-1])))
+        axes = _run_axes(run)
+        runs.append(RunRms(run.name, "weak" if w.any() else "good", _rms(e), _rms(after[-1]),
+                           _axis_rms(e @ axes.T), _axis_rms(after[-1] @ axes.T)))
     b, a, w = np.concatenate(before), np.concatenate(after), np.concatenate(is_weak)
     return TruthComparison(
         errors, ratios, _rms(b), _rms(a),
@@ -101,6 +107,18 @@ def _sample_times(run: RunGeometry) -> Array:
 def _correction_at(run: RunGeometry, est: Estimate, t: Array) -> Array:
     """The run's position correction d (N, 3) at times t inside its span, local ENU metres."""
     return interpolate_nodes(est.nodes[run.group], *node_segments(run.node_times, t))[1]
+
+
+def _run_axes(run: RunGeometry) -> Array:
+    """Rows along-track, cross-track and up of a run's mean heading (local ENU)."""
+    forward = np.asarray(run.R_nav[:, :2, 0], np.float64).mean(axis=0)
+    a = forward / max(float(np.linalg.norm(forward)), 1e-12)
+    return np.array([[a[0], a[1], 0.0], [a[1], -a[0], 0.0], [0.0, 0.0, 1.0]])
+
+
+def _axis_rms(x: Array) -> tuple[float, float, float]:
+    r = np.sqrt(np.mean(x**2, axis=0))
+    return float(r[0]), float(r[1]), float(r[2])
 
 
 def _rms(x: Array) -> float:

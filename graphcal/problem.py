@@ -3,8 +3,8 @@
     problem = build_problem(drive, mode)   # RunGeometry per run, NodePrior per node group, scanners
 
 The priors are the navigation's own accuracy (smrmsg) at every trajectory node, as covariances of
-the node correction [theta, d] and as whitening rows per channel (roll, pitch, heading, E, N, U)
-for the variance components the adjustment estimates.
+the node correction [theta, d] and as whitening rows per channel (roll, pitch, heading,
+along-track, cross-track, up) for the variance components the adjustment estimates.
 """
 
 from __future__ import annotations
@@ -28,6 +28,9 @@ def node_priors(local: LocalTrajectory, accuracy: TrajectoryAccuracy | None, nod
     Position RMS is north/east/down, reordered to east/north/up. Roll and pitch RMS are about the
     body's x and y axes and heading RMS about the vertical: the rotation-vector covariance in the
     local frame is R_local_body diag(roll^2, pitch^2, heading^2) R_local_body^T.
+    The position channels are along-track, cross-track (of the body's heading) and up:
+    W = Q diag(1/sigma_E, 1/sigma_N, 1/sigma_U) with Q the rotation of east/north onto
+    along/cross, so W cov W^T = I whatever sigma_E and sigma_N are.
     """
     if accuracy is not None:
         pos, att = accuracy.at(node_times)
@@ -41,10 +44,17 @@ def node_priors(local: LocalTrajectory, accuracy: TrajectoryAccuracy | None, nod
     cov[:, :3, :3] = np.einsum("nij,nj,nkj->nik", R, att**2, R)
     sigma_enu = pos[:, [1, 0, 2]]
     cov[:, 3:, 3:] = np.einsum("nj,jk->njk", sigma_enu**2, np.eye(3))
-    # Whitened channels roll, pitch, heading (body axes) and east, north, up: W cov W^T = I.
+    # Whitened channels roll, pitch, heading (body axes) and along, cross, up: W cov W^T = I.
     whitening = np.zeros_like(cov)
     whitening[:, :3, :3] = np.swapaxes(R, 1, 2) / att[:, :, None]
-    whitening[:, 3:, 3:] = np.einsum("nj,jk->njk", 1.0 / sigma_enu, np.eye(3))
+    forward = R[:, :2, 0]  # the body's x axis, east/north
+    norm = np.linalg.norm(forward, axis=1, keepdims=True)
+    along = np.where(norm > 1e-6, forward / np.maximum(norm, 1e-12), [1.0, 0.0])
+    Q = np.zeros((len(node_times), 3, 3))
+    Q[:, 0, :2] = along
+    Q[:, 1, :2] = np.stack([along[:, 1], -along[:, 0]], -1)
+    Q[:, 2, 2] = 1.0
+    whitening[:, 3:, 3:] = Q / sigma_enu[:, None, :]
     return NodePrior(cov, whitening)
 
 

@@ -243,16 +243,20 @@ def protocol_from_json(data: Mapping[str, Any]) -> str:
             )
             for h in history
         ]
-        lines += _table(("#", "Stage", "RMS [m]", "Observations", "Gate [m]", "Outliers",
-                         "sigma0", "Prior scale t/h/hz/v", "Time [s]"), rows, "rlrrrrrrr")
     noise = data.get("noise_model")
+    names = _prior_components(noise)
+    if history:
+        lines += _table(("#", "Stage", "RMS [m]", "Observations", "Gate [m]", "Outliers",
+                         "sigma0", "Prior scale " + "/".join(n[0] for n in names), "Time [s]"),
+                        rows, "rlrrrrrrr")
     if isinstance(noise, dict):
         lines += ["", NOISE_TITLE, *_kv(noise_rows(noise))]
         scales = noise.get("prior_scale") or {}
         if scales:
             rows = [(str(k), *[_num(json_float(x), "{:.2f}") for x in v]) for k, v in scales.items()]
             lines += ["  Navigation prior: estimated sigma / smrmsg sigma per run"]
-            lines += _table(("Run", "Tilt", "Heading", "Horizontal", "Vertical"), rows, "lrrrr")
+            lines += _table(("Run", *[n.capitalize() for n in names]), rows,
+                            "l" + "r" * len(names))
 
     timings = data.get("timings_s") or {}
     if timings:
@@ -330,6 +334,12 @@ def spinning_lines(s: Mapping[str, Any]) -> list[str]:
 NOISE_TITLE = "Noise model (variance components estimated from the data)"
 
 
+def _prior_components(noise: Any) -> list[str]:
+    """The prior components a result names (results before the along/cross split had four)."""
+    names = noise.get("prior_components") if isinstance(noise, dict) else None
+    return [str(n) for n in names] if names else ["tilt", "heading", "horizontal", "vertical"]
+
+
 def noise_rows(noise: Mapping[str, Any]) -> list[tuple[str, str]]:
     rows = [
         ("Observation variance factor", _num(json_float(noise.get("observation_variance_factor")),
@@ -338,13 +348,18 @@ def noise_rows(noise: Mapping[str, Any]) -> list[tuple[str, str]]:
          _num(json_float(noise.get("predicted_residual_std_m")), "{:.4f}")),
         ("Converged", str(noise.get("converged"))),
     ]
+    names = _prior_components(noise)
+    tau = noise.get("correlation_time_s")
+    if tau:
+        rows.append(("Correlation time " + "/".join(n[0] for n in names) + " [s]",
+                     " / ".join(_num(json_float(t), "{:.0f}") for t in tau)))
     scales = list((noise.get("prior_scale") or {}).values())
     if scales:
         a = np.array([[np.nan if x is None else x for x in v] for v in scales], float)
-        rows.append(("Prior / smrmsg, horizontal",
-                     f"{np.nanmin(a[:, 2]):.2f} - {np.nanmax(a[:, 2]):.2f}"))
-        rows.append(("Prior / smrmsg, vertical",
-                     f"{np.nanmin(a[:, 3]):.2f} - {np.nanmax(a[:, 3]):.2f}"))
+        for c, name in enumerate(names):
+            if name not in ("tilt", "heading") and c < a.shape[1]:
+                rows.append((f"Prior / smrmsg, {name}",
+                             f"{np.nanmin(a[:, c]):.2f} - {np.nanmax(a[:, c]):.2f}"))
     return rows
 
 

@@ -12,6 +12,10 @@ Array = NDArray[np.float64]
 ANGLES = ("roll", "pitch", "yaw")
 
 
+#: Variance components (and correlation times) of the navigation prior, in this order.
+PRIOR_COMPONENTS = ("tilt", "heading", "along", "cross", "vertical")
+
+
 @dataclass
 class AngleObservability:
     """Whether the data determine one boresight angle.
@@ -76,12 +80,15 @@ class NoiseModel:
     smrmsg says) for tilt, heading, horizontal and vertical; None when the trajectory is held.
     predicted_residual_std_m : what the patch noise alone predicts for the residual std.
     converged : whether every stage settled within its iterations.
+    correlation_time_s : the prior chain's correlation time per component (tilt, heading,
+    horizontal, vertical), as chosen by the evidence or as configured; None when held.
     """
 
     observation_variance_factor: float
     prior_scale: dict[str, list[float]] | None
     predicted_residual_std_m: float
     converged: bool
+    correlation_time_s: list[float] | None = None
 
 
 @dataclass

@@ -73,7 +73,8 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
         prior_scale = {"+".join(names): np.sqrt(sol.prior_variance[g]).tolist()
                        for g, names in sorted(group_runs.items())}
     noise_model = NoiseModel(sol.variance_factor, prior_scale, sol.predicted_std_m,
-                             sol.converged)
+                             sol.converged, None if sol.correlation_time_s is None
+                             else [float(t) for t in sol.correlation_time_s])
     corrections = [RunCorrection(r.name, r.node_times, sol.estimate.nodes[r.group][:, :3],
                                  sol.estimate.nodes[r.group][:, 3:]) for r in problem.runs]
     timings = dict(drive.timings)

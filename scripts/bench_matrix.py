@@ -141,6 +141,8 @@ def child_calibrate(out_dir: Path) -> dict:
         "iterations": res.iterations, "rms_history_m": rms,  # the final stage's iterations
         "residual_std_before_m": res.residual_std_before_m,
         "residual_std_after_m": res.residual_std_after_m,
+        "correlation_time_s": (res.noise_model.correlation_time_s
+                               if res.noise_model is not None else None),
         "warnings": res.warnings, "calibrate_s": wall, "code": code_identity(),
     }
 
@@ -303,6 +305,26 @@ def markdown(doc: dict) -> str:
           "trajectory (after) over the runs' shots outside / inside the weak-GNSS windows; max run "
           "ratio: the largest after / before of a run without a weak stretch. Drives (street, "
           "speed, boresight, error process) in matrix.json."]
+    L += ["", "## Where the trajectory errors go", "",
+          "Per drive, the good run with the largest after / before and every weak run: RMS "
+          "position error before -> after [cm] along-track / cross-track / up (of the run's "
+          "heading), and the prior's correlation times as the evidence chose them "
+          "(tilt / heading / along / cross / vertical, s).", "",
+          "| drive | run | kind | along [cm] | cross [cm] | up [cm] | ratio | correlation times [s] |",
+          "|---|---|---|---|---|---|---:|---|"]
+    for name, d in drives.items():
+        c = d.get("calibrate") or {}
+        runs = [r for r in c.get("runs", []) if r.get("axes_before_m") and r["rms_before_m"] > 0]
+        good = [r for r in runs if r["kind"] == "good"]
+        shown = ([max(good, key=lambda r: r["rms_after_m"] / r["rms_before_m"])] if good else [])
+        shown += [r for r in runs if r["kind"] == "weak"]
+        tau = " / ".join(f"{t:g}" for t in c["correlation_time_s"]) \
+            if c.get("correlation_time_s") else "-"
+        for r in shown:
+            axes = " | ".join(f"{100 * b:.1f} -> {100 * a:.1f}"
+                              for b, a in zip(r["axes_before_m"], r["axes_after_m"]))
+            L.append(f"| {name} | {r['name']} | {r['kind']} | {axes} | "
+                     f"{r['rms_after_m'] / r['rms_before_m']:.2f} | {tau} |")
     return "\n".join(L) + "\n"
 
 

@@ -74,7 +74,7 @@ class Drive:
 def make_drive(true_rpy_deg=(0.05, -0.03, 0.12), frame_angles=(90, 270, 60, 240, 120, 300),
                speed=6.0, line_rate=40.0, step_deg=0.5, pos_sigma=0.01, att_sigma_deg=0.004,
                heading_sigma_deg=0.01, noise=0.005, seed=1, node_interval=2.0,
-               directions=None) -> Drive:
+               directions=None, error_periods_s=(8.0, 30.0)) -> Drive:
     """Six runs along the street, alternating direction, each at a frame angle (deg)."""
     rng = np.random.default_rng(seed)
     faces = rectangles(seed)
@@ -102,9 +102,9 @@ def make_drive(true_rpy_deg=(0.05, -0.03, 0.12), frame_angles=(90, 270, 60, 240,
         R_true_0 = np.stack([fwd, right, [0, 0, -1.0]], -1)
         wobble = np.radians(0.3) * np.stack([np.sin(t * 0.7), np.cos(t * 0.5), 0 * t], -1)
         R_true = so3_exp(wobble) @ R_true_0
-        # smooth navigation errors: a few sinusoids per axis, periods 8-30 s
+        # smooth navigation errors: a few sinusoids per axis, periods 8-30 s by default
         et = np.linspace(t[0] - 1, t[-1] + 1, 400)
-        periods = rng.uniform(8, 30, (6, 3))
+        periods = rng.uniform(*error_periods_s, (6, 3))
         phases = rng.uniform(0, 2 * np.pi, (6, 3))
         sig = np.r_[[np.radians(att_sigma_deg)] * 2, np.radians(heading_sigma_deg),
                     [pos_sigma] * 3]

@@ -7,10 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from graphcal.adjustment import Adjustment, NodePrior, Problem, ScannerSetup
+from graphcal.adjustment import Adjustment, NodePrior, PriorRows, Problem, ScannerSetup
 from graphcal.config import parse_config
 from graphcal.errors import SolverError
 from graphcal.observability import observability
+from graphcal.result import PRIOR_COMPONENTS
 
 from scene import LEVER, make_drive
 
@@ -119,6 +120,7 @@ def test_sparse_covariance_agrees_with_the_dense_inverse(joint, joint_dense):
         np.testing.assert_allclose(a, b, rtol=1e-6)
     assert joint.variance_factor == pytest.approx(joint_dense.variance_factor, rel=1e-8)
     np.testing.assert_allclose(joint.prior_variance, joint_dense.prior_variance, rtol=1e-8)
+    np.testing.assert_array_equal(joint.correlation_time_s, joint_dense.correlation_time_s)
     assert [h.sigma0 for h in joint.history] == pytest.approx(
         [h.sigma0 for h in joint_dense.history], rel=1e-8)
 
@@ -233,3 +235,30 @@ def test_lever_arm_estimated_from_a_wrong_nominal(drive):
     assert np.all(np.abs(err[:2]) < 0.005) and np.all(np.abs(err[:2]) < 3 * sigma[:2] + 1e-3)
     assert sigma[2] > 5 * sigma[:2].max()  # vertical: not determined by the patches
     assert np.all(np.abs(np.degrees(sol.estimate.boresight_rpy[0] - drive.true_rpy)[:2]) < 0.005)
+
+
+def test_chain_log_determinant_is_that_of_its_dense_information():
+    """PriorRows.log_det_information (the evidence's prior term) against slogdet of A^T A / v."""
+    rng = np.random.default_rng(3)
+    times = np.cumsum(rng.uniform(0.5, 1.5, 7))
+    whitening = np.linalg.inv(np.linalg.cholesky(
+        np.stack([np.cov(rng.normal(size=(6, 20))) for _ in times])))
+    rows = PriorRows.chain(4, times, whitening, np.array([2.0, 5.0, 15.0, 60.0, 240.0]))
+    variance = np.array([1.0, 0.5, 2.0, 0.3, 1.7])
+    A = Adjustment._dense_rows(rows, 6 * (4 + len(times)))[:, 24:]
+    _, expected = np.linalg.slogdet((A.T / variance[rows.component]) @ A)
+    assert rows.log_det_information(variance) == pytest.approx(expected, rel=1e-10)
+
+
+@pytest.mark.parametrize("periods, fast", [((3.0, 5.0), True), ((400.0, 800.0), False)])
+def test_the_evidence_tells_fast_navigation_errors_from_slow_ones(periods, fast):
+    """The correlation time of the cross-track and vertical prior comes from the data: errors
+    of 3-5 s periods choose a short one (2 or 5 s), errors of 400-800 s (a constant and a slope
+    per run) a long one (60 s or more), whatever the configured start (15 s)."""
+    drive = make_drive(error_periods_s=periods, node_interval=1.0, seed=4)
+    sol = _solve(drive.runs)
+    tau = dict(zip(PRIOR_COMPONENTS, sol.correlation_time_s))
+    print(f"periods {periods}: correlation times {tau}")
+    for name in ("cross", "vertical"):
+        assert (tau[name] <= 5.0) if fast else (tau[name] >= 60.0)
+    assert tau["along"] == tau["tilt"] == tau["heading"] == 15.0  # not chosen by default

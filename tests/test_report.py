@@ -92,7 +92,8 @@ def make_result() -> CalibrationResult:
             RunCorrection("run_1", np.arange(5.0), np.full((5, 3), 1e-5), np.full((5, 3), 0.01))
         ],
         warnings=["yaw of VZ-400 is weakly determined"],
-        noise_model=NoiseModel(0.0144, {"run_1": [1.0, 1.0, 0.42, 0.17]}, 0.0011, True),
+        noise_model=NoiseModel(0.0144, {"run_1": [1.0, 1.0, 0.81, 0.42, 0.17]}, 0.0011, True,
+                               [60.0, 60.0, 60.0, 5.0, 15.0]),
     )
 
 
@@ -281,12 +282,14 @@ def test_helpers() -> None:
 def test_protocol_and_json_state_the_estimated_noise_model(result: CalibrationResult) -> None:
     data = result_json(result)
     noise = data["noise_model"]
-    assert noise["prior_components"] == ["tilt", "heading", "horizontal", "vertical"]
-    assert noise["prior_scale"] == {"run_1": [1.0, 1.0, 0.42, 0.17]}
+    assert noise["prior_components"] == ["tilt", "heading", "along", "cross", "vertical"]
+    assert noise["prior_scale"] == {"run_1": [1.0, 1.0, 0.81, 0.42, 0.17]}
+    assert noise["correlation_time_s"] == [60.0, 60.0, 60.0, 5.0, 15.0]
     assert noise["converged"] is True
     text = protocol_text(result)
     assert "Noise model (variance components estimated from the data)" in text
-    assert re.search(r"run_1\s+1\.00\s+1\.00\s+0\.42\s+0\.17", text)
+    assert re.search(r"run_1\s+1\.00\s+1\.00\s+0\.81\s+0\.42\s+0\.17", text)
+    assert re.search(r"Correlation time t/h/a/c/v \[s\]:\s+60 / 60 / 60 / 5 / 15", text)
     assert re.search(r"Patch noise predicts \[m\]:\s+0\.0011", text)
     console = Console(file=io.StringIO(), width=120)
     render_protocol(result, console)

@@ -20,7 +20,7 @@ from numpy.typing import ArrayLike
 
 from graphcal import __version__
 from graphcal.errors import InputError
-from graphcal.result import CalibrationResult
+from graphcal.result import PRIOR_COMPONENTS, CalibrationResult
 
 RESULT_FILE = "calibration.json"
 
@@ -174,9 +174,11 @@ def result_json(result: CalibrationResult) -> dict[str, Any]:
         ],
         "noise_model": None if result.noise_model is None else {
             "observation_variance_factor": json_float(result.noise_model.observation_variance_factor),
-            "prior_components": ["tilt", "heading", "horizontal", "vertical"],
+            "prior_components": list(PRIOR_COMPONENTS),
             "prior_scale": None if result.noise_model.prior_scale is None else {
                 str(k): _floats(v) for k, v in result.noise_model.prior_scale.items()},
+            "correlation_time_s": None if result.noise_model.correlation_time_s is None
+            else _floats(result.noise_model.correlation_time_s),
             "predicted_residual_std_m": json_float(result.noise_model.predicted_residual_std_m),
             "converged": bool(result.noise_model.converged),
         },

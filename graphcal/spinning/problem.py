@@ -60,6 +60,7 @@ def spinning_problem(drive: Drive, time_offset_s: float) -> Problem:
     cfg.solver.boresight_prior_sigma_deg = max(solver.boresight_prior_sigma_deg,
                                                spin.boresight_prior_sigma_deg)
     cfg.solver.mode = "joint"
+    cfg.solver.select_correlation_time = spin.select_correlation_time
     margin = OFFSET_MARGIN_S  # the node span covers every offset the chunks allow
     t_min = min(float(r.t.min()) for r in drive.runs) - lidar.time_offset_init_s - margin
     t_max = max(float(r.t.max()) for r in drive.runs) - lidar.time_offset_init_s + margin
