@@ -927,6 +927,34 @@ class Adjustment:
             out[:, :2] = prior[:, :2]
         return out
 
+    def drop_one_run_boresights(self, sol: Solution) -> Array:
+        """The boresight (n, S, 3, rad) with each run's correspondences left out in turn.
+
+        One Gauss-Newton step of the final linearised problem (the final pairs, weights,
+        variance components and correlation times) without the pairs that touch run k: what
+        that run's observations pull the boresight by, at the cost of one elimination per run
+        instead of a whole re-solve (graphcal.jackknife).
+        """
+        order, _ = self.ordering()
+        est = sol.estimate
+        data = self.pair_sums(sol.patches, sol.correspondences)
+        obs_at = self.observations(data, sol.observation_sigma, est)
+        values = self.values_of(est)
+        priors = self.prior_factors(sol.prior_variance)
+        x0 = self._vector(est)
+        rows = self.prior_rows() if self.trajectory_free else []
+        prior = (sol.prior_variance if sol.prior_variance is not None
+                 else np.ones((len(self.node_times), len(PRIOR_COMPONENTS))))
+        kind = _SparseVariances if self.cfg.solver.covariance == "sparse" else _DenseVariances
+        corr = sol.correspondences
+        out = []
+        for k in range(len(self.p.runs)):
+            keep = sol.inliers & (corr.run_a != k) & (corr.run_b != k)
+            system = kind(self, rows, priors, obs_at(keep), values, order, x0, prior)
+            step = self._from_vector(x0 + system.step(1.0, prior), est)
+            out.append(step.boresight_rpy.copy())
+        return np.array(out)
+
     def _mount_prior_system(self, values: gtsam.Values, n_cols: int) -> tuple[Array, Array]:
         """Information and right-hand side of the weak mounting priors, full-size."""
         N, eta = np.zeros((n_cols, n_cols)), np.zeros(n_cols)
@@ -1192,6 +1220,10 @@ class _DenseVariances:
             rhs = rhs - (Ag.T * w) @ (Ag @ self.x0)
         return N, rhs
 
+    def step(self, f_obs: float, prior: Array) -> Array:
+        """The solution's step alone (no covariance)."""
+        return np.linalg.solve(*self._normal_equations(f_obs, prior))
+
     def log_evidence(self, f_obs: float, prior: Array, n_obs: float) -> float:
         """As _SparseVariances.log_evidence, from the dense information matrix."""
         N, rhs = self._normal_equations(f_obs, prior)
@@ -1240,6 +1272,11 @@ class _SparseVariances:
                       for r in rows]
         mounting = [k for k, (kind, _, _, _) in zip(self.keys, blocks) if kind != "node"]
         self.ordering = fill_reducing_ordering(self._system(1.0, prior_variance), mounting)
+
+    def step(self, f_obs: float, prior: Array) -> Array:
+        """The solution's step alone (no covariance)."""
+        tree = self._system(f_obs, prior).eliminateMultifrontal(self.ordering)
+        return np.asarray(tree.optimize().vector(self.keys)).ravel()
 
     def with_rows(self, rows: list[PriorRows]) -> _SparseVariances:
         """The same linearised observations under other chain rows (same nodes)."""

@@ -12,8 +12,13 @@ and the reported sigma is the larger of the formal and the jackknife one per ang
 the drive matrix's good_sinusoids drive: yaw error -28.8 mdeg, formal sigma 8.0, jackknife 30.8;
 on good_gm1 (the prior's own error family) the two agree within 30 %.
 
-Each drop-one solve starts from the full solution's boresight (no held first stage), so it costs
-about one joint solve per run.
+Two ways to get the drop-one estimates ([solver] jackknife):
+
+- ``linear`` (the default): one Gauss-Newton step of the final linearised problem without the
+  run's pairs (Adjustment.drop_one_run_boresights): one elimination per run, a second or two in
+  all; the pairs stay those of the full solution.
+- ``full``: each drop-one problem solved again from the full solution's boresight (no held
+  first stage), re-associating as it goes: about one joint solve per run.
 """
 
 from __future__ import annotations
@@ -46,6 +51,21 @@ class Jackknife:
     dropped: list[str]
 
 
+def linear_jackknife(adjustment: Adjustment, solution: Solution) -> Jackknife | None:
+    """Drop-one estimates from the final linearised problem; None with fewer than MIN_RUNS."""
+    runs = adjustment.p.runs
+    if len(runs) < MIN_RUNS:
+        return None
+    return _from_estimates(np.degrees(adjustment.drop_one_run_boresights(solution)),
+                           [r.name for r in runs])
+
+
+def _from_estimates(b: Array, dropped: list[str]) -> Jackknife:
+    n = len(b)
+    sigma = np.sqrt((n - 1) / n * np.sum((b - b.mean(axis=0)) ** 2, axis=0))
+    return Jackknife(b, sigma, dropped)
+
+
 def jackknife_boresight(drive: Drive, problem: Problem, solution: Solution,
                         progress: Progress = no_progress) -> Jackknife | None:
     """Re-solve the joint once without each run; None when there are fewer than MIN_RUNS."""
@@ -62,6 +82,4 @@ def jackknife_boresight(drive: Drive, problem: Problem, solution: Solution,
         sub.config.solver.coarse_to_fine = False
         sol = Adjustment(sub).solve()
         estimates.append(np.degrees(sol.estimate.boresight_rpy))
-    b = np.array(estimates)
-    sigma = np.sqrt((n - 1) / n * np.sum((b - b.mean(axis=0)) ** 2, axis=0))
-    return Jackknife(b, sigma, [r.name for r in problem.runs])
+    return _from_estimates(np.array(estimates), [r.name for r in problem.runs])

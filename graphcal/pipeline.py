@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from graphcal.adjustment import Adjustment, Problem, Solution
 from graphcal.config import Project
 from graphcal.drive import Drive, Progress, load_drive, no_progress
-from graphcal.jackknife import jackknife_boresight
+from graphcal.jackknife import Jackknife, jackknife_boresight, linear_jackknife
 from graphcal.problem import build_problem
 from graphcal.recording import Recorder, record_after, record_before
 from graphcal.result import CalibrationResult
@@ -75,12 +75,22 @@ def calibrate(project: Project, mode: str | None = None, *, recorder: Recorder |
 
     adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration)
     solution = adjustment.solve()
-    spread = (jackknife_boresight(drive, problem, solution, progress)
-              if mode == "joint" and project.config.solver.jackknife_runs else None)
+    spread = _jackknife(adjustment, drive, problem, solution, mode, progress)
     result = to_result(drive, problem, solution, time.perf_counter() - start, spread)
     record_after(recorder, problem, solution, clouds_before, output.cross_section_width_m,
                  output.max_points_per_run, drive)
     return Calibration(result, drive, problem, solution)
+
+
+def _jackknife(adjustment: Adjustment, drive: Drive, problem: Problem, solution: Solution,
+               mode: str, progress: Progress) -> Jackknife | None:
+    """The leave-one-run-out sigmas ([solver] jackknife) of a joint solve."""
+    kind = problem.config.solver.jackknife
+    if mode != "joint" or kind == "off":
+        return None
+    if kind == "full":
+        return jackknife_boresight(drive, problem, solution, progress)
+    return linear_jackknife(adjustment, solution)
 
 
 def _calibrate_against_reference(project: Project, drive: Drive, mode: str, recorder: Recorder,

@@ -148,7 +148,7 @@ def scanner_rows(s: Mapping[str, Any]) -> list[tuple[str, str, str, str, str, st
 
 
 def sigma_origin(s: Mapping[str, Any]) -> str | None:
-    """Where the 1-sigma column comes from, when a jackknife ran ([solver] jackknife_runs)."""
+    """Where the 1-sigma column comes from, when a jackknife ran ([solver] jackknife)."""
     if not s.get("boresight_sigma_jackknife_deg"):
         return None
     return ("1-sigma: the larger of the formal (" + format_vector(

@@ -43,7 +43,7 @@ class ScannerResult:
     estimated: bool = True
     observability: list[AngleObservability] = field(default_factory=list)
     formal_sigma_deg: Array | None = None  # the covariance's, when a jackknife widened the sigma
-    jackknife_sigma_deg: Array | None = None  # leave-one-run-out ([solver] jackknife_runs)
+    jackknife_sigma_deg: Array | None = None  # leave-one-run-out ([solver] jackknife)
     # Spinning lidars (CONVENTIONS.md "Spinning lidars"); None for line scanners.
     rotation: Array | None = None  # (3, 3) full R_bs = R_bore C
     nominal_rotation: Array | None = None  # (3, 3) the C the boresight is against

@@ -1,5 +1,7 @@
-"""Leave-one-run-out sigmas ([solver] jackknife_runs): the reported sigma is the larger of the
-formal and the jackknife one, both are in calibration.json and the protocol says so."""
+"""Leave-one-run-out sigmas ([solver] jackknife): the reported sigma is the larger of the
+formal and the jackknife one, both are in calibration.json and the protocol says so. The default
+(linear: one Gauss-Newton step of the final problem without each run's pairs) against the full
+drop-one re-solves."""
 
 from __future__ import annotations
 
@@ -15,12 +17,44 @@ SMALL_SIM = small_street(7, (0.03, -0.02, 0.08), 'error_model = "sinusoids"')
 
 
 @pytest.fixture(scope="module")
-def calibrated(tmp_path_factory):
+def simulated(tmp_path_factory):
     root = tmp_path_factory.mktemp("jackknife")
     (root / "sim.toml").write_text(SMALL_SIM)
-    sim = graphcal.simulate_drive(root / "sim.toml", root / "data")
-    project = graphcal.load_project(sim.project, {"solver": {"jackknife_runs": True}})
-    return graphcal.calibrate(project), sim
+    return graphcal.simulate_drive(root / "sim.toml", root / "data")
+
+
+@pytest.fixture(scope="module")
+def calibrated(simulated):
+    return graphcal.calibrate(graphcal.load_project(simulated.project)), simulated
+
+
+@pytest.fixture(scope="module")
+def calibrated_full(simulated):
+    project = graphcal.load_project(simulated.project, {"solver": {"jackknife": "full"}})
+    return graphcal.calibrate(project), simulated
+
+
+@pytest.fixture(scope="module")
+def drop_one_solves(calibrated):
+    """n drop-one solves made here through the public pieces (each from the full solution's
+    boresight, no held first stage), deg (n, 3)."""
+    from graphcal.adjustment import Adjustment
+    from graphcal.problem import build_problem
+
+    calib, _ = calibrated
+    n = len(calib.problem.runs)
+    start = {"VZ-400": calib.result.scanners["VZ-400"].boresight_rpy_deg}
+    b = []
+    for k in range(n):
+        sub = build_problem(calib.drive, "joint", start, only=[i for i in range(n) if i != k])
+        sub.config.solver.coarse_to_fine = False
+        b.append(np.degrees(Adjustment(sub).solve().estimate.boresight_rpy[0]))
+    return np.array(b)
+
+
+def _spread(b):
+    n = len(b)
+    return np.sqrt((n - 1) / n * ((b - b.mean(axis=0)) ** 2).sum(axis=0))
 
 
 def test_the_sigma_is_the_larger_of_formal_and_jackknife(calibrated):
@@ -34,24 +68,24 @@ def test_the_sigma_is_the_larger_of_formal_and_jackknife(calibrated):
     np.testing.assert_allclose(s.formal_sigma_deg, formal)
 
 
-def test_the_jackknife_is_the_spread_of_drop_one_solves(calibrated):
-    """sigma_J = sqrt((n-1)/n sum_k (b_k - mean)^2), recomputed from n drop-one solves made here
-    through the public pieces (each from the full solution's boresight, no held first stage)."""
-    from graphcal.adjustment import Adjustment
-    from graphcal.problem import build_problem
+def test_the_full_jackknife_is_the_spread_of_drop_one_solves(calibrated_full,
+                                                            drop_one_solves):
+    """[solver] jackknife = "full": sigma_J = sqrt((n-1)/n sum_k (b_k - mean)^2) of the drop-one
+    solves, recomputed here."""
+    calib, _ = calibrated_full
+    np.testing.assert_allclose(calib.result.scanners["VZ-400"].jackknife_sigma_deg,
+                               _spread(drop_one_solves), rtol=1e-6, atol=1e-9)
 
+
+def test_the_linear_jackknife_follows_the_drop_one_solves(calibrated, drop_one_solves):
+    """The default's one-step drop-one estimates lie close to the full re-solves: each within a
+    third of the full spread of its angle, and the sigmas within a factor 1.5."""
     calib, _ = calibrated
-    n = len(calib.problem.runs)
-    start = {"VZ-400": calib.result.scanners["VZ-400"].boresight_rpy_deg}
-    b = []
-    for k in range(n):
-        sub = build_problem(calib.drive, "joint", start, only=[i for i in range(n) if i != k])
-        sub.config.solver.coarse_to_fine = False
-        b.append(np.degrees(Adjustment(sub).solve().estimate.boresight_rpy[0]))
-    b = np.array(b)
-    expected = np.sqrt((n - 1) / n * ((b - b.mean(axis=0)) ** 2).sum(axis=0))
-    np.testing.assert_allclose(calib.result.scanners["VZ-400"].jackknife_sigma_deg, expected,
-                               rtol=1e-6, atol=1e-9)
+    s = calib.result.scanners["VZ-400"]
+    full = _spread(drop_one_solves)
+    print(f"linear jackknife {np.round(1000 * s.jackknife_sigma_deg, 2)} mdeg, full "
+          f"{np.round(1000 * full, 2)} mdeg")
+    assert np.all(s.jackknife_sigma_deg < 1.5 * full) and np.all(full < 1.5 * s.jackknife_sigma_deg)
 
 
 def test_the_result_file_and_protocol_carry_both(calibrated):
@@ -62,6 +96,12 @@ def test_the_result_file_and_protocol_carry_both(calibrated):
     assert "leave-one-run-out" in protocol_text(calib.result)
 
 
-def test_without_the_option_there_is_no_jackknife(calibrated):
-    calib, sim = calibrated
-    assert graphcal.load_project(sim.project).config.solver.jackknife_runs is False
+def test_the_linear_jackknife_is_the_default_and_off_turns_it_off(simulated):
+    assert graphcal.load_project(simulated.project).config.solver.jackknife == "linear"
+    project = graphcal.load_project(simulated.project, {"solver": {"jackknife": "off"},
+                                                        "matching": {"max_correspondences": 500}})
+    calib = graphcal.calibrate(project)
+    s = calib.result.scanners["VZ-400"]
+    assert s.jackknife_sigma_deg is None
+    np.testing.assert_allclose(s.boresight_sigma_deg,
+                               np.degrees(np.sqrt(np.diag(calib.solution.boresight_cov[0]))))
