@@ -23,8 +23,8 @@ WEAK_INFLATION = 30.0
 WEAK_INFLATED_SIGMA_DEG = 0.005
 
 
-def observability(sigma_deg: Array, cond_sigma_deg: Array, prior_deg: float, mode: str
-                  ) -> list[AngleObservability]:
+def observability(sigma_deg: Array, cond_sigma_deg: Array, prior_deg: float, mode: str,
+                  spinning: bool = False) -> list[AngleObservability]:
     out = []
     for k, angle in enumerate(ANGLES):
         sigma, cond = float(sigma_deg[k]), float(cond_sigma_deg[k])
@@ -38,9 +38,11 @@ def observability(sigma_deg: Array, cond_sigma_deg: Array, prior_deg: float, mod
             verdict = "weak"
             trades = ("lateral shifts of the trajectory nodes" if angle == "yaw"
                       else f"the nodes' {angle} corrections")
+            manoeuvre = ("pass the same walls at other headings (turns both ways, loops)"
+                         if spinning else
+                         "add runs at forward/backward frame angles, turned facades or side walls")
             note = (f"sigma {sigma:.4f} deg, {inflation:.0f}x the value with the trajectory held: "
-                    f"it trades with {trades}; add runs at forward/backward frame angles, "
-                    "turned facades or side walls")
+                    f"it trades with {trades}; {manoeuvre}")
         else:
             verdict = "determined"
             note = ""
@@ -59,14 +61,17 @@ def one_driving_direction(runs: list[RunGeometry]) -> bool:
 
 
 def boresight_verdicts(sigma_deg: Array, cond_sigma_deg: Array, prior_deg: float, mode: str,
-                       runs: list[RunGeometry]) -> list[AngleObservability]:
+                       runs: list[RunGeometry], spinning: bool = False
+                       ) -> list[AngleObservability]:
     """The verdicts of one scanner's roll, pitch and yaw, with the driving-direction rule.
 
     ``sigma_deg`` are the posterior sigmas, ``cond_sigma_deg`` the sigmas with the trajectory
-    held (their ratio is how much the angle trades with the trajectory), ``runs`` the scanner's.
+    held (their ratio is how much the angle trades with the trajectory), ``runs`` the scanner's
+    (a spinning lidar's chunks: the driving-direction rule is a line scanner's, and the advice
+    names a robot's manoeuvres).
     """
-    verdicts = observability(sigma_deg, cond_sigma_deg, prior_deg, mode)
-    if one_driving_direction(runs):
+    verdicts = observability(sigma_deg, cond_sigma_deg, prior_deg, mode, spinning)
+    if not spinning and one_driving_direction(runs):
         verdicts[0].verdict = "not determined"
         verdicts[0].note = ("every run drives the same way: a roll error moves all runs alike, "
                             "so nothing separates it (the seed's protocol needs opposite "

@@ -38,7 +38,8 @@ _SETTING_LINES = (
 _CANDIDATE_SEARCH = "same cell + the two neighbours along the normal"
 # Named above, or not graphcal's behaviour (older result files carry "search_active": true).
 _SHOWN_SETTINGS = {key for key, _, _ in _SETTING_LINES} | {
-    "min_change_m", "cell_size_m", "max_correspondences", "search_active", "quadtree_active"}
+    "min_change_m", "cell_size_m", "max_correspondences", "search_active", "quadtree_active",
+    "chunks"}
 _LABEL_WIDTH = 34
 
 
@@ -91,10 +92,14 @@ def header_rows(data: Mapping[str, Any]) -> list[tuple[str, str]]:
 
 
 def _patches(data: Mapping[str, Any]) -> str:
-    """The patches of all runs, e.g. "629 (of 6 runs)" (one correction entry per run)."""
+    """The patches of all runs, e.g. "629 (of 6 runs)" (one correction entry per run), or of a
+    spinning lidar's chunks on its one trajectory, e.g. "4120 (of 84 chunks)"."""
     text = _num(data.get("n_patches"), "{:d}")
     runs = len(data.get("corrections") or [])
-    if runs:
+    chunks = (data.get("settings") or {}).get("chunks")
+    if isinstance(chunks, int) and chunks > 0:
+        text += f" (of {chunks} chunks)"
+    elif runs:
         text += f" (of {runs} run{'s' if runs != 1 else ''})"
     return text
 

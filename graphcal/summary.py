@@ -39,7 +39,8 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
         sigma = formal if spread is None else np.maximum(formal, spread)
         cond = np.degrees(sol.boresight_cond_sigma[s])
         obs = boresight_verdicts(sigma, cond, cfg.solver.boresight_prior_sigma_deg, mode,
-                                 [r for r in problem.runs if r.scanner == s]) \
+                                 [r for r in problem.runs if r.scanner == s],
+                                 spinning=drive.spinning is not None) \
             if sc.estimate_boresight else []
         lever_sigma = (np.sqrt(np.clip(np.diag(sol.lever_cov[s]), 0, None))
                        if sol.lever_cov[s] is not None else None)

@@ -11,6 +11,7 @@ the peer the factor graph must beat.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import laspy
@@ -102,6 +103,9 @@ def test_writes_the_spinning_outputs(simulated, tmp_path: Path) -> None:
     protocol = (tmp_path / "protocol.txt").read_text()
     assert "beside the peer (kiss-icp odometry + hand-eye alone)" in protocol
     assert "Clock offset [ms]" in protocol and "lever arm z not determined" in protocol
+    # a spinning lidar's words: its chunks, a robot's manoeuvres, no line-scanner frame angles
+    assert re.search(r"\(of \d+ chunks\)", protocol) and "(of 1 run)" not in protocol
+    assert "frame angles" not in protocol
     laz = tmp_path / "map.laz"
     assert laz in written and (tmp_path / "sbet_adjusted.out") in written
     cloud = laspy.read(laz)

@@ -184,6 +184,7 @@ def _spinning_result(result: CalibrationResult, drive: Drive, problem: Problem, 
                                "holds the full R_bs)")
     # One trajectory for all chunks: one correction entry and one prior-scale entry.
     nodes = sol.estimate.nodes[0]
+    result.settings["chunks"] = len(problem.runs)
     result.corrections = [RunCorrection(f"{name} drive ({len(problem.runs)} chunks)",
                                         problem.node_times[0], nodes[:, :3], nodes[:, 3:])]
     if result.noise_model is not None and result.noise_model.prior_scale:
