@@ -124,3 +124,18 @@ def test_slerp_at_the_midpoint() -> None:
     np.testing.assert_allclose(p, [[1.0, -2.0, 3.0], [0.5, -1.0, 1.5]], atol=1e-12)
     np.testing.assert_allclose(R[0], R0 @ so3_exp(omega / 2), atol=1e-12)
     np.testing.assert_allclose(R[1], R0 @ so3_exp(omega / 4), atol=1e-12)
+
+
+def test_rotate_vectors_is_the_exponential_map_at_every_angle():
+    """The series branch (below 0.01 rad) and the closed form both equal Exp(theta) v from the
+    rotation matrix, to 1e-12 relative, from 1e-9 rad to 3 rad and across the switch."""
+    from graphcal.model import rotate_vectors
+
+    rng = np.random.default_rng(5)
+    axis = rng.normal(size=(400, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    angle = np.r_[np.geomspace(1e-9, 3.0, 390), 0.01 * (1 + np.linspace(-1e-6, 1e-6, 10))]
+    theta = axis * angle[:, None]
+    v = rng.normal(0, 30, (400, 3))
+    expected = np.einsum("nij,nj->ni", so3_exp(theta), v)
+    np.testing.assert_allclose(rotate_vectors(theta, v), expected, rtol=0, atol=1e-12 * 30 * 3)
