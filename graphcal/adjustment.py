@@ -113,6 +113,9 @@ BLOCK_NODES = 2
 
 # The shortest correlation time the evidence may choose, in node intervals.
 MIN_TAU_NODE_INTERVALS = 2.5
+# Foerstner steps for each candidate correlation time (from the current components; the chosen
+# one then iterates to convergence).
+SELECTION_VCE_STEPS = 4
 
 # Variance components of the navigation prior: the whitened channels roll, pitch, heading,
 # along-track, cross-track, up map to five components per node group. Along- and cross-track
@@ -255,7 +258,8 @@ class Adjustment:
         # Correlation time of each prior component (PRIOR_COMPONENTS), s.
         self.tau = np.full(len(PRIOR_COMPONENTS), float(self.cfg.solver.correlation_time_s))
         self.timings: dict[str, float] = {"patches": 0.0, "matching": 0.0, "factors": 0.0,
-                                          "solve": 0.0, "covariance": 0.0}
+                                          "solve": 0.0, "covariance": 0.0,
+                                          "correlation_time": 0.0, "jackknife": 0.0}
 
     # ----------------------------------------------------------------------------- variables
     def initial_estimate(self) -> Estimate:
@@ -797,14 +801,18 @@ class Adjustment:
         rows = self.prior_rows() if self.trajectory_free else []
         kind = _SparseVariances if cfg.covariance == "sparse" else _DenseVariances
         system = kind(self, rows, priors, obs, values, order, x0, state.prior_variance)
-        if rows and cfg.select_correlation_time:
+        if rows and cfg.select_correlation_time and not state.tau_settled:
+            # chosen again at each iteration until a choice keeps the last one
+            t_select = time.perf_counter()
             full = state.tau_selections == 0
             tau = self._select_correlation_times(system, data, sigmas, inliers, state.est,
                                                  state.prior_variance, full)
             state.tau_changed = bool(np.any(tau != self.tau))
+            state.tau_settled = state.tau_selections > 0 and not state.tau_changed
             state.tau_selections += 1
             self.tau = tau
             system = system.with_rows(self.prior_rows())
+            self.timings["correlation_time"] += time.perf_counter() - t_select
         f_obs, prior, _, sigma0 = self._variance_iteration(system, data, sigmas, inliers,
                                                            state.est, state.prior_variance)
         state.obs_variance = float(np.clip(state.obs_variance * f_obs, 1e-6, 1e4))
@@ -837,7 +845,7 @@ class Adjustment:
         def evidence(tau: Array) -> float:
             trial = system.with_rows(self._rows_for(tau))
             f_obs, comps, _, _ = self._variance_iteration(trial, data, sigmas, inliers, est,
-                                                          prior, steps=cfg.variance_iterations)
+                                                          prior, steps=SELECTION_VCE_STEPS)
             return trial.log_evidence(f_obs, comps, n_obs)
 
         best_tau = self.tau.copy()
@@ -935,6 +943,7 @@ class Adjustment:
         that run's observations pull the boresight by, at the cost of one elimination per run
         instead of a whole re-solve (graphcal.jackknife).
         """
+        t0 = time.perf_counter()
         order, _ = self.ordering()
         est = sol.estimate
         data = self.pair_sums(sol.patches, sol.correspondences)
@@ -953,6 +962,7 @@ class Adjustment:
             system = kind(self, rows, priors, obs_at(keep), values, order, x0, prior)
             step = self._from_vector(x0 + system.step(1.0, prior), est)
             out.append(step.boresight_rpy.copy())
+        sol.timings["jackknife"] = sol.timings.get("jackknife", 0.0) + time.perf_counter() - t0
         return np.array(out)
 
     def _mount_prior_system(self, values: gtsam.Values, n_cols: int) -> tuple[Array, Array]:
@@ -1172,6 +1182,7 @@ class _SolveState:
     gate: float | None = None  # the residual gate the last stage ended with, m
     tau_selections: int = 0  # how often the correlation times were chosen
     tau_changed: bool = False  # whether the last choice changed them
+    tau_settled: bool = False  # a later choice kept them: not chosen again
     warnings: list[str] = field(default_factory=list)
 
 
