@@ -799,8 +799,7 @@ class Adjustment:
         cfg = self.cfg.solver
         x0 = self._vector(state.est)
         rows = self.prior_rows() if self.trajectory_free else []
-        kind = _SparseVariances if cfg.covariance == "sparse" else _DenseVariances
-        system = kind(self, rows, priors, obs, values, order, x0, state.prior_variance)
+        system = self._linear_system(rows, priors, obs, values, order, x0, state.prior_variance)
         if rows and cfg.select_correlation_time and not state.tau_settled:
             # chosen again at each iteration until a choice keeps the last one
             t_select = time.perf_counter()
@@ -818,6 +817,14 @@ class Adjustment:
         state.obs_variance = float(np.clip(state.obs_variance * f_obs, 1e-6, 1e4))
         state.prior_variance = prior
         return sigma0
+
+    def _linear_system(self, rows: list[PriorRows], priors: gtsam.NonlinearFactorGraph,
+                       obs: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                       order: gtsam.Ordering, x0: Array, prior: Array
+                       ) -> _SparseVariances | _DenseVariances:
+        """The problem linearised at ``values`` ([solver] covariance: Bayes tree or dense)."""
+        kind = _SparseVariances if self.cfg.solver.covariance == "sparse" else _DenseVariances
+        return kind(self, rows, priors, obs, values, order, x0, prior)
 
     def _select_correlation_times(self, system: _SparseVariances | _DenseVariances,
                                   data: PairSums, sigmas: Array, inliers: NDArray[np.bool_],
@@ -954,12 +961,11 @@ class Adjustment:
         rows = self.prior_rows() if self.trajectory_free else []
         prior = (sol.prior_variance if sol.prior_variance is not None
                  else np.ones((len(self.node_times), len(PRIOR_COMPONENTS))))
-        kind = _SparseVariances if self.cfg.solver.covariance == "sparse" else _DenseVariances
         corr = sol.correspondences
         out = []
         for k in range(len(self.p.runs)):
             keep = sol.inliers & (corr.run_a != k) & (corr.run_b != k)
-            system = kind(self, rows, priors, obs_at(keep), values, order, x0, prior)
+            system = self._linear_system(rows, priors, obs_at(keep), values, order, x0, prior)
             step = self._from_vector(x0 + system.step(1.0, prior), est)
             out.append(step.boresight_rpy.copy())
         sol.timings["jackknife"] = sol.timings.get("jackknife", 0.0) + time.perf_counter() - t0

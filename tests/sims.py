@@ -11,3 +11,12 @@ def small_street(seed: int, boresight_rpy_deg: tuple[float, float, float], navig
             f"[scanner]\nline_rate_hz = 50.0\nangular_step_deg = 0.6\n"
             f"true_boresight_rpy_deg = [{roll}, {pitch}, {yaw}]\n")
     return text + (f"[navigation]\n{navigation}\n" if navigation else "")
+
+
+def simulate_small(tmp_path_factory, name: str, text: str):
+    """Simulate the config ``text`` into a fresh temporary folder (graphcal.simulate_drive)."""
+    import graphcal
+
+    root = tmp_path_factory.mktemp(name)
+    (root / "sim.toml").write_text(text)
+    return graphcal.simulate_drive(root / "sim.toml", root / "data")

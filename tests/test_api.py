@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sims import small_street
+from sims import simulate_small, small_street
 
 import graphcal
 from graphcal.evaluation import compare_to_truth
@@ -25,9 +25,7 @@ def digests(folder: Path) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory):
-    root = tmp_path_factory.mktemp("api")
-    (root / "small.toml").write_text(SMALL_SIM)
-    return graphcal.simulate_drive(root / "small.toml", root / "data")
+    return simulate_small(tmp_path_factory, "api", SMALL_SIM)
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from sims import small_street
+from sims import simulate_small, small_street
 
 import graphcal
 from graphcal.io.calibration_json import result_json
@@ -18,9 +18,7 @@ SMALL_SIM = small_street(7, (0.03, -0.02, 0.08), 'error_model = "sinusoids"')
 
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory):
-    root = tmp_path_factory.mktemp("jackknife")
-    (root / "sim.toml").write_text(SMALL_SIM)
-    return graphcal.simulate_drive(root / "sim.toml", root / "data")
+    return simulate_small(tmp_path_factory, "jackknife", SMALL_SIM)
 
 
 @pytest.fixture(scope="module")
