@@ -53,6 +53,7 @@ from graphcal.matching import Correspondences, match_patches
 from graphcal.model import Estimate, RunGeometry, georeference_run
 from graphcal.patches import Patches, extract_patches
 from graphcal.result import PRIOR_COMPONENTS
+from graphcal.tiles import TileEngine
 
 Array = NDArray[np.float64]
 
@@ -244,8 +245,9 @@ class Adjustment:
 
     def __init__(self, problem: Problem, progress: Callable[[str, float], None] | None = None,
                  on_iteration: Callable[[IterationRecord, Correspondences, list[Patches]], None]
-                 | None = None) -> None:
+                 | None = None, tiles: TileEngine | None = None) -> None:
         self.p = problem
+        self.tiles = tiles  # the association on tiles (graphcal.tiles), or in this process
         self.cfg = problem.config
         self.progress = progress or (lambda msg, frac: None)
         self.on_iteration = on_iteration
@@ -395,16 +397,22 @@ class Adjustment:
         was weak, a few centimetres elsewhere.
         """
         t0 = time.perf_counter()
-        patches = [extract_patches(georeference_run(r, est), r.t, self.cfg.patches, i)
-                   for i, r in enumerate(self.p.runs)]
-        t1 = time.perf_counter()
         allowed = self.p.run_pairs
         if not self.trajectory_free:  # a pair of two runs whose mounting is held has no unknown
             free = np.array([self.p.scanners[r.scanner].estimate_boresight
                              or self.p.scanners[r.scanner].estimate_lever_arm for r in self.p.runs])
             pairs = free[:, None] | free[None, :]
             allowed = pairs if allowed is None else allowed & pairs
-        corr = match_patches(patches, self.cfg.matching, allowed=allowed, thin=False)
+        if self.tiles is not None:  # patches and pairs per tile, on Dask (matching included)
+            self.tiles.ensure(self.p.runs, est, self.cfg.patches.cell_size_m)
+            patches, corr = self.tiles.associate(est, self.cfg.patches, self.cfg.matching,
+                                                 allowed)
+            t1 = time.perf_counter()
+        else:
+            patches = [extract_patches(georeference_run(r, est), r.t, self.cfg.patches, i)
+                       for i, r in enumerate(self.p.runs)]
+            t1 = time.perf_counter()
+            corr = match_patches(patches, self.cfg.matching, allowed=allowed, thin=False)
         if gate_m is not None:
             limit = np.full(len(corr), gate_m)
             if prior_variance is not None:

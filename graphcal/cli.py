@@ -166,18 +166,23 @@ def run_calibration(project_path: Path, out: Path, mode: Optional[str], ui: _Ui,
                     optimizer: Optional[str] = None, rerun: Optional[bool] = None,
                     spawn: bool = False, connect: Optional[str] = None,
                     calibration: Optional[Path] = None, export_points: bool = False,
-                    into_input: bool = False):
+                    into_input: bool = False, tiles: Optional[bool] = None,
+                    scheduler: Optional[str] = None):
     """Shared by calibrate, adjust and demo: solve, then write every output.
 
-    mode, optimizer and rerun override the project's [solver] mode / optimizer and [output]
-    rerun only when given (not None), so config_effective.json holds what was run.
+    mode, optimizer, rerun, tiles and scheduler override the project's [solver] mode /
+    optimizer, [output] rerun and [tiles] enabled / scheduler only when given (not None), so
+    config_effective.json holds what was run. A scheduler turns the tiles on.
     """
     from graphcal.api import load_project, mounting_from_result, write_outputs
     from graphcal.pipeline import calibrate
 
     solver = {k: v for k, v in (("mode", mode), ("optimizer", optimizer)) if v is not None}
     output = {} if rerun is None else {"rerun": rerun}
-    overrides = {k: v for k, v in (("solver", solver), ("output", output)) if v}
+    tiling = {k: v for k, v in (("enabled", tiles if scheduler is None else True),
+                                ("scheduler", scheduler)) if v is not None}
+    overrides = {k: v for k, v in (("solver", solver), ("output", output), ("tiles", tiling))
+                 if v}
     project = load_project(project_path, overrides)
     mode = project.config.solver.mode
     boresight = lever = None
@@ -210,6 +215,12 @@ def _print_written(ui: _Ui, out: Path, written: list[Path]) -> None:
         ui.say(escape(f"open the recording with: rerun {out / 'graphcal.rrd'}"))
 
 
+_TILES = typer.Option(None, "--tiles/--no-tiles", show_default=False,
+                      help="Run the association on Dask tiles (default: the project's "
+                           "tiles.enabled).")
+_SCHEDULER = typer.Option(None, "--scheduler", metavar="ADDRESS",
+                          help="A running dask.distributed scheduler (tcp://host:8786) for the "
+                               "tiles; without it a local cluster.")
 _QUIET = typer.Option(False, "--quiet", "-q", help="Print nothing but errors.")
 _VERBOSE = typer.Option(False, "--verbose", "-v", help="Print each step and its timing.")
 _FORCE = typer.Option(False, "--force", help="Overwrite the outputs in an existing --out folder.")
@@ -235,6 +246,7 @@ def calibrate_cmd(
     force: bool = _FORCE, rerun: Optional[bool] = _NO_RERUN, rerun_spawn: bool = _SPAWN,
     rerun_connect: Optional[str] = _CONNECT,
     into_input: bool = typer.Option(False, "--into-input", help="Allow --out to be the input folder."),
+    tiles: Optional[bool] = _TILES, scheduler: Optional[str] = _SCHEDULER,
     quiet: bool = _QUIET, verbose: bool = _VERBOSE,
 ) -> None:
     """Estimate the boresight (and trajectory corrections) from plane patches."""
@@ -242,7 +254,8 @@ def calibrate_cmd(
     calib, written = run_calibration(
         project, out, mode.value if mode else None, ui, force=force,
         optimizer=optimizer.value if optimizer else None, rerun=rerun, spawn=rerun_spawn,
-        connect=rerun_connect, export_points=export_points, into_input=into_input)
+        connect=rerun_connect, export_points=export_points, into_input=into_input,
+        tiles=tiles, scheduler=scheduler)
     _print_protocol(ui, calib)
     _print_written(ui, out, written)
 
@@ -259,6 +272,7 @@ def adjust_cmd(
     force: bool = _FORCE, rerun: Optional[bool] = _NO_RERUN, rerun_spawn: bool = _SPAWN,
     rerun_connect: Optional[str] = _CONNECT,
     into_input: bool = typer.Option(False, "--into-input", help="Allow --out to be the input folder."),
+    tiles: Optional[bool] = _TILES, scheduler: Optional[str] = _SCHEDULER,
     quiet: bool = _QUIET, verbose: bool = _VERBOSE,
 ) -> None:
     """Strip adjustment with a fixed calibration: corrected LAS/LAZ per run and a corrected SBET."""
@@ -266,7 +280,7 @@ def adjust_cmd(
     calib, written = run_calibration(
         project, out, "strip", ui, force=force, optimizer=optimizer.value if optimizer else None,
         rerun=rerun, spawn=rerun_spawn, connect=rerun_connect, calibration=calibration,
-        export_points=True, into_input=into_input)
+        export_points=True, into_input=into_input, tiles=tiles, scheduler=scheduler)
     _print_protocol(ui, calib)
     _print_written(ui, out, written)
 

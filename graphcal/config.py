@@ -176,6 +176,14 @@ class SpinningConfig(_Section):
     time_offset_step_s: float = Field(0.001, gt=0, description="Step of the numerical derivative of the residuals with respect to the clock offset, s")
 
 
+class TileConfig(_Section):
+    enabled: bool = Field(False, description="Cut the association (georeferencing, patches, matching) into square tiles run on Dask; the same result as in one process")
+    size_m: float = Field(200.0, gt=0, description="Edge of a tile in the local frame, m")
+    halo_m: float = Field(5.0, gt=0, description="Shots this close to a tile are held by it too, m: at least 2 patch cells; the tiles are planned again when the estimate moves shots by more than the halo less 1.5 cells")
+    scheduler: str | None = Field(None, description="Address of a running dask.distributed scheduler (tcp://host:8786); without it a local cluster")
+    workers: int = Field(0, ge=0, description="Processes of the local cluster; 0: one per core")
+
+
 class ProjectConfig(_Section):
     frame: FrameConfig = Field(default_factory=FrameConfig, description="Coordinate frames")
     trajectory: TrajectoryConfig = Field(..., description="The IMU/GNSS navigation solution")
@@ -185,6 +193,16 @@ class ProjectConfig(_Section):
     solver: SolverConfig = Field(default_factory=SolverConfig, description="Factor graph and solver")
     output: OutputConfig = Field(default_factory=OutputConfig, description="Outputs")
     spinning: SpinningConfig = Field(default_factory=SpinningConfig, description="Spinning lidars (scans): chunks, pairs, clock offset")
+    tiles: TileConfig = Field(default_factory=TileConfig, description="Tiles of the association on Dask (city-scale drives)")
+
+    @model_validator(mode="after")
+    def _halo_holds_two_cells(self) -> ProjectConfig:
+        cells = 2.0 * self.patches.cell_size_m
+        if self.tiles.halo_m < cells:
+            raise ValueError(f"tiles.halo_m = {self.tiles.halo_m:g} is below two patch cells "
+                             f"(patches.cell_size_m = {self.patches.cell_size_m:g}); give at "
+                             f"least {cells:g}")
+        return self
 
 
 class Project(BaseModel):

@@ -131,9 +131,15 @@ def match_patches(patches: list[Patches], cfg: MatchingConfig, *,
     sign[sign == 0] = 1.0
     mean_normal = 0.5 * (normal[ia] + normal[ib] * sign[:, None])
     corr = Correspondences(run[ia], local[ia], run[ib], local[ib], mean_normal, residual,
-                           _mix(key[ia].astype(np.uint64) ^ _mix(
-                               key[ib].astype(np.uint64) ^ _mix(run[ia] * 1024 + run[ib]))))
+                           pair_priority(key[ia], key[ib], run[ia], run[ib]))
     return corr.thinned(cfg.max_correspondences, rng_seed) if thin else corr
+
+
+def pair_priority(key_a: NDArray[np.int64], key_b: NDArray[np.int64], run_a: NDArray[np.int64],
+                  run_b: NDArray[np.int64]) -> NDArray[np.uint64]:
+    """The thinning priority of pairs: a hash of their two cells and runs (order-free)."""
+    runs = _mix(run_a * 1024 + run_b)
+    return _mix(key_a.astype(np.uint64) ^ _mix(key_b.astype(np.uint64) ^ runs))
 
 
 def _mix(x: NDArray[np.int64]) -> NDArray[np.uint64]:

@@ -27,6 +27,13 @@ def cell_keys(p_local: Array, cell_size: float) -> NDArray[np.int64]:
     return (ijk[:, 0] << (2 * _KEY_BITS)) | (ijk[:, 1] << _KEY_BITS) | ijk[:, 2]
 
 
+def cell_centres(key: NDArray[np.int64], cell_size: float) -> Array:
+    """(M, 3) local ENU centres of the voxel cells ``key`` (inverse of :func:`cell_keys`)."""
+    mask = (1 << _KEY_BITS) - 1
+    ijk = np.stack([(key >> (2 * _KEY_BITS)) & mask, (key >> _KEY_BITS) & mask, key & mask], -1)
+    return (ijk - _KEY_OFFSET + 0.5) * cell_size
+
+
 @dataclass
 class Patches:
     """The plane patches of one run (M patches), local ENU metres.
@@ -83,7 +90,7 @@ def extract_patches(p_local: Array, t: Array, cfg: PatchConfig, run: int = 0) ->
     enough = counts >= cfg.min_points
     starts, counts = starts[enough], counts[enough]
     if len(starts) == 0:
-        return _empty(run, cfg.sample_points)
+        return empty_patches(run, cfg.sample_points)
 
     # Centre each cell's points on the cell's first point before summing, for precision.
     cell_of_sorted = np.repeat(np.arange(len(starts)), counts)
@@ -161,7 +168,8 @@ def _members(order: NDArray[np.int64], starts: NDArray[np.int64],
     return order[np.repeat(starts, counts) + within]
 
 
-def _empty(run: int, S: int) -> Patches:
+def empty_patches(run: int, S: int) -> Patches:
+    """No patches (of run ``run``, S sample slots)."""
     z = np.zeros((0, 3))
     e = np.zeros(0)
     return Patches(run, np.zeros(0, np.int64), z, z.copy(), e, e.copy(), e.copy(),

@@ -3,6 +3,7 @@
     drive = load_drive(project)                     # graphcal.drive: runs in the scanner frame
     problem = build_problem(drive, mode)            # graphcal.problem: geometry, node priors
     solution = Adjustment(problem).solve()          # graphcal.adjustment: patches, matches, graph
+                                                    #   (the association on Dask tiles: graphcal.tiles)
     spread = jackknife_boresight(drive, problem, solution)  # graphcal.jackknife (optional)
     result = to_result(drive, problem, solution)    # graphcal.summary: sigmas, verdicts, history
     record_before / record_after(recorder, ...)     # graphcal.recording: what a developer sees
@@ -19,6 +20,8 @@ return dataclasses; they never print or exit.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +35,7 @@ from graphcal.problem import build_problem
 from graphcal.recording import Recorder, record_after, record_before
 from graphcal.result import CalibrationResult
 from graphcal.summary import to_result
+from graphcal.tiles import TileEngine
 
 Array = NDArray[np.float64]
 
@@ -57,11 +61,13 @@ def calibrate(project: Project, mode: str | None = None, *, recorder: Recorder |
     if drive.spinning is not None:  # a spinning lidar: chunks of scans on one trajectory
         from graphcal.spinning.calibrate import calibrate_spinning
 
-        return calibrate_spinning(project, drive, mode, recorder, progress, start)
+        return _untiled(calibrate_spinning(project, drive, mode, recorder, progress, start),
+                        "a spinning lidar's chunks")
     reference = [sc.reference for sc in project.config.scanner]
     if any(reference) and not all(reference) and mode != "strip":
-        return _calibrate_against_reference(project, drive, mode, recorder, progress,
-                                             boresight_deg, lever_arm, start)
+        return _untiled(_calibrate_against_reference(project, drive, mode, recorder, progress,
+                                                     boresight_deg, lever_arm, start),
+                        "the two stages against a reference scanner")
     problem = build_problem(drive, mode, boresight_deg, lever_arm)
     output = project.config.output
     initial = Adjustment(problem).initial_estimate()
@@ -73,13 +79,39 @@ def calibrate(project: Project, mode: str | None = None, *, recorder: Recorder |
                             for s, sc in enumerate(problem.scanners)},
                            rec.n_correspondences, rec.sigma0)
 
-    adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration)
-    solution = adjustment.solve()
+    with _tile_engine(project) as tiles:
+        adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration,
+                                tiles=tiles)
+        solution = adjustment.solve()
+        tiling = tiles.summary() if tiles is not None else None
     spread = _jackknife(adjustment, drive, problem, solution, mode, progress)
     result = to_result(drive, problem, solution, time.perf_counter() - start, spread)
+    if tiling:
+        result.settings["tiles"] = tiling
     record_after(recorder, problem, solution, clouds_before, output.cross_section_width_m,
                  output.max_points_per_run, drive)
     return Calibration(result, drive, problem, solution)
+
+
+def _untiled(calib: Calibration, what: str) -> Calibration:
+    """Say so when [tiles] is on for a calibration that does not use tiles yet."""
+    if calib.drive.project.config.tiles.enabled:
+        calib.result.warnings.append(f"[tiles] is on, but {what} are associated in one process "
+                                     "in this graphcal version")
+    return calib
+
+
+@contextmanager
+def _tile_engine(project: Project) -> Iterator[TileEngine | None]:
+    """The Dask engine of the association ([tiles] enabled), closed afterwards; else None."""
+    if not project.config.tiles.enabled:
+        yield None
+        return
+    engine = TileEngine.start(project.config.tiles)
+    try:
+        yield engine
+    finally:
+        engine.close()
 
 
 def _jackknife(adjustment: Adjustment, drive: Drive, problem: Problem, solution: Solution,
