@@ -32,6 +32,7 @@ import itertools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import gtsam
 import numpy as np
@@ -54,6 +55,9 @@ from graphcal.model import Estimate, RunGeometry, georeference_run
 from graphcal.patches import Patches, extract_patches
 from graphcal.result import PRIOR_COMPONENTS
 from graphcal.tiles import TileEngine
+
+if TYPE_CHECKING:
+    from graphcal.incremental import FrozenRuns
 
 Array = NDArray[np.float64]
 
@@ -98,6 +102,8 @@ class Problem:
     estimate_trajectory: bool = True
     run_pairs: NDArray[np.bool_] | None = None  # (R, R) which runs may be matched
     initial: Estimate | None = None  # start (and held) values; default nominal and zero
+    frozen: FrozenRuns | None = None  # stored runs of an earlier adjustment (runs added to it)
+    stored_paths: dict[int, str] | None = None  # the files of those runs, by run index
 
     @property
     def node_times(self) -> list[Array]:
@@ -169,6 +175,7 @@ class Solution:
     inliers: NDArray[np.bool_] | None = None  # (M,) final correspondences within the gate
     converged: bool = True
     warnings: list[str] = field(default_factory=list)
+    associated_at: Estimate | None = None  # the estimate the patches and pairs were made under
 
 
 def node_key(offset: int) -> int:
@@ -403,7 +410,10 @@ class Adjustment:
                              or self.p.scanners[r.scanner].estimate_lever_arm for r in self.p.runs])
             pairs = free[:, None] | free[None, :]
             allowed = pairs if allowed is None else allowed & pairs
-        if self.tiles is not None:  # patches and pairs per tile, on Dask (matching included)
+        if self.p.frozen is not None:  # runs added to a stored adjustment (graphcal.incremental)
+            patches, corr = self.p.frozen.associate(self.p, est, self.cfg, allowed)
+            t1 = time.perf_counter()
+        elif self.tiles is not None:  # patches and pairs per tile, on Dask (matching included)
             self.tiles.ensure(self.p.runs, est, self.cfg.patches.cell_size_m)
             patches, corr = self.tiles.associate(est, self.cfg.patches, self.cfg.matching,
                                                  allowed)
@@ -716,7 +726,7 @@ class Adjustment:
                 prior_variance=state.prior_variance.copy() if self.trajectory_free else None)
             state.history.append(record)
             state.last = _Last(patches, corr, data, sigmas, res, inliers, priors, obs, values,
-                               base)
+                               base, associated_at)
             if self.on_iteration is not None:
                 self.on_iteration(record, corr, patches)
             if first_stage:
@@ -1075,7 +1085,7 @@ class Adjustment:
             lever_cov=lever_cov, node_sigma=node_sigma,
             residuals_before=state.residuals_before, residuals_after=res,
             residuals_final_at_start=self.residuals(last.data, self.initial_estimate()),
-            correspondences=last.corr, patches=last.patches,
+            correspondences=last.corr, patches=last.patches, associated_at=last.associated_at,
             variance_factor=state.obs_variance, sigma0=state.history[-1].sigma0,
             observation_sigma=last.sigmas, history=state.history, timings=dict(self.timings),
             iterations=len(state.history), graph=self._graph(last.priors, last.obs),
@@ -1180,6 +1190,7 @@ class _Last:
     obs: gtsam.NonlinearFactorGraph
     values: gtsam.Values
     base: Array
+    associated_at: Estimate  # the estimate the patches and pairs were made under
 
 
 @dataclass

@@ -98,18 +98,23 @@ def mounting_from_result(result_file: PathLike, project: Project
 
 
 def adjust(project: Project | PathLike, calibration: PathLike, *, optimizer: str | None = None,
-           recorder: Recorder | None = None, progress: Progress = no_progress) -> Calibration:
+           recorder: Recorder | None = None, progress: Progress = no_progress,
+           add: list[PathLike] | None = None) -> Calibration:
     """Strip adjustment with a fixed calibration: the trajectory corrections only.
 
-    ``calibration`` is the calibration.json of an earlier :func:`calibrate` (or its folder); its
-    boresight and lever arm replace the project's for every scanner it names.
+    ``calibration`` is the calibration.json of an earlier :func:`calibrate` or :func:`adjust`
+    (or its folder); its boresight and lever arm replace the project's for every scanner it
+    names. With ``add`` (run files of the project) those runs are added to the adjustment stored
+    beside it (graphcal.incremental): only they are read.
     """
+    from graphcal.incremental import Added, load_state
     from graphcal.pipeline import calibrate as _calibrate
 
     project = _project(project, mode="strip", optimizer=optimizer)
     boresight, lever = mounting_from_result(calibration, project)
+    added = Added(load_state(calibration), [Path(a) for a in add]) if add else None
     return _calibrate(project, "strip", recorder=recorder, progress=progress,
-                      boresight_deg=boresight, lever_arm=lever)
+                      boresight_deg=boresight, lever_arm=lever, added=added)
 
 
 def write_outputs(calib: Calibration, out_dir: PathLike, *, export_points: bool = False
@@ -136,6 +141,10 @@ def write_outputs(calib: Calibration, out_dir: PathLike, *, export_points: bool 
     write_text_atomic(effective, json.dumps(json.loads(config.model_dump_json()), indent=2))
     written = [paths["result"], paths["protocol"], paths["residuals"], effective,
                write_corrected_sbet(calib, out)]
+    if calib.drive.spinning is None:  # what `adjust --add` needs to add runs to this one
+        from graphcal.incremental import save_state
+
+        written.append(save_state(calib.problem, calib.solution, calib.drive, out))
     section = write_cross_section(calib, out)
     if section is not None:
         written.append(section)

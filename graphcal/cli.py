@@ -167,7 +167,7 @@ def run_calibration(project_path: Path, out: Path, mode: Optional[str], ui: _Ui,
                     spawn: bool = False, connect: Optional[str] = None,
                     calibration: Optional[Path] = None, export_points: bool = False,
                     into_input: bool = False, tiles: Optional[bool] = None,
-                    scheduler: Optional[str] = None):
+                    scheduler: Optional[str] = None, add: Optional[list[Path]] = None):
     """Shared by calibrate, adjust and demo: solve, then write every output.
 
     mode, optimizer, rerun, tiles and scheduler override the project's [solver] mode /
@@ -185,15 +185,20 @@ def run_calibration(project_path: Path, out: Path, mode: Optional[str], ui: _Ui,
                  if v}
     project = load_project(project_path, overrides)
     mode = project.config.solver.mode
-    boresight = lever = None
+    boresight = lever = added = None
     if calibration is not None:
         boresight, lever = mounting_from_result(calibration, project)
+    if add:
+        from graphcal.incremental import Added, load_state
+
+        added = Added(load_state(calibration), list(add))
+        added.paths(project)  # checked before anything is written
     out = prepare_out_dir(out, force, _project_inputs(project), into_input)
     recorder = _recorder(out, project.config.output.rerun, spawn, connect)
     with recorder:
         with ui.progress(f"graphcal {mode}") as progress:
             calib = calibrate(project, mode, recorder=recorder, progress=progress,
-                              boresight_deg=boresight, lever_arm=lever)
+                              boresight_deg=boresight, lever_arm=lever, added=added)
             progress("writing outputs", 0.95)
             written = write_outputs(calib, out, export_points=export_points)
     if recorder.path is not None:
@@ -273,6 +278,10 @@ def adjust_cmd(
     rerun_connect: Optional[str] = _CONNECT,
     into_input: bool = typer.Option(False, "--into-input", help="Allow --out to be the input folder."),
     tiles: Optional[bool] = _TILES, scheduler: Optional[str] = _SCHEDULER,
+    add: Optional[list[Path]] = typer.Option(
+        None, "--add", metavar="RUN",
+        help="A run file of the project to add to the adjustment stored beside --calibration "
+             "(its adjustment_state.npz); repeat for more. Only the added files are read."),
     quiet: bool = _QUIET, verbose: bool = _VERBOSE,
 ) -> None:
     """Strip adjustment with a fixed calibration: corrected LAS/LAZ per run and a corrected SBET."""
@@ -280,7 +289,7 @@ def adjust_cmd(
     calib, written = run_calibration(
         project, out, "strip", ui, force=force, optimizer=optimizer.value if optimizer else None,
         rerun=rerun, spawn=rerun_spawn, connect=rerun_connect, calibration=calibration,
-        export_points=True, into_input=into_input, tiles=tiles, scheduler=scheduler)
+        export_points=True, into_input=into_input, tiles=tiles, scheduler=scheduler, add=add)
     _print_protocol(ui, calib)
     _print_written(ui, out, written)
 

@@ -62,8 +62,12 @@ class Drive:
     chunks: list[Chunk] = field(default_factory=list)
 
 
-def load_drive(project: Project, progress: Progress = no_progress) -> Drive:
+def load_drive(project: Project, progress: Progress = no_progress,
+               only: set[Path] | None = None) -> Drive:
     """Read the trajectory, its accuracy and every run, and bring the runs into the scanner frame.
+
+    With ``only`` (resolved paths) just those run files are read (runs added to a stored
+    adjustment, graphcal.incremental).
 
     A spinning lidar (``scans``) is read, registered and initialised by graphcal.spinning.drive;
     its runs are chunks of consecutive revolutions (lidar frame, stamped times).
@@ -98,7 +102,7 @@ def load_drive(project: Project, progress: Progress = no_progress) -> Drive:
                                timings, progress)
 
     mountings, runs = [], []
-    n_files = sum(len(s.runs) for s in cfg.scanner)
+    n_files = sum(len(s.runs) for s in cfg.scanner) if only is None else len(only)
     done = 0
     t_read = t_georef = 0.0
     for s, sc in enumerate(cfg.scanner):
@@ -107,6 +111,8 @@ def load_drive(project: Project, progress: Progress = no_progress) -> Drive:
         mountings.append(mounting)
         for rel in sc.runs:
             path = project.resolve(rel)
+            if only is not None and path.resolve() not in only:
+                continue
             progress(f"reading {path.name}", done / max(n_files, 1))
             ta = time.perf_counter()
             # Scanner-frame files carry their own (engineering) CRS record: [frame] crs is for

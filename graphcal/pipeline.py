@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 from graphcal.adjustment import Adjustment, Problem, Solution
 from graphcal.config import Project
 from graphcal.drive import Drive, Progress, load_drive, no_progress
+from graphcal.incremental import Added, build_added_problem
 from graphcal.jackknife import Jackknife, jackknife_boresight, linear_jackknife
 from graphcal.problem import build_problem
 from graphcal.recording import Recorder, record_after, record_before
@@ -52,11 +53,22 @@ class Calibration:
 
 def calibrate(project: Project, mode: str | None = None, *, recorder: Recorder | None = None,
               progress: Progress = no_progress, boresight_deg: dict[str, Array] | None = None,
-              lever_arm: dict[str, Array] | None = None) -> Calibration:
-    """Calibrate (or strip-adjust) a project; nothing is written here."""
+              lever_arm: dict[str, Array] | None = None,
+              added: Added | None = None) -> Calibration:
+    """Calibrate (or strip-adjust) a project; nothing is written here.
+
+    With ``added`` a strip adjustment of the added runs with a stored one (graphcal.incremental):
+    only the added files are read.
+    """
     start = time.perf_counter()
     recorder = recorder or Recorder()
     mode = mode or project.config.solver.mode
+    if added is not None:
+        drive = load_drive(project, progress, only=added.paths(project))
+        problem = build_added_problem(drive, added.state, boresight_deg, lever_arm)
+        calib = _solve(project, drive, problem, "strip", recorder, progress, start)
+        calib.result.warnings.insert(0, added.note())
+        return _untiled(calib, "runs added to a stored adjustment")
     drive = load_drive(project, progress)
     if drive.spinning is not None:  # a spinning lidar: chunks of scans on one trajectory
         from graphcal.spinning.calibrate import calibrate_spinning
@@ -69,6 +81,12 @@ def calibrate(project: Project, mode: str | None = None, *, recorder: Recorder |
                                                      boresight_deg, lever_arm, start),
                         "the two stages against a reference scanner")
     problem = build_problem(drive, mode, boresight_deg, lever_arm)
+    return _solve(project, drive, problem, mode, recorder, progress, start)
+
+
+def _solve(project: Project, drive: Drive, problem: Problem, mode: str, recorder: Recorder,
+           progress: Progress, start: float) -> Calibration:
+    """Adjust a problem, with the recording before and after and the leave-one-run-out sigmas."""
     output = project.config.output
     initial = Adjustment(problem).initial_estimate()
     clouds_before = record_before(recorder, problem, initial, drive, output.max_points_per_run)
@@ -79,7 +97,7 @@ def calibrate(project: Project, mode: str | None = None, *, recorder: Recorder |
                             for s, sc in enumerate(problem.scanners)},
                            rec.n_correspondences, rec.sigma0)
 
-    with _tile_engine(project) as tiles:
+    with _tile_engine(project, problem) as tiles:
         adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration,
                                 tiles=tiles)
         solution = adjustment.solve()
@@ -102,9 +120,9 @@ def _untiled(calib: Calibration, what: str) -> Calibration:
 
 
 @contextmanager
-def _tile_engine(project: Project) -> Iterator[TileEngine | None]:
+def _tile_engine(project: Project, problem: Problem) -> Iterator[TileEngine | None]:
     """The Dask engine of the association ([tiles] enabled), closed afterwards; else None."""
-    if not project.config.tiles.enabled:
+    if not project.config.tiles.enabled or problem.frozen is not None:
         yield None
         return
     engine = TileEngine.start(project.config.tiles)
