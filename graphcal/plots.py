@@ -157,8 +157,8 @@ def plot_cross_section(before: dict[str, Array], after: dict[str, Array], plane:
         full, zoom = axes[0, column], axes[1, column]
         for i, (run, sh) in enumerate(runs.items()):
             color = RUN_PALETTE[i % len(RUN_PALETTE)] / 255.0
-            full.scatter(sh[:, 0], sh[:, 1], s=0.5, color=color, label=f"{run}",
-                         rasterized=True)
+            full.scatter(sh[:, 0], sh[:, 1], s=0.5, color=color,
+                         label=run if len(sh) else f"_{run}", rasterized=True)
             at_facade = np.abs(sh[:, 0]) <= zoom_m
             zoom.scatter(sh[at_facade, 0] * 100.0, sh[at_facade, 1], s=1.0, color=color,
                          rasterized=True)
@@ -174,7 +174,14 @@ def plot_cross_section(before: dict[str, Array], after: dict[str, Array], plane:
         zoom.set_title(f"{stage}: the facade, within {zoom_m * 100:.0f} cm")
         full.set_ylabel("height [m]")
         zoom.set_ylabel("height [m]")
-    axes[0, 1].legend(loc="upper right", markerscale=10, fontsize="small")
+    # A legend of every run outgrows its axes past a dozen (a spinning drive has dozens of
+    # chunks): constrained layout then collapses the axes, and the colours repeat anyway.
+    shown = sum(len(sh) > 0 for sh in sections["after"].values())
+    if 0 < shown <= len(RUN_PALETTE):
+        axes[0, 1].legend(loc="upper right", markerscale=10, fontsize="small")
+    elif shown:
+        axes[0, 1].set_title(f"after the adjustment ({shown} runs; the colours repeat after "
+                             f"{len(RUN_PALETTE)})")
     fig.suptitle(title or "Cross-section through the densest facade")
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -14,9 +15,8 @@ from rich.console import Console
 from graphcal.errors import InputError
 from graphcal.export import write_result
 from graphcal.io.calibration_json import load_result_json, result_json
-from graphcal.plots import normal_orientation, plot_residuals
+from graphcal.plots import normal_orientation, plot_cross_section, plot_residuals
 from graphcal.protocol import calculation_mode, format_duration, protocol_from_json, protocol_text
-from graphcal.terminal import render_protocol
 from graphcal.result import (
     AngleObservability,
     CalibrationResult,
@@ -25,6 +25,8 @@ from graphcal.result import (
     RunCorrection,
     ScannerResult,
 )
+from graphcal.sections import SectionPlane
+from graphcal.terminal import render_protocol
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -238,6 +240,22 @@ def test_residuals_png_without_observations(tmp_path: Path) -> None:
     empty.normals = np.zeros((0, 3))
     plot_residuals(empty, tmp_path / "r.png")
     assert (tmp_path / "r.png").read_bytes()[:8] == PNG_MAGIC
+
+
+@pytest.mark.parametrize("n_runs", [3, 40])
+def test_cross_section_png_of_many_runs_keeps_its_layout(tmp_path: Path, n_runs: int) -> None:
+    """A spinning drive's dozens of chunks: no legend that outgrows its axes, so constrained
+    layout raises no warning (it collapsed the axes at 40 runs)."""
+    rng = np.random.default_rng(2)
+    plane = SectionPlane(np.zeros(3), np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), 1000)
+    runs = {f"VLP-16_{i:03d}": np.column_stack([rng.uniform(-0.25, 0.25, 50),
+                                                rng.uniform(-10, 10, 50), rng.uniform(0, 8, 50)])
+            for i in range(n_runs)}
+    runs["VLP-16_empty"] = np.zeros((0, 3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        plot_cross_section(runs, runs, plane, tmp_path / "cross_section.png")
+    assert (tmp_path / "cross_section.png").read_bytes()[:8] == PNG_MAGIC
 
 
 @pytest.mark.parametrize(
