@@ -31,6 +31,8 @@ from graphcal.spinning.handeye import (
 from graphcal.spinning.odometry import (
     OdometryConfig,
     _DurationScaledDeskew,
+    odometry_in_local,
+    pose_matrix,
     run_odometry,
     se3_power,
 )
@@ -60,6 +62,27 @@ def test_se3_power_scales_the_screw_motion() -> None:
     shift = np.eye(4)
     shift[:3, 3] = [1.0, 0.0, 0.0]
     np.testing.assert_allclose(se3_power(shift, 0.25)[:3, 3], [0.25, 0.0, 0.0], atol=1e-15)
+
+
+def test_odometry_seen_through_a_known_mounting_maps_back_onto_the_ins() -> None:
+    """Odometry made from INS body poses through a known mounting X, in an odometry frame of
+    its own, lands on the INS poses again; a mounting 1 deg or 1 cm off does not."""
+    rng = np.random.default_rng(4)
+    K = 50
+    yaw = np.linspace(0.0, np.pi, K) + rng.normal(0.0, 0.05, K)  # a U-turn shows a lever arm
+    R_local_body = np.stack([so3_exp([r, p, y]) for r, p, y in
+                             zip(rng.normal(0, 0.02, K), rng.normal(0, 0.02, K), yaw)])
+    p_local = np.array([400.0, -250.0, 30.0]) + np.cumsum(rng.normal(0.0, 1.0, (K, 3)), axis=0)
+    T_local_body = pose_matrix(R_local_body, p_local)
+    X = pose_matrix(so3_exp([0.02, -3.1, 1.6]), [0.45, -0.10, -0.60])  # lidar upside down
+    G = pose_matrix(so3_exp([0.3, 0.1, -0.7]), [5.0, -2.0, 1.0])  # the odometry frame's origin
+    T_odom_lidar = G @ np.linalg.inv(T_local_body[0] @ X) @ T_local_body @ X
+    np.testing.assert_allclose(odometry_in_local(T_odom_lidar, X, T_local_body[0]),
+                               T_local_body, rtol=0, atol=1e-9)
+    for wrong in (X @ pose_matrix(so3_exp([0.0, 0.0, np.radians(1.0)]), np.zeros(3)),
+                  X @ pose_matrix(np.eye(3), [0.01, 0.0, 0.0])):
+        off = odometry_in_local(T_odom_lidar, wrong, T_local_body[0])[:, :3, 3] - p_local
+        assert np.abs(off).max() > 0.005
 
 
 def test_kiss_deskew_refers_to_the_last_point_and_is_scaled_to_the_scan() -> None:

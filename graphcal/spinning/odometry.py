@@ -103,6 +103,40 @@ class LidarOdometry:
         return len(self) / self.seconds if self.seconds > 0 else float("inf")
 
 
+def pose_matrix(R: Array, p: Array) -> Array:
+    """Rigid motions (..., 4, 4) from rotations R (..., 3, 3) and translations p (..., 3)."""
+    R, p = np.asarray(R, np.float64), np.asarray(p, np.float64)
+    T = np.zeros(np.broadcast_shapes(R.shape[:-2], p.shape[:-1]) + (4, 4))
+    T[..., :3, :3], T[..., :3, 3], T[..., 3, 3] = R, p, 1.0
+    return T
+
+
+def odometry_in_local(T_odom_lidar: Array, T_body_lidar: Array, T_local_body_first: Array
+                      ) -> Array:
+    """The body poses kiss-icp's odometry implies in the local frame, aligned at the first scan.
+
+    The lidar's motion since the first scan, carried to the body through the mounting
+    ``X = T_body_lidar`` and started from the INS body pose at the first scan:
+
+        T_local_body[k] = T_local_body_first X T_odom_lidar[0]^-1 T_odom_lidar[k] X^-1
+
+    so where the odometry and the INS agree, so do these poses and the INS (drift, a GNSS
+    outage and a wrong mounting part them).
+
+    Parameters
+    ----------
+    T_odom_lidar : (K, 4, 4) lidar poses in the odometry frame (:class:`LidarOdometry`).
+    T_body_lidar : (4, 4) the mounting: R_bs and the lever arm a_b (body frame, metres).
+    T_local_body_first : (4, 4) the INS body pose at the first scan, local ENU.
+
+    Returns
+    -------
+    (K, 4, 4) body poses in the local ENU frame; the first is ``T_local_body_first``.
+    """
+    T_local_odom = T_local_body_first @ T_body_lidar @ np.linalg.inv(T_odom_lidar[0])
+    return T_local_odom @ np.asarray(T_odom_lidar, np.float64) @ np.linalg.inv(T_body_lidar)
+
+
 def se3_power(T: Array, fraction: float) -> Array:
     """``exp(fraction * log(T))`` of one (4, 4) rigid motion: the same screw motion, scaled."""
     omega = so3_log(T[:3, :3])
