@@ -4,7 +4,9 @@ This base records nothing, so a calibration with ``--no-rerun`` never imports re
 recorder (graphcal.rerun_bridge.RerunRecorder) implements every method with a ``log_*`` call.
 :func:`record_before` and :func:`record_after` are the pipeline's two recording steps: the clouds
 and navigation before, then the clouds, corrected trajectory, patches, correspondences coloured
-by residual, histograms and a cross-section through the densest facade after.
+by residual, histograms and a cross-section through the densest facade after. A spinning
+lidar's calibration also records its odometry against the INS
+(graphcal.spinning.calibrate.record_odometry).
 """
 
 from __future__ import annotations
@@ -73,6 +75,13 @@ class Recorder:
     def trajectory(self, kind: str, run_name: str, p_local: ArrayLike,
                    run_index: int | None = None) -> None:
         """A "navigation" or "corrected" trajectory of one run."""
+
+    def odometry_vs_ins(self, scanner: str, time_s: ArrayLike, p_odometry: ArrayLike,
+                        p_navigation: ArrayLike, p_corrected: ArrayLike) -> None:
+        """A spinning lidar's odometry beside the navigation and corrected trajectories.
+
+        time_s (K,) the scans' times on the navigation's clock; p_* (K, 3) IMU positions there.
+        """
 
     def patches(self, run_name: str, centroids: ArrayLike, normals: ArrayLike, sizes: ArrayLike,
                 run_index: int = 0) -> None:

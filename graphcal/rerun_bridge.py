@@ -13,6 +13,12 @@ Entity paths (``<run>`` and ``<scanner>`` are escaped entity-path parts):
 ``world/axes``                              Arrows3D E (red), N (green), U (blue), static
 ``world/<stage>/clouds/<run>``              Points3D coloured by run (seed Figure 6), static
 ``world/trajectories/<kind>/<run>``         LineStrips3D, kind "navigation" or "corrected"
+``world/odometry_vs_ins/<scanner>/<kind>``  LineStrips3D at a spinning lidar's scans, kind
+                                            "odometry" (kiss-icp, aligned at the first scan),
+                                            "navigation" or "corrected"
+``odometry_minus_ins/<scanner>/<series>``   Scalars (m) per scan: east_m, north_m, up_m and
+                                            distance_m, on the ``scan`` and ``scan_time``
+                                            (seconds since the first scan) timelines
 ``world/patches/<run>/centroids``           Points3D at the patch centroids (+ ``size_m``)
 ``world/patches/<run>/normals``             Arrows3D, short normals at the centroids
 ``world/<stage>/correspondences``           LineStrips3D centroid to centroid, coloured by
@@ -58,9 +64,12 @@ APPLICATION_ID = "graphcal"
 STAGES = ("before", "after")
 TRAJECTORY_KINDS = ("navigation", "corrected")
 ITERATION_TIMELINE = "iteration"
+SCAN_TIMELINES = ("scan", "scan_time")
 DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
 
 NAVIGATION_COLOR = np.array([200, 200, 200], dtype=np.uint8)
+ODOMETRY_COLOR = np.array([213, 94, 0], dtype=np.uint8)  # Okabe-Ito vermilion
+CORRECTED_COLOR = np.array([0, 158, 115], dtype=np.uint8)  # Okabe-Ito bluish green
 
 # Viridis at five stops; residuals are mapped linearly onto it over a fixed [0, scale] range so
 # that the before and after correspondences share one colour meaning.
@@ -181,16 +190,73 @@ def log_trajectory(
     """
     if kind not in TRAJECTORY_KINDS:
         raise ValueError(f"kind must be one of {TRAJECTORY_KINDS}, got {kind!r}")
-    p = _xyz(p_local)
-    p = p[thin_evenly(len(p), max_points)]
     color = (
         NAVIGATION_COLOR if kind == "navigation" or run_index is None else run_color(run_index)
     )
+    _log_strip(rec, f"world/trajectories/{kind}/{_part(run_name)}", p_local, color, max_points)
+
+
+def _log_strip(
+    rec: rr.RecordingStream, path: str, p_local: ArrayLike, color: ArrayLike, max_points: int
+) -> None:
+    p = _xyz(p_local)
     rec.log(
-        f"world/trajectories/{kind}/{_part(run_name)}",
-        rr.LineStrips3D([p], colors=color, radii=0.03),
+        path,
+        rr.LineStrips3D([p[thin_evenly(len(p), max_points)]], colors=color, radii=0.03),
         static=True,
     )
+
+
+def log_odometry_vs_ins(
+    rec: rr.RecordingStream,
+    scanner: str,
+    time_s: ArrayLike,
+    p_odometry: ArrayLike,
+    p_navigation: ArrayLike,
+    p_corrected: ArrayLike,
+    max_points: int = 50_000,
+) -> None:
+    """Log a spinning lidar's odometry beside the INS and the corrected trajectory at its scans,
+    static, and the odometry minus the INS per scan as time series (drift, a GNSS outage).
+
+    Parameters
+    ----------
+    scanner : the lidar's name (entity path part).
+    time_s : (K,) the scans' times, seconds (GPS seconds of week on the navigation's clock).
+    p_odometry : (K, 3) float64 IMU positions from kiss-icp's odometry through the mounting,
+        aligned with the INS at the first scan, local ENU metres.
+    p_navigation, p_corrected : (K, 3) float64 IMU positions of the INS and of the corrected
+        trajectory at the same times, local ENU metres.
+    """
+    base = _part(scanner)
+    odometry, navigation = _xyz(p_odometry), _xyz(p_navigation)
+    strips = {
+        "odometry": (odometry, ODOMETRY_COLOR),
+        "navigation": (navigation, NAVIGATION_COLOR),
+        "corrected": (p_corrected, CORRECTED_COLOR),
+    }
+    for kind, (p, color) in strips.items():
+        _log_strip(rec, f"world/odometry_vs_ins/{base}/{kind}", p, color, max_points)
+    t = np.asarray(time_s, dtype=np.float64).reshape(-1)
+    if not len(t):
+        return
+    index = [
+        rr.TimeColumn(SCAN_TIMELINES[0], sequence=np.arange(len(t))),
+        rr.TimeColumn(SCAN_TIMELINES[1], duration=t - t[0]),
+    ]
+    difference = odometry - navigation
+    series = {
+        "east_m": difference[:, 0],
+        "north_m": difference[:, 1],
+        "up_m": difference[:, 2],
+        "distance_m": np.linalg.norm(difference, axis=1),
+    }
+    for name, values in series.items():
+        rec.send_columns(
+            f"odometry_minus_ins/{base}/{name}",
+            indexes=index,
+            columns=rr.Scalars.columns(scalars=values),
+        )
 
 
 def log_patches(
@@ -559,6 +625,18 @@ class RerunRecorder(Recorder):
         """A navigation or corrected trajectory; see :func:`log_trajectory`."""
         if self._rec is not None:
             log_trajectory(self._rec, kind, run_name, p_local, run_index)
+
+    def odometry_vs_ins(
+        self,
+        scanner: str,
+        time_s: ArrayLike,
+        p_odometry: ArrayLike,
+        p_navigation: ArrayLike,
+        p_corrected: ArrayLike,
+    ) -> None:
+        """A spinning lidar's odometry against the INS; see :func:`log_odometry_vs_ins`."""
+        if self._rec is not None:
+            log_odometry_vs_ins(self._rec, scanner, time_s, p_odometry, p_navigation, p_corrected)
 
     def patches(
         self,

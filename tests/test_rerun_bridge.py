@@ -23,6 +23,7 @@ from graphcal.sections import (
 
 RERUN_CLI = Path(sys.executable).with_name("rerun")
 RUNS = ("run_1", "run 2")  # a space: entity path parts are escaped
+SCANS = 25  # of the spinning lidar whose odometry is recorded against the INS
 
 
 def facade_scene(rng: np.random.Generator, offset_m: float) -> np.ndarray:
@@ -48,6 +49,10 @@ def record_session(rec: Recorder) -> None:
         rec.trajectory("corrected", run, np.hstack([20 * t - 10, 0.01 + 0 * t, 2 + 0 * t]), i)
         normals = np.tile([0.0, 1.0, 0.0], (20, 1))
         rec.patches(run, rng.uniform(-10, 10, (20, 3)), normals, np.ones(20), i)
+    t = np.linspace(0.0, 1.0, SCANS)[:, None]
+    ins = np.hstack([20 * t - 10, np.zeros_like(t), 2 + 0 * t])
+    rec.odometry_vs_ins("VLP-16", 300_000 + 10 * t[:, 0], ins + [0.0, 0.1, 0.0] * t, ins,
+                        ins + 0.01)
     p1 = rng.uniform(-10, 10, (30, 3))
     rec.correspondences("before", p1, p1 + 0.05, rng.normal(0, 0.05, 30))
     rec.correspondences("after", p1, p1 + 0.01, rng.normal(0, 0.01, 30))
@@ -71,6 +76,15 @@ def entity_paths(path: Path) -> set[str]:
 
     store = RrdReader(path).store()
     return {_entity(line) for line in store.summary().splitlines() if line.strip()}
+
+
+def scalar_series(path: Path, entity: str) -> np.ndarray:
+    """The Scalars logged on one entity, in the order they were sent."""
+    from rerun.chunk import RrdReader
+
+    store = RrdReader(path).store()
+    batches = [c.to_record_batch() for c in store.stream() if str(c.entity_path) == entity]
+    return np.concatenate([b.column("Scalars:scalars").flatten().to_numpy() for b in batches])
 
 
 def _entity(summary_line: str) -> str:
@@ -119,6 +133,10 @@ def test_recording_has_every_entity(rrd: Path) -> None:
         }
     for scanner in ("VZ-400", "Q120"):
         expected |= {f"/metrics/boresight/{scanner}/{a}" for a in ("roll", "pitch", "yaw")}
+    expected |= {f"/world/odometry_vs_ins/VLP-16/{k}" for k in ("odometry", "navigation",
+                                                                "corrected")}
+    expected |= {f"/odometry_minus_ins/VLP-16/{a}" for a in ("east_m", "north_m", "up_m",
+                                                             "distance_m")}
     assert expected <= paths, sorted(expected - paths)
 
 
@@ -137,6 +155,12 @@ def test_recording_contents(rrd: Path) -> None:
     assert all("iteration" in line for line in rms)
     assert sum(int(line.split("rows=")[1].split()[0]) for line in rms) == 3 + 4
     assert any("BarChart" in line for line in lines("/histogram/after"))
+    drift = lines("/odometry_minus_ins/VLP-16/north_m")
+    assert drift and all("timelines=['scan', 'scan_time']" in line for line in drift)
+    north = scalar_series(rrd, "/odometry_minus_ins/VLP-16/north_m")
+    np.testing.assert_allclose(north, np.linspace(0.0, 0.1, SCANS), atol=1e-12)
+    distance = scalar_series(rrd, "/odometry_minus_ins/VLP-16/distance_m")
+    np.testing.assert_allclose(distance, north, atol=1e-12)
 
 
 def test_disabled_recorder_writes_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

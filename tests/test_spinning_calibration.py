@@ -21,6 +21,7 @@ import pytest
 from graphcal.api import calibrate, load_project, write_outputs
 from graphcal.io.calibration_json import load_result_json
 from graphcal.io.scans import unix_to_gps_offset_s
+from graphcal.recording import Recorder
 from graphcal.rotations import matrix_to_rpy, rpy_to_matrix
 from graphcal.simulate import parse_simulation_config, simulate
 from graphcal.spinning.handeye import axis_angle_deg
@@ -50,21 +51,37 @@ def _rpy_error_deg(R: np.ndarray, R_true: np.ndarray) -> np.ndarray:
     return np.degrees(matrix_to_rpy(R @ R_true.T))
 
 
+class OdometryRecorder(Recorder):
+    """An enabled recorder that keeps only what the odometry-vs-INS view hands it."""
+
+    def __init__(self) -> None:
+        self.odometry: dict[str, tuple[np.ndarray, ...]] = {}
+
+    @property
+    def enabled(self) -> bool:
+        return True
+
+    def odometry_vs_ins(self, scanner, time_s, p_odometry, p_navigation, p_corrected) -> None:
+        self.odometry[scanner] = tuple(np.asarray(a, float) for a in (time_s, p_odometry,
+                                                                       p_navigation, p_corrected))
+
+
 @pytest.fixture(scope="module", params=[False, True], ids=["nominal-off", "rotation-omitted"])
 def simulated(request, tmp_path_factory):
     out = simulate(parse_simulation_config(_sim_config(request.param)),
                    tmp_path_factory.mktemp("spinning_cal"))
     project = load_project(out.out_dir / "project.toml")
-    calib = calibrate(project)
+    recorder = OdometryRecorder()
+    calib = calibrate(project, recorder=recorder)
     truth = json.loads((out.out_dir / "truth.json").read_text())["lidar"]
-    return request.param, project, calib, truth
+    return request.param, project, calib, truth, recorder
 
 
 def test_calibrates_the_simulated_lidar_against_truth(simulated) -> None:
     """Rotation to a hundredth of a degree per angle, the yaw ten times closer than the hand-eye
     alone, the horizontal lever arm within 3 sigma and 1 cm, the clock offset within 0.5 ms; the lever arm's
     height (flat drive) is reported as not determined with a sigma that covers its error."""
-    turned, _, calib, truth = simulated
+    turned, _, calib, truth, _ = simulated
     s = calib.result.scanners["VLP-16"]
     R_true = np.array(truth["R_body_lidar"])
     ours = _rpy_error_deg(s.rotation, R_true)
@@ -91,7 +108,7 @@ def test_calibrates_the_simulated_lidar_against_truth(simulated) -> None:
 def test_writes_the_spinning_outputs(simulated, tmp_path: Path) -> None:
     """calibration.json carries CONVENTIONS.md's spinning keys (R_bs = R_bore C), the protocol
     prints the hand-eye beside graphcal's answer, and the map is a LAZ of every chunk's points."""
-    _, _, calib, _ = simulated
+    _, _, calib, _, _ = simulated
     written = write_outputs(calib, tmp_path)
     data = load_result_json(tmp_path)
     s = data["scanners"]["VLP-16"]
@@ -111,6 +128,47 @@ def test_writes_the_spinning_outputs(simulated, tmp_path: Path) -> None:
     cloud = laspy.read(laz)
     assert len(cloud.points) == sum(len(r) for r in calib.problem.runs)
     assert len(np.unique(cloud.point_source_id)) == len(calib.problem.runs)
+
+
+def test_records_the_odometry_against_the_ins(simulated) -> None:
+    """The recording holds kiss-icp's odometry at every scan, carried to the body through the
+    mounting the result reports and aligned with the INS at the first scan, beside the INS and
+    the corrected trajectory at the scans' times on the navigation's clock.
+
+    kiss-icp drifts along this sparse 16-ring street (the simulated INS is within 6 cm of the
+    truth): measured 13.4 m RMS, 26.5 m at most (30.1 and 44.5 m with the lidar turned, whose
+    odometry moves 0.1-0.8 m a scan against the INS's 1.4-2 m for 14 scans, every one of them
+    "ok"). So no bound on the distance here: the view is what shows it."""
+    turned, _, calib, _, recorder = simulated
+    t, p_odometry, p_navigation, p_corrected = recorder.odometry["VLP-16"]
+    odometry, local = calib.drive.spinning.odometry, calib.drive.local
+    s = calib.result.scanners["VLP-16"]
+    assert len(t) == len(odometry)
+    assert p_odometry.shape == p_navigation.shape == p_corrected.shape == (len(odometry), 3)
+    np.testing.assert_allclose(t, odometry.time - s.time_offset_s, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(p_navigation, local.interpolate(t)[0], rtol=0, atol=1e-9)
+    # body positions from the lidar poses, one scan at a time, through the reported mounting
+    X = np.eye(4)
+    X[:3, :3], X[:3, 3] = s.rotation, s.lever_arm_m
+    p_first, R_first = local.interpolate(t[:1])
+    T_first = np.eye(4)
+    T_first[:3, :3], T_first[:3, 3] = R_first[0], p_first[0]
+    T_odom_first = odometry.T_odom_lidar[0]
+    expected = [(T_first @ X @ np.linalg.inv(T_odom_first) @ T @ np.linalg.inv(X))[:3, 3]
+                for T in odometry.T_odom_lidar]
+    np.testing.assert_allclose(p_odometry, expected, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(p_odometry[0], p_navigation[0], rtol=0, atol=1e-9)
+    # the corrected trajectory: the INS plus the node corrections, linear between the nodes
+    nodes, node_times = calib.solution.estimate.nodes[0], calib.problem.node_times[0]
+    d = np.column_stack([np.interp(t, node_times, nodes[:, 3 + k]) for k in range(3)])
+    np.testing.assert_allclose(p_corrected, p_navigation + d, rtol=0, atol=1e-9)
+    distance = np.linalg.norm(p_odometry - p_navigation, axis=1)
+    travel = np.linalg.norm(np.diff(p_navigation, axis=0), axis=1).sum()
+    travel_odometry = np.linalg.norm(np.diff(p_odometry, axis=0), axis=1).sum()
+    print(f"\n{'turned' if turned else 'nominal off'}: odometry - INS RMS "
+          f"{np.sqrt(np.mean(distance**2)):.2f} m, max {distance.max():.2f} m, "
+          f"{distance[8]:.2f} m at scan 8; path {travel_odometry:.1f} m against {travel:.1f} m; "
+          f"{len(t)} scans; corrections up to {100 * np.abs(d).max():.1f} cm")
 
 
 LEO_SCANS = 60  # the first 42 s keep the test near a minute (the whole drive: 211 scans)

@@ -15,6 +15,7 @@
    with the offset (the final graph's information, bordered by the offset's column).
 4. The result carries R_bs, the lever-arm sigma, the offset and its sigma, the hand-eye beside
    them, and what the drive could not determine, why, and which manoeuvre would.
+5. The recording shows kiss-icp's odometry against the INS (:func:`record_odometry`).
 """
 
 from __future__ import annotations
@@ -28,12 +29,13 @@ from numpy.typing import NDArray
 from graphcal.adjustment import Adjustment, Problem, Solution
 from graphcal.drive import Drive, Progress
 from graphcal.errors import ConfigError
-from graphcal.model import Estimate
+from graphcal.model import Estimate, interpolate_nodes, node_segments
 from graphcal.recording import Recorder, record_after, record_before
 from graphcal.result import ANGLES, CalibrationResult, RunCorrection
 from graphcal.rotations import rpy_to_matrix
 from graphcal.spinning.drive import OFFSET_MARGIN_S
 from graphcal.spinning.handeye import HandEyeResult
+from graphcal.spinning.odometry import odometry_in_local, pose_matrix
 from graphcal.spinning.problem import spinning_problem, with_time_offset
 from graphcal.spinning.timing import OffsetStep, apply_step, offset_step
 from graphcal.summary import to_result
@@ -125,7 +127,37 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
          "seconds": st.seconds, "left_out": st.n_mismatched} for st in steps]
     record_after(recorder, problem, sol, clouds_before, output.cross_section_width_m,
                  output.max_points_per_run, drive)
+    R_body_lidar = result.scanners[problem.scanners[0].name].rotation
+    record_odometry(recorder, drive, problem, sol, R_body_lidar, offset)
     return Calibration(result, drive, problem, sol)
+
+
+def record_odometry(recorder: Recorder, drive: Drive, problem: Problem, sol: Solution,
+                    R_body_lidar: Array, time_offset_s: float) -> None:
+    """Record kiss-icp's odometry beside the INS and the corrected trajectory at every scan.
+
+    The odometry is carried to the body through the final mounting (``R_body_lidar``, the
+    solution's lever arm) and aligned with the INS pose at the first scan
+    (:func:`graphcal.spinning.odometry.odometry_in_local`); the INS and the corrected trajectory
+    are read at the scans' times on the navigation's clock (stamp - ``time_offset_s``). Scans
+    whose time the trajectory cannot serve are left out.
+    """
+    if not recorder.enabled:
+        return
+    lidar = drive.spinning
+    odometry = lidar.odometry
+    t = odometry.time - time_offset_s
+    served = drive.local.coverage(t).inside
+    if served.sum() < 2:
+        return
+    t = t[served]
+    p_nav, R_nav = drive.local.interpolate(t, source=f"{lidar.path} (odometry)")
+    T_body_lidar = pose_matrix(R_body_lidar, sol.estimate.lever_arm[0])
+    T_local_body = odometry_in_local(odometry.T_odom_lidar[served], T_body_lidar,
+                                     pose_matrix(R_nav[0], p_nav[0]))
+    _, d = interpolate_nodes(sol.estimate.nodes[0], *node_segments(problem.node_times[0], t))
+    recorder.odometry_vs_ins(problem.scanners[0].name, t, T_local_body[:, :3, 3], p_nav,
+                             p_nav + d)
 
 
 def hand_eye_peer(he: HandEyeResult, n_scans: int, scans_per_second: float, n_ok: int) -> dict:
