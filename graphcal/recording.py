@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from graphcal.model import Estimate, georeference_run
+from graphcal.model import Estimate, RunGeometry, georeference_run
 from graphcal.sections import facade_of
 
 if TYPE_CHECKING:
@@ -119,8 +119,17 @@ def record_before(recorder: Recorder, problem: Problem, initial: Estimate, drive
     clouds = {r.name: georeference_run(r, initial) for r in problem.runs}
     for i, r in enumerate(problem.runs):
         recorder.cloud("before", r.name, i, clouds[r.name], max_points)
-        recorder.trajectory("navigation", r.name, drive.local.interpolate(r.node_times)[0], i)
+        recorder.trajectory("navigation", r.name, _navigation_at_nodes(drive, r)[1], i)
     return clouds
+
+
+def _navigation_at_nodes(drive: Drive, run: RunGeometry) -> tuple[NDArray[np.bool_], Array]:
+    """Which of a run's node times the trajectory serves, and its IMU positions there (K', 3).
+
+    A spinning drive's nodes span the drive and may fall inside a trajectory gap.
+    """
+    served = drive.local.coverage(run.node_times).inside
+    return served, drive.local.interpolate(run.node_times[served])[0]
 
 
 def record_after(recorder: Recorder, problem: Problem, sol: Solution,
@@ -132,8 +141,8 @@ def record_after(recorder: Recorder, problem: Problem, sol: Solution,
     after = {r.name: georeference_run(r, sol.estimate) for r in problem.runs}
     for i, r in enumerate(problem.runs):
         recorder.cloud("after", r.name, i, after[r.name], max_points)
-        corrected = drive.local.interpolate(r.node_times)[0] + sol.estimate.nodes[r.group][:, 3:]
-        recorder.trajectory("corrected", r.name, corrected, i)
+        served, p_nav = _navigation_at_nodes(drive, r)
+        recorder.trajectory("corrected", r.name, p_nav + sol.estimate.nodes[r.group][served, 3:], i)
         p = sol.patches[i]
         recorder.patches(r.name, p.centroid, p.normal, p.size, i)
     corr = sol.correspondences

@@ -218,8 +218,11 @@ max_correspondences = 4000
 def test_calibrates_the_real_leo_drive(tmp_path: Path) -> None:
     """No rotation given: the lidar z axis ends within 2 deg of the body z axis (a ground-plane
     check says about 1 deg), the residuals drop to at most 0.7x, and on this slow, straight,
-    flat drive without revisits the weak parameters are named."""
-    calib = calibrate(_leo_project(tmp_path))
+    flat drive without revisits the weak parameters are named. The recording (some nodes fall
+    into the trajectory's dropouts) holds kiss-icp's odometry at every scan, within 0.5 m RMS
+    of the INS (measured 0.17 m, at most 0.30 m over 13 m)."""
+    recorder = OdometryRecorder()
+    calib = calibrate(_leo_project(tmp_path), recorder=recorder)
     r = calib.result
     s = r.scanners["VLP-16"]
     tilt = axis_angle_deg(s.rotation)
@@ -233,3 +236,9 @@ def test_calibrates_the_real_leo_drive(tmp_path: Path) -> None:
     assert tilt < 2.0
     assert r.residual_std_after_m <= 0.7 * r.residual_std_before_m
     assert any("lever arm z" in n for n in s.spinning_notes)
+    t, p_odometry, p_navigation, _ = recorder.odometry["VLP-16"]
+    distance = np.linalg.norm(p_odometry - p_navigation, axis=1)
+    rms = float(np.sqrt(np.mean(distance**2)))
+    print(f"  odometry - INS: RMS {rms:.2f} m, at most {distance.max():.2f} m, {len(t)} scans")
+    assert len(t) == len(calib.drive.spinning.odometry)
+    assert rms < 0.5
