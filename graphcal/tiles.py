@@ -21,6 +21,8 @@ in one process, whatever the tiling.
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import logging
 import os
 from dataclasses import dataclass
@@ -139,9 +141,29 @@ def _subset(geom: RunGeometry, index: NDArray[np.int64]) -> RunGeometry:
                        geom.p_nav[index], geom.R_nav[index], geom.node_times)
 
 
+@functools.cache
+def _reuse_freed_memory() -> None:
+    """Let glibc reuse freed arrays up to 32 MB in this (worker) process.
+
+    Dask starts its workers with MALLOC_TRIM_THRESHOLD_ set, which fixes glibc's mmap threshold
+    at 128 kB: every temporary array above it is mapped, faulted in and unmapped anew, and the
+    association ran 2.3x slower on a worker than here (0.83 against 0.36 s for a 1.1 M-shot
+    tile). 32 MB is the largest threshold glibc takes (and where its own adaptive one stops).
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(_M_MMAP_THRESHOLD, 32 * 1024 * 1024)
+    except (OSError, AttributeError):  # not glibc: nothing to tune
+        pass
+
+
+_M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter
+
+
 def associate_tile(tile: Tile, est: Estimate, patch_cfg: PatchConfig, match_cfg: MatchingConfig,
                    allowed: NDArray[np.bool_] | None) -> TileResult:
     """The owned patches and pairs of one tile under ``est`` (runs on a worker)."""
+    _reuse_freed_memory()
     patches, max_move = [], 0.0
     for local, tr in enumerate(tile.runs):
         p = georeference_run(tr.geometry, est)
