@@ -114,10 +114,7 @@ def _run_path(problem, drive, i: int) -> str:
         return stored[i]
     name = problem.runs[i].name
     run = next(r for r in drive.runs if r.name == name)
-    if run.file_index is not None:
-        raise ConfigError(f"{run.path}: runs split by point_source_id cannot be added to later "
-                          "in this graphcal version; adjust the whole drive again")
-    return str(Path(run.path).resolve())
+    return str(Path(run.path).resolve())  # a file split by point_source_id: each of its runs
 
 
 def load_state(calibration: str | os.PathLike[str]) -> StoredAdjustment:
