@@ -304,8 +304,8 @@ def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64],
     seg = np.concatenate([run.seg[i] for run, i in parts])
     alpha = np.concatenate([run.alpha[i] for run, i in parts])
     R_nav = np.concatenate([run.R_nav[i] for run, i in parts])
-    p_nav = np.concatenate([run.p_nav[i] for run, i in parts])
-    u = np.concatenate([run.u[i] for run, i in parts])
+    p_nav = np.concatenate([run.p_nav_at(i) for run, i in parts])
+    u = np.concatenate([run.u_at(i) for run, i in parts])
 
     # Per patch: node slots from its first node on; each point feeds slots seg and seg + 1.
     seg_min = np.minimum.reduceat(seg, starts[:-1])

@@ -85,8 +85,10 @@ def save_state(problem, sol, drive, out_dir: str | os.PathLike[str]) -> Path:
         arrays[prefix + "name"] = np.array(geom.name)
         arrays[prefix + "node_times"] = geom.node_times
         arrays[prefix + "nodes"] = sol.estimate.nodes[geom.group]
-        for name in ("t", "u", "p_nav", "R_nav"):
-            arrays[prefix + name] = getattr(geom, name)[used]
+        arrays[prefix + "t"] = geom.t[used]
+        arrays[prefix + "u"] = geom.u_at(used)
+        arrays[prefix + "p_nav"] = geom.p_nav_at(used)
+        arrays[prefix + "R_nav"] = geom.R_nav[used]
         for name in _PATCH_FIELDS:
             arrays[prefix + "patch_" + name] = local if name == "sample" else getattr(pt, name)
     corr = sol.correspondences
@@ -241,8 +243,8 @@ def build_added_problem(drive, state: StoredAdjustment, boresight_deg, lever_arm
             priors.append(node_priors(drive.local, drive.accuracy, t,
                                       cfg.solver.default_position_sigma_m,
                                       cfg.solver.default_attitude_sigma_deg))
-        runs.append(RunGeometry(geom.name, groups[geom.group], geom.scanner, geom.t, geom.u,
-                                geom.p_nav, geom.R_nav, geom.node_times))
+        runs.append(RunGeometry(geom.name, groups[geom.group], geom.scanner, geom.t, geom.x,
+                                geom.p_nav, geom.R_nav, geom.node_times, C=geom.C))
     taken = {r.name for r in runs[n_new:]}
     for r, run in zip(runs[:n_new], drive.runs):
         if r.name in taken:  # run_1.las of another drive's folder

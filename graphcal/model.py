@@ -17,7 +17,7 @@ decoupled.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -67,7 +67,6 @@ def node_times_for(t_min: float, t_max: float, interval: float) -> Array:
     return np.linspace(t_min, t_max, k + 1)
 
 
-@dataclass
 class RunGeometry:
     """What one run contributes that does not change during the adjustment.
 
@@ -81,29 +80,61 @@ class RunGeometry:
     R_nav : (N, 3, 3) float32, navigation body-to-local rotation at each shot.
     node_times : (K,) times of the correction nodes.  seg : (N,) index k of the node before each
     shot (int32).  alpha : (N,) fraction of the way from node k to node k + 1.
+
+    Given the nominal ``C``, ``u`` is taken as the scanner points themselves: the run keeps that
+    array (the drive's, not a copy) and forms C x where it is used. The navigation positions are
+    kept as float32 offsets from the run's mean position (within 0.03 mm for a run 1 km long);
+    ``p_nav``, ``u`` and their ``*_at(index)`` forms give them back in float64.
     """
 
-    name: str
-    group: int
-    scanner: int
-    t: Array
-    u: Array
-    p_nav: Array
-    R_nav: Array
-    node_times: Array
-    seg: NDArray[np.int32] = field(init=False)
-    alpha: Array = field(init=False)
-
-    def __post_init__(self) -> None:
+    def __init__(self, name: str, group: int, scanner: int, t: Array, u: Array, p_nav: Array,
+                 R_nav: Array, node_times: Array, C: Array | None = None) -> None:
+        self.name, self.group, self.scanner = name, group, scanner
+        self.t = t
+        self.x = np.asarray(u, np.float64)
+        self.C = None if C is None else np.asarray(C, np.float64)
+        p = np.asarray(p_nav, np.float64)
+        self.p_origin = p.mean(axis=0) if len(p) else np.zeros(3)
+        self.p_offset = (p - self.p_origin).astype(np.float32)
         # The per-shot rotation is the largest array of a drive (72 B a point in float64): stored
         # in float32 it errs by 6e-8 rad, 3 um at 50 m. Every product with it is taken with a
         # float64 operand (points, weights), so the arithmetic stays in float64.
-        self.R_nav = np.asarray(self.R_nav, dtype=np.float32)
+        self.R_nav = np.asarray(R_nav, dtype=np.float32)
+        self.node_times = node_times
         seg, self.alpha = node_segments(self.node_times, self.t)
         self.seg = seg.astype(np.int32)
 
     def __len__(self) -> int:
         return len(self.t)
+
+    @property
+    def u(self) -> Array:
+        return self.u_at(slice(None))
+
+    @property
+    def p_nav(self) -> Array:
+        return self.p_nav_at(slice(None))
+
+    def u_at(self, index) -> Array:
+        """C x_scanner of the shots ``index`` (a slice or an index array)."""
+        return self.x[index] if self.C is None else self.x[index] @ self.C.T
+
+    def p_nav_at(self, index) -> Array:
+        return self.p_origin + self.p_offset[index]
+
+    def body_points(self, R_bore: Array, index) -> Array:
+        """R_bore C x_scanner of the shots ``index``, one product."""
+        M = R_bore if self.C is None else R_bore @ self.C
+        return self.x[index] @ M.T
+
+    def subset(self, index: NDArray[np.int64]) -> RunGeometry:
+        """The run's shots ``index`` as a run of its own (the same nodes)."""
+        out = RunGeometry.__new__(RunGeometry)
+        out.name, out.group, out.scanner = self.name, self.group, self.scanner
+        out.t, out.x, out.C, out.p_origin = self.t[index], self.x[index], self.C, self.p_origin
+        out.p_offset, out.R_nav = self.p_offset[index], self.R_nav[index]
+        out.node_times, out.seg, out.alpha = self.node_times, self.seg[index], self.alpha[index]
+        return out
 
 
 @dataclass
@@ -147,7 +178,7 @@ def georeference_run(geom: RunGeometry, est: Estimate, index: NDArray[np.int64] 
     """Local ENU points (N, 3) of a run (or of the shots ``index``) under an estimate."""
     sl = slice(None) if index is None else index
     R_bore = rpy_to_matrix(*est.boresight_rpy[geom.scanner])
-    x_body = geom.u[sl] @ R_bore.T + est.lever_arm[geom.scanner]
+    x_body = geom.body_points(R_bore, sl) + est.lever_arm[geom.scanner]
     y = np.einsum("nij,nj->ni", geom.R_nav[sl], x_body)
     theta, d = interpolate_nodes(est.nodes[geom.group], geom.seg[sl], geom.alpha[sl])
-    return geom.p_nav[sl] + d + rotate_vectors(theta, y)
+    return geom.p_nav_at(sl) + d + rotate_vectors(theta, y)

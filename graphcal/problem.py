@@ -96,8 +96,8 @@ def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | Non
         p_nav, R_nav = drive.local.interpolate(run.t, source=str(run.path))
         C = drive.mountings[run.scanner].C
         g = group_of[i]
-        runs.append(RunGeometry(run.name, g, run.scanner, run.t, run.x_scanner @ C.T, p_nav,
-                                R_nav, group_times[g]))
+        runs.append(RunGeometry(run.name, g, run.scanner, run.t, run.x_scanner, p_nav, R_nav,
+                                group_times[g], C=C))
     scanners = []
     for s, sc in enumerate(cfg.scanner):
         m = drive.mountings[s]

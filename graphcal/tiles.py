@@ -129,16 +129,11 @@ def plan_tiles(runs: list[RunGeometry], est: Estimate, cfg: TileConfig, cell_m: 
         tile_runs = []
         for r, pieces in sorted(by_run.items()):
             index = np.sort(np.concatenate(pieces))
-            tile_runs.append(TileRun(r, index, _subset(runs[r], index),
+            tile_runs.append(TileRun(r, index, runs[r].subset(index),
                                      georeference_run(runs[r], est, index)[:, :2]
                                      .astype(np.float32)))
         tiles.append(Tile(ix, iy, size, cell_m, halo, tile_runs))
     return tiles
-
-
-def _subset(geom: RunGeometry, index: NDArray[np.int64]) -> RunGeometry:
-    return RunGeometry(geom.name, geom.group, geom.scanner, geom.t[index], geom.u[index],
-                       geom.p_nav[index], geom.R_nav[index], geom.node_times)
 
 
 @functools.cache

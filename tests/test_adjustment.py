@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -10,6 +9,7 @@ import pytest
 from graphcal.adjustment import Adjustment, NodePrior, PriorRows, Problem, ScannerSetup
 from graphcal.config import parse_config
 from graphcal.errors import SolverError
+from graphcal.model import RunGeometry
 from graphcal.observability import observability
 from graphcal.result import PRIOR_COMPONENTS
 
@@ -212,7 +212,9 @@ def test_strip_mode_holds_the_boresight(drive):
 
 def test_no_correspondences_is_a_solver_error():
     d = make_drive(frame_angles=(90, 270), step_deg=1.0, line_rate=20.0)
-    far = dataclasses.replace(d.runs[1], p_nav=d.runs[1].p_nav + [0.0, 500.0, 0.0])
+    r = d.runs[1]
+    far = RunGeometry(r.name, r.group, r.scanner, r.t, r.u, r.p_nav + [0.0, 500.0, 0.0], r.R_nav,
+                      r.node_times)
     with pytest.raises(SolverError, match="correspondences"):
         _solve([d.runs[0], far])
     # the same runs in place do overlap: it is the separation that failed
