@@ -29,6 +29,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python scripts/bench.py
 	$(BIN)/python scripts/bench_matrix.py
+	$(BIN)/python scripts/bench_scale.py
 
 bench-matrix: $(STAMP)
 	$(BIN)/python scripts/bench_matrix.py

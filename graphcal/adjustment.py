@@ -960,13 +960,13 @@ class Adjustment:
             out[:, :2] = prior[:, :2]
         return out
 
-    def drop_one_run_boresights(self, sol: Solution) -> Array:
-        """The boresight (n, S, 3, rad) with each run's correspondences left out in turn.
+    def drop_out_boresights(self, sol: Solution, sets: list[NDArray[np.int64]]) -> Array:
+        """The boresight (n, S, 3, rad) with each set of runs' correspondences left out in turn.
 
         One Gauss-Newton step of the final linearised problem (the final pairs, weights,
-        variance components and correlation times) without the pairs that touch run k: what
-        that run's observations pull the boresight by, at the cost of one elimination per run
-        instead of a whole re-solve (graphcal.jackknife).
+        variance components and correlation times) without the pairs that touch a run of set
+        k: what those runs' observations pull the boresight by, at the cost of one elimination
+        per set instead of a whole re-solve (graphcal.jackknife).
         """
         t0 = time.perf_counter()
         order, _ = self.ordering()
@@ -981,8 +981,8 @@ class Adjustment:
                  else np.ones((len(self.node_times), len(PRIOR_COMPONENTS))))
         corr = sol.correspondences
         out = []
-        for k in range(len(self.p.runs)):
-            keep = sol.inliers & (corr.run_a != k) & (corr.run_b != k)
+        for left_out in sets:
+            keep = sol.inliers & ~np.isin(corr.run_a, left_out) & ~np.isin(corr.run_b, left_out)
             system = self._linear_system(rows, priors, obs_at(keep), values, order, x0, prior)
             step = self._from_vector(x0 + system.step(1.0, prior), est)
             out.append(step.boresight_rpy.copy())

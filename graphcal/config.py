@@ -118,6 +118,7 @@ class SolverConfig(_Section):
     mode: Literal["joint", "boresight-only", "strip"] = Field("joint", description="joint: boresight + trajectory; boresight-only: the seed's method; strip: trajectory with the boresight held")
     optimizer: Literal["isam2", "lm"] = Field("isam2", description="iSAM2 (incremental) or batch Levenberg-Marquardt")
     max_iterations: int = Field(12, ge=1, description="Most outer iterations (re-associations) of the last stage")
+    jackknife_groups: int = Field(12, ge=4, description="Most drop-out sets of the jackknife: with more runs than this, runs are dealt round robin into this many groups and a group is left out at a time (the delete-a-group jackknife: 12 eliminations for a 42-run city instead of 42)")
     jackknife: Literal["linear", "full", "off"] = Field("linear", description="Leave-one-run-out sigmas of the boresight (joint, 4 or more runs); the reported sigma is the larger of the formal and the jackknife one. linear: one Gauss-Newton step of the final problem without each run's pairs (an elimination per run); full: the joint solved again without each run (one solve per run)")
     min_change_m: float = Field(0.0001, gt=0, description="Stop when the RMS changes by less than this, m")
     node_interval_s: float = Field(1.0, gt=0, description="Spacing of trajectory correction nodes, s (well below the navigation errors' shortest period)")

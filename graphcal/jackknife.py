@@ -15,8 +15,12 @@ on good_gm1 (the prior's own error family) the two agree within 30 %.
 Two ways to get the drop-one estimates ([solver] jackknife):
 
 - ``linear`` (the default): one Gauss-Newton step of the final linearised problem without the
-  run's pairs (Adjustment.drop_one_run_boresights): one elimination per run, a second or two in
+  run's pairs (Adjustment.drop_out_boresights): one elimination per run, a second or two in
   all; the pairs stay those of the full solution.
+
+With more runs than ``[solver] jackknife_groups`` (12), the runs are dealt round robin into that
+many groups and a group is left out at a time (the delete-a-group jackknife, the same formula
+with n the number of groups): a 42-run city pays 12 eliminations, not 42.
 - ``full``: each drop-one problem solved again from the full solution's boresight (no held
   first stage), re-associating as it goes: about one joint solve per run.
 """
@@ -39,47 +43,70 @@ MIN_RUNS = 4  # with fewer, dropping a run often leaves an angle without its opp
 
 @dataclass
 class Jackknife:
-    """Drop-one boresight estimates and the sigmas from their spread.
+    """Drop-out boresight estimates and the sigmas from their spread.
 
-    boresight_rpy_deg : (n, S, 3) the boresight of every scanner with run k left out.
+    boresight_rpy_deg : (n, S, 3) the boresight of every scanner with set k left out.
     sigma_deg : (S, 3) the jackknife sigma per scanner and angle.
-    dropped : the run names, in the order of the first axis.
+    dropped : what each set left out ("run_3", or "run_1+run_13+run_25" for a group).
+    groups : the number of sets; grouped : whether a set is a group of runs, not one run.
     """
 
     boresight_rpy_deg: Array
     sigma_deg: Array
     dropped: list[str]
+    grouped: bool = False
+
+    @property
+    def groups(self) -> int:
+        return len(self.dropped)
+
+
+def run_groups(n_runs: int, most: int) -> list[NDArray[np.int64]]:
+    """The runs dealt round robin into at most ``most`` sets (one run a set when they fit).
+
+    Run k goes to set k mod g: with runs in time order every set spans the drive, both driving
+    directions and every frame angle, as the delete-a-group jackknife wants its groups alike.
+    """
+    g = min(n_runs, most)
+    return [np.arange(k, n_runs, g) for k in range(g)]
 
 
 def linear_jackknife(adjustment: Adjustment, solution: Solution) -> Jackknife | None:
-    """Drop-one estimates from the final linearised problem; None with fewer than MIN_RUNS."""
+    """Drop-out estimates from the final linearised problem; None with fewer than MIN_RUNS."""
     runs = adjustment.p.runs
     if len(runs) < MIN_RUNS:
         return None
-    return _from_estimates(np.degrees(adjustment.drop_one_run_boresights(solution)),
-                           [r.name for r in runs])
+    sets = run_groups(len(runs), adjustment.cfg.solver.jackknife_groups)
+    b = np.degrees(adjustment.drop_out_boresights(solution, sets))
+    return _from_estimates(b, _names(runs, sets), len(sets) < len(runs))
 
 
-def _from_estimates(b: Array, dropped: list[str]) -> Jackknife:
+def _names(runs, sets: list[NDArray[np.int64]]) -> list[str]:
+    return ["+".join(runs[i].name for i in s) for s in sets]
+
+
+def _from_estimates(b: Array, dropped: list[str], grouped: bool = False) -> Jackknife:
     n = len(b)
     sigma = np.sqrt((n - 1) / n * np.sum((b - b.mean(axis=0)) ** 2, axis=0))
-    return Jackknife(b, sigma, dropped)
+    return Jackknife(b, sigma, dropped, grouped)
 
 
 def jackknife_boresight(drive: Drive, problem: Problem, solution: Solution,
                         progress: Progress = no_progress) -> Jackknife | None:
-    """Re-solve the joint once without each run; None when there are fewer than MIN_RUNS."""
+    """Re-solve the joint once without each run (or group); None with fewer than MIN_RUNS."""
     n = len(problem.runs)
     if n < MIN_RUNS:
         return None
     mode = problem.config.solver.mode
     start = {sc.name: np.degrees(solution.estimate.boresight_rpy[s])
              for s, sc in enumerate(problem.scanners)}
+    sets = run_groups(n, problem.config.solver.jackknife_groups)
+    names = _names(problem.runs, sets)
     estimates = []
-    for k in range(n):
-        progress(f"jackknife: without {problem.runs[k].name}", 0.9 * k / n)
-        sub = build_problem(drive, mode, start, only=[i for i in range(n) if i != k])
+    for k, left_out in enumerate(sets):
+        progress(f"jackknife: without {names[k]}", 0.9 * k / len(sets))
+        sub = build_problem(drive, mode, start, only=[i for i in range(n) if i not in left_out])
         sub.config.solver.coarse_to_fine = False
         sol = Adjustment(sub).solve()
         estimates.append(np.degrees(sol.estimate.boresight_rpy))
-    return _from_estimates(np.array(estimates), [r.name for r in problem.runs])
+    return _from_estimates(np.array(estimates), names, len(sets) < n)

@@ -156,8 +156,11 @@ def sigma_origin(s: Mapping[str, Any]) -> str | None:
     """Where the 1-sigma column comes from, when a jackknife ran ([solver] jackknife)."""
     if not s.get("boresight_sigma_jackknife_deg"):
         return None
+    groups = s.get("jackknife_groups")
+    left_out = (f"leave-one-group-out ({groups} groups of runs)" if groups
+                else "leave-one-run-out")
     return ("1-sigma: the larger of the formal (" + format_vector(
-        s.get("boresight_sigma_formal_deg"), "{:.4f}") + ") and the leave-one-run-out ("
+        s.get("boresight_sigma_formal_deg"), "{:.4f}") + f") and the {left_out} ("
         + format_vector(s.get("boresight_sigma_jackknife_deg"), "{:.4f}") + ") per angle, deg")
 
 

@@ -44,6 +44,7 @@ class ScannerResult:
     observability: list[AngleObservability] = field(default_factory=list)
     formal_sigma_deg: Array | None = None  # the covariance's, when a jackknife widened the sigma
     jackknife_sigma_deg: Array | None = None  # leave-one-run-out ([solver] jackknife)
+    jackknife_groups: int | None = None  # groups of runs left out, when fewer than the runs
     # Spinning lidars (CONVENTIONS.md "Spinning lidars"); None for line scanners.
     rotation: Array | None = None  # (3, 3) full R_bs = R_bore C
     nominal_rotation: Array | None = None  # (3, 3) the C the boresight is against

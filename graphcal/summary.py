@@ -51,7 +51,9 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
             nominal_boresight_rpy_deg=np.degrees(sc.boresight_rpy),
             estimated=sc.estimate_boresight, observability=obs,
             formal_sigma_deg=formal if spread is not None else None,
-            jackknife_sigma_deg=spread)
+            jackknife_sigma_deg=spread,
+            jackknife_groups=jackknife.groups if jackknife is not None and spread is not None
+            and jackknife.grouped else None)
         for o in obs:
             if o.verdict != "determined":
                 warnings.append(f"{sc.name} {o.angle}: {o.verdict} ({o.note})")

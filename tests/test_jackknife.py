@@ -103,3 +103,29 @@ def test_the_linear_jackknife_is_the_default_and_off_turns_it_off(simulated):
     assert s.jackknife_sigma_deg is None
     np.testing.assert_allclose(s.boresight_sigma_deg,
                                np.degrees(np.sqrt(np.diag(calib.solution.boresight_cov[0]))))
+
+
+def test_runs_are_dealt_round_robin_into_groups():
+    from graphcal.jackknife import run_groups
+
+    groups = run_groups(42, 12)
+    assert len(groups) == 12 and sorted(np.concatenate(groups).tolist()) == list(range(42))
+    assert groups[0].tolist() == [0, 12, 24, 36] and groups[11].tolist() == [11, 23, 35]
+    assert [g.tolist() for g in run_groups(6, 12)] == [[k] for k in range(6)]
+
+
+def test_more_runs_than_groups_leave_a_group_out(simulated, calibrated):
+    """[solver] jackknife_groups below the runs: the delete-a-group jackknife, said so; its sigma
+    estimates the same spread as leaving each run out (within a factor 2.5 with 4 groups)."""
+    project = graphcal.load_project(simulated.project, {"solver": {"jackknife_groups": 4}})
+    calib = graphcal.calibrate(project)
+    s = calib.result.scanners["VZ-400"]
+    entry = result_json(calib.result)["scanners"]["VZ-400"]
+    assert entry["jackknife_groups"] == 4
+    assert "leave-one-group-out (4 groups of runs)" in protocol_text(calib.result)
+    per_run = calibrated[0].result.scanners["VZ-400"].jackknife_sigma_deg
+    print(f"grouped {np.round(1000 * s.jackknife_sigma_deg, 2)}, per run "
+          f"{np.round(1000 * per_run, 2)} mdeg")
+    assert np.all(s.jackknife_sigma_deg < 2.5 * per_run)
+    assert np.all(per_run < 2.5 * s.jackknife_sigma_deg)
+    assert "jackknife_groups" not in result_json(calibrated[0].result)["scanners"]["VZ-400"]

@@ -94,6 +94,8 @@ def result_json(result: CalibrationResult) -> dict[str, Any]:
         if s.jackknife_sigma_deg is not None:
             entry["boresight_sigma_formal_deg"] = _floats(s.formal_sigma_deg)
             entry["boresight_sigma_jackknife_deg"] = _floats(s.jackknife_sigma_deg)
+            if s.jackknife_groups is not None:
+                entry["jackknife_groups"] = s.jackknife_groups
         if s.nominal_boresight_rpy_deg is not None:
             entry["nominal_boresight_rpy_deg"] = _floats(s.nominal_boresight_rpy_deg)
         if s.rotation is not None:
