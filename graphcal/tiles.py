@@ -1,9 +1,8 @@
 """Tiles: the association (georeferencing, plane patches, matching) cut into squares of the local
 frame and run on Dask, the same result as in one process.
 
-    plan = plan_tiles(runs, est, cfg.tiles)         # which shots each tile holds (core + halo)
     with TileEngine.start(cfg.tiles) as engine:     # a local cluster, or a running scheduler
-        engine.load(plan)                           # the tiles' shots scattered to the workers
+        engine.load(runs, est, cell_m)              # plan_tiles: each tile to a worker as built
         patches, corr = engine.associate(est, cfg.patches, cfg.matching, allowed)
 
 A tile owns the voxel cells whose centres lie in its square; it holds every shot that the
@@ -25,6 +24,7 @@ import ctypes
 import functools
 import logging
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,11 +88,12 @@ class TilesMoved(RuntimeError):
 
 
 def plan_tiles(runs: list[RunGeometry], est: Estimate, cfg: TileConfig, cell_m: float
-               ) -> list[Tile]:
+               ) -> Iterator[Tile]:
     """Cut the runs' shots into tiles of ``cfg.size_m`` with ``cfg.halo_m`` around each.
 
     A shot is placed by its position under ``est``; it goes to its own tile and to each
-    neighbour whose square is within the halo. Tiles without shots are left out.
+    neighbour whose square is within the halo. Tiles without shots are left out. The tiles
+    are made one at a time, so that each can go to a worker before the next is built.
     """
     size, halo = float(cfg.size_m), float(cfg.halo_m)
     if halo < (HALO_CELLS + 0.5) * cell_m:  # the project file's check, for direct callers
@@ -121,7 +122,6 @@ def plan_tiles(runs: list[RunGeometry], est: Estimate, cfg: TileConfig, cell_m: 
                 for lo, hi in zip(starts, np.r_[starts[1:], len(key)]):
                     at = (int(tile_ij[order[lo], 0]), int(tile_ij[order[lo], 1]))
                     members.setdefault(at, []).append((r, index[lo:hi]))
-    tiles = []
     for (ix, iy), parts in sorted(members.items()):
         by_run: dict[int, list[NDArray[np.int64]]] = {}
         for r, index in parts:
@@ -132,8 +132,7 @@ def plan_tiles(runs: list[RunGeometry], est: Estimate, cfg: TileConfig, cell_m: 
             tile_runs.append(TileRun(r, index, runs[r].subset(index),
                                      georeference_run(runs[r], est, index)[:, :2]
                                      .astype(np.float32)))
-        tiles.append(Tile(ix, iy, size, cell_m, halo, tile_runs))
-    return tiles
+        yield Tile(ix, iy, size, cell_m, halo, tile_runs)
 
 
 @functools.cache
@@ -253,7 +252,8 @@ class TileEngine:
 
     def __init__(self, client, cfg: TileConfig, cluster=None) -> None:
         self.client, self.cfg, self._cluster = client, cfg, cluster
-        self.tiles: list[Tile] = []
+        self.tiles: list[Tile] = []  # in this process only when it runs them itself
+        self.sizes: list[int] = []  # shots of each tile
         self._futures: list | None = None
         self._runs: list[RunGeometry] | None = None
         self._cell_m = 0.0
@@ -289,9 +289,20 @@ class TileEngine:
     def load(self, runs: list[RunGeometry], est: Estimate, cell_m: float) -> None:
         """Plan the tiles under ``est`` and put their shots on the workers."""
         self._runs, self._cell_m = runs, cell_m
-        self.tiles = plan_tiles(runs, est, self.cfg, cell_m)
-        if self.client is not None:
-            self._futures = self.client.scatter(self.tiles, broadcast=False)
+        tiles = plan_tiles(runs, est, self.cfg, cell_m)
+        if self.client is None:
+            self.tiles = list(tiles)
+            self.sizes = [t.n_points for t in self.tiles]
+            return
+        # Each tile goes to the worker with the fewest shots so far, as soon as it is built:
+        # this process holds one tile at a time, and the workers get about equal shares.
+        self.tiles, self.sizes, self._futures = [], [], []
+        load = dict.fromkeys(self.client.scheduler_info()["workers"], 0)
+        for tile in tiles:
+            worker = min(load, key=load.get)
+            self._futures.append(self.client.scatter(tile, workers=[worker]))
+            load[worker] += tile.n_points
+            self.sizes.append(tile.n_points)
 
     def ensure(self, runs: list[RunGeometry], est: Estimate, cell_m: float) -> None:
         """Load ``runs`` unless they are the ones on the workers already."""
@@ -317,11 +328,11 @@ class TileEngine:
 
     def summary(self) -> str:
         """One line for the protocol: how many tiles, how big, where they ran."""
-        points = sum(t.n_points for t in self.tiles)
+        points = sum(self.sizes)
         own = sum(len(run) for run in self._runs or [])
         halo = f"{points / own - 1:.0%} of the shots held twice" if own else "no shots"
         again = f", planned again {self.replans}x" if self.replans else ""
-        return (f"{len(self.tiles)} tiles of {self.cfg.size_m:g} m with a {self.cfg.halo_m:g} m "
+        return (f"{len(self.sizes)} tiles of {self.cfg.size_m:g} m with a {self.cfg.halo_m:g} m "
                 f"halo ({halo}) {self.where}{again}")
 
     def close(self) -> None:
