@@ -89,26 +89,29 @@ class CliqueCovariance:
 
     def _clique(self, cond: gtsam.GaussianConditional, parent: int | None) -> _Clique:
         keys = [int(k) for k in cond.keys()]  # noqa: SIM118 (a gtsam KeyVector)
-        R, S = np.array(cond.R()), np.array(cond.S())
+        R = cond.R()
         model = cond.get_model()
-        if model is not None:  # a conditional with sigmas: whiten its rows
-            sig = np.asarray(model.sigmas())
-            R, S = R / sig[:, None], S / sig[:, None]
-        R_inv = np.linalg.inv(R)
-        sizes = [self.dims[k] for k in keys]
-        starts = np.r_[0, np.cumsum(sizes)]
-        offset = {k: int(s) for k, s in zip(keys, starts[:-1])}
+        sig = None if model is None else np.asarray(model.sigmas())  # whiten the rows
+        # R is upper triangular: R^-1 by back substitution of the identity, sigmas folded in
         n_front = R.shape[0]
-        if parent is None or S.shape[1] == 0:
+        R_inv = np.linalg.solve(R, np.diag(sig) if sig is not None else np.eye(n_front))
+        offset, at = {}, 0
+        for k in keys:
+            offset[k] = at
+            at += self.dims[k]
+        if parent is None or at == n_front:
             return _Clique(keys, offset, R_inv @ R_inv.T, n_front)
         up = self._cliques[parent]
-        sep = [k for k in keys if offset[k] >= n_front]
-        cols = np.concatenate([np.arange(up.offset[k], up.offset[k] + self.dims[k]) for k in sep])
-        sigma_ss = up.sigma[np.ix_(cols, cols)]
-        X = R_inv @ S
-        sigma_fs = -X @ sigma_ss
-        sigma_ff = R_inv @ R_inv.T - sigma_fs @ X.T
-        sigma = np.block([[sigma_ff, sigma_fs], [sigma_fs.T, sigma_ss]])
+        cols = np.concatenate([np.arange(up.offset[k], up.offset[k] + self.dims[k])
+                               for k in keys if offset[k] >= n_front])
+        sigma = np.empty((at, at))
+        sigma_ss = sigma[n_front:, n_front:]
+        sigma_ss[:] = up.sigma[np.ix_(cols, cols)]
+        X = R_inv @ (cond.S() if sig is None else cond.S() / sig[:, None])
+        sigma_fs = sigma[:n_front, n_front:]
+        np.matmul(-X, sigma_ss, out=sigma_fs)
+        sigma[n_front:, :n_front] = sigma_fs.T
+        sigma[:n_front, :n_front] = R_inv @ R_inv.T - sigma_fs @ X.T
         return _Clique(keys, offset, sigma, n_front)
 
     def clique_sizes(self) -> list[int]:
