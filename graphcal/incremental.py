@@ -74,11 +74,9 @@ def save_state(problem, sol, drive, out_dir: str | os.PathLike[str]) -> Path:
     """Write the state of a solved line-scanner adjustment into out_dir (whole or not at all)."""
     out = Path(out_dir) / STATE_FILE
     arrays: dict[str, np.ndarray] = {"format": np.array(_FORMAT)}
-    sample_runs, patches = [], sol.patches
-    for i, (geom, pt) in enumerate(zip(problem.runs, patches)):
+    for i, (geom, pt) in enumerate(zip(problem.runs, sol.patches)):
         used = np.unique(pt.sample)
         local = np.searchsorted(used, pt.sample)
-        sample_runs.append((geom, used))
         prefix = f"run{i}_"
         arrays[prefix + "path"] = np.array(_run_path(problem, drive, i))
         arrays[prefix + "meta"] = np.array([geom.group, geom.scanner])
@@ -232,8 +230,9 @@ def build_added_problem(drive, state: StoredAdjustment, boresight_deg, lever_arm
         geom = stored.geometry
         if geom.group not in groups:
             t = geom.node_times
-            for (a, b), run in ((sp, r) for sp, r in zip(spans, new.runs)):
+            for g, (a, b) in enumerate(spans):
                 if a <= t[-1] and t[0] <= b:
+                    run = next(r for r in new.runs if r.group == g)
                     raise ConfigError(f"{run.name}: overlaps in time with the stored run "
                                       f"{geom.name}; runs of one drive (one trajectory) are "
                                       "adjusted together, not added to each other")
@@ -280,18 +279,19 @@ class Added:
                   for rel in (sc.runs or [])}
         added = {Path(f).resolve() for f in self.files}
         stored = {Path(p) for p in self.state.paths()}
-        for f in sorted(added - listed):
-            raise ConfigError(f"{f}: --add names a file that is not a run of {project.path}; "
-                              "list it under [[scanner]] runs first")
-        for f in sorted(added & stored):
-            raise ConfigError(f"{f}: already in the stored adjustment {self.state.source}; "
-                              "add only new runs")
-        for f in sorted(listed - added - stored):
-            raise ConfigError(f"{f}: a run of {project.path} that is neither stored in "
-                              f"{self.state.source} nor given with --add; add it too")
-        for f in sorted(stored - listed):
-            raise ConfigError(f"{f}: stored in {self.state.source} but not a run of "
-                              f"{project.path}; keep the stored runs in the project")
+        problems = [
+            (added - listed, f"--add names a file that is not a run of {project.path}; list "
+             "it under [[scanner]] runs first"),
+            (added & stored, f"already in the stored adjustment {self.state.source}; add only "
+             "new runs"),
+            (listed - added - stored, f"a run of {project.path} that is neither stored in "
+             f"{self.state.source} nor given with --add; add it too"),
+            (stored - listed, f"stored in {self.state.source} but not a run of "
+             f"{project.path}; keep the stored runs in the project"),
+        ]
+        for files, why in problems:
+            if files:
+                raise ConfigError(f"{min(files)}: {why}")
         return added
 
     def note(self) -> str:
