@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,8 +24,10 @@ from graphcal.georeference import Mounting, ungeoreference
 from graphcal.io.csv_trajectory import read_trajectory
 from graphcal.io.las import PointCloud, read_points, split_by_point_source_id
 from graphcal.io.sbet import read_smrmsg
-from graphcal.spinning.drive import Chunk, SpinningLidar, initialise, make_chunks
 from graphcal.trajectory import LocalTrajectory, Trajectory, TrajectoryAccuracy
+
+if TYPE_CHECKING:  # the spinning path imports kiss-icp and open3d (0.55 s, 150 MB): only for it
+    from graphcal.spinning.drive import Chunk, SpinningLidar
 
 Array = NDArray[np.float64]
 Progress = Callable[[str, float], None]
@@ -152,6 +155,8 @@ def _spinning_drive(project: Project, s: int, frame: LocalFrame, trajectory: Tra
                     local: LocalTrajectory, accuracy: TrajectoryAccuracy | None,
                     timings: dict[str, float], progress: Progress) -> Drive:
     """The drive of one spinning lidar: initialised (odometry, hand-eye), its chunks as runs."""
+    from graphcal.spinning.drive import initialise, make_chunks
+
     cfg = project.config
     sc = cfg.scanner[s]
     progress(f"reading and registering the scans of {sc.name}", 0.1)
