@@ -22,7 +22,7 @@ The new output folder holds the state of all runs, so drives can be added again 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,15 +32,13 @@ from graphcal.errors import ConfigError, InputError
 from graphcal.io.atomic import atomic_path
 from graphcal.matching import Correspondences, match_patches
 from graphcal.model import Estimate, RunGeometry, georeference_run
-from graphcal.patches import Patches, extract_patches
+from graphcal.patches import PATCH_ARRAYS, Patches, extract_patches
 
 Array = NDArray[np.float64]
 
 STATE_FILE = "adjustment_state.npz"
 _FORMAT = 1
-_PATCH_FIELDS = ("key", "centroid", "normal", "rms", "size", "flatness", "count", "t_min",
-                 "t_max", "sample", "sample_mask")
-_PAIR_FIELDS = ("run_a", "patch_a", "run_b", "patch_b", "normal", "residual", "priority")
+_PAIR_FIELDS = tuple(f.name for f in fields(Correspondences))
 
 
 @dataclass
@@ -87,7 +85,7 @@ def save_state(problem, sol, drive, out_dir: str | os.PathLike[str]) -> Path:
         arrays[prefix + "u"] = geom.u_at(used)
         arrays[prefix + "p_nav"] = geom.p_nav_at(used)
         arrays[prefix + "R_nav"] = geom.R_nav[used]
-        for name in _PATCH_FIELDS:
+        for name in PATCH_ARRAYS:
             arrays[prefix + "patch_" + name] = local if name == "sample" else getattr(pt, name)
     corr = sol.correspondences
     for name in _PAIR_FIELDS:
@@ -139,7 +137,7 @@ def load_state(calibration: str | os.PathLike[str]) -> StoredAdjustment:
         group, scanner = (int(v) for v in data[p + "meta"])
         geom = RunGeometry(str(data[p + "name"]), group, scanner, data[p + "t"], data[p + "u"],
                            data[p + "p_nav"], data[p + "R_nav"], data[p + "node_times"])
-        patches = Patches(i, *(data[p + "patch_" + name] for name in _PATCH_FIELDS))
+        patches = Patches(i, *(data[p + "patch_" + name] for name in PATCH_ARRAYS))
         runs.append(StoredRun(str(data[p + "path"]), geom, patches, data[p + "nodes"],
                               data[p + "associated_nodes"]))
     pairs = Correspondences(*(data["pair_" + name] for name in _PAIR_FIELDS))
@@ -176,8 +174,7 @@ class FrozenRuns:
             mean = np.einsum("msk,ms->mk", move[pt.sample], pt.sample_mask) \
                 / pt.sample_mask.sum(axis=1, keepdims=True)
             moves[int(r)] = mean
-            patches[r] = Patches(int(r), pt.key, pt.centroid + mean,
-                                 *(getattr(pt, f) for f in _PATCH_FIELDS[2:]))
+            patches[r] = replace(pt, run=int(r), centroid=pt.centroid + mean)
         for i, geom in enumerate(problem.runs):
             if patches[i] is None:
                 patches[i] = extract_patches(georeference_run(geom, est), geom.t, cfg.patches, i)
@@ -252,8 +249,7 @@ def build_added_problem(drive, state: StoredAdjustment, boresight_deg, lever_arm
     bore = np.array([s.boresight_rpy for s in new.scanners], float)
     lever = np.array([s.lever_arm for s in new.scanners], float)
     stored_index = np.arange(n_new, len(runs))
-    patches = [Patches(int(i), *(getattr(s.patches, f) for f in _PATCH_FIELDS))
-               for i, s in zip(stored_index, state.runs)]
+    patches = [replace(s.patches, run=int(i)) for i, s in zip(stored_index, state.runs)]
     old = state.pairs
     pairs = Correspondences(stored_index[old.run_a], old.patch_a, stored_index[old.run_b],
                             old.patch_b, old.normal, old.residual, old.priority)

@@ -8,7 +8,7 @@ points by cell, per-cell sums with ``np.add.reduceat``, a batched ``eigh`` of th
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 from numpy.typing import NDArray
@@ -69,6 +69,20 @@ class Patches:
 
     def __len__(self) -> int:
         return len(self.key)
+
+    def subset(self, index: NDArray[np.int64], run: int | None = None) -> Patches:
+        """The patches ``index`` (of run ``run``, this one's by default)."""
+        return Patches(self.run if run is None else run,
+                       *(getattr(self, f)[index] for f in PATCH_ARRAYS))
+
+    @staticmethod
+    def concat(parts: list[Patches], run: int) -> Patches:
+        """The patches of ``parts`` one after the other, as patches of run ``run``."""
+        return Patches(run, *(np.concatenate([getattr(p, f) for p in parts])
+                              for f in PATCH_ARRAYS))
+
+
+PATCH_ARRAYS = tuple(f.name for f in fields(Patches) if f.name != "run")  # one row a patch
 
 
 def extract_patches(p_local: Array, t: Array, cfg: PatchConfig, run: int = 0) -> Patches:

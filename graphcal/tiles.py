@@ -178,7 +178,7 @@ def associate_tile(tile: Tile, est: Estimate, patch_cfg: PatchConfig, match_cfg:
     owned = []
     for local, (tr, pt) in enumerate(zip(tile.runs, patches)):
         keep = np.flatnonzero(_owned(pt.key, tile))
-        pt = _patch_subset(pt, keep, tr.run)
+        pt = pt.subset(keep, tr.run)
         pt.sample = tr.index[pt.sample]  # shots of the tile -> shots of the run
         owned.append(pt)
     return TileResult(owned, run_ids[corr.run_a], key_a, run_ids[corr.run_b],
@@ -200,14 +200,6 @@ def _owned(key: NDArray[np.int64], tile: Tile) -> NDArray[np.bool_]:
     return (ij[:, 0] == tile.ix) & (ij[:, 1] == tile.iy)
 
 
-_PATCH_FIELDS = ("key", "centroid", "normal", "rms", "size", "flatness", "count", "t_min",
-                 "t_max", "sample", "sample_mask")
-
-
-def _patch_subset(pt: Patches, keep: NDArray[np.int64], run: int) -> Patches:
-    return Patches(run, *(getattr(pt, f)[keep] for f in _PATCH_FIELDS))
-
-
 def merge_tiles(results: list[TileResult], n_runs: int, sample_points: int
                 ) -> tuple[list[Patches], Correspondences]:
     """The patches of every run (cell-key order) and all pairs, as one process finds them."""
@@ -217,9 +209,8 @@ def merge_tiles(results: list[TileResult], n_runs: int, sample_points: int
         if not parts:
             patches.append(empty_patches(r, sample_points))
             continue
-        joined = Patches(r, *(np.concatenate([getattr(p, f) for p in parts])
-                              for f in _PATCH_FIELDS))
-        patches.append(_patch_subset(joined, np.argsort(joined.key, kind="stable"), r))
+        joined = Patches.concat(parts, r)
+        patches.append(joined.subset(np.argsort(joined.key, kind="stable")))
     cat = {f: np.concatenate([getattr(res, f) for res in results])
            for f in ("run_a", "key_a", "run_b", "key_b", "residual")}
     normal = np.concatenate([res.normal for res in results]).reshape(-1, 3)
