@@ -471,6 +471,20 @@ class Adjustment:
         return pair_sums(self.p.runs, self.run_node_offset, patch_run, np.concatenate(count),
                          np.concatenate(index), inverse[:M], inverse[M:], corr.normal)
 
+    def sums_in_block_order(self, patches: list[Patches], corr: Correspondences
+                            ) -> tuple[PairSums, Correspondences]:
+        """The sums of ``corr`` and ``corr`` itself, both in the order of the block factors.
+
+        A block of :meth:`observation_blocks` is then a run of rows, and its factor holds views
+        of these sums instead of a copy of its rows: one copy of the sums for every graph made
+        from them (the solve, the one without the mismatches, the variance components').
+        """
+        sums = self.pair_sums(patches, corr)
+        order = np.lexsort(block_keys(sums.nodes, sums.scanners).T[::-1])
+        if np.array_equal(order, np.arange(len(order))):
+            return sums, corr
+        return sums.subset(order), corr.subset(order)
+
     def factor_keys(self, data: PairFactorData, est: Estimate) -> FactorKeys:
         if self.trajectory_free:
             node_keys, node_values = [node_key(int(g)) for g in data.nodes], None
@@ -547,12 +561,8 @@ class Adjustment:
         u = self.residuals(sums, est)[index] / sigmas[index]
         row_sigma = sigmas[index] / np.sqrt(robust_weights(u, kernel, self.cfg.solver.robust_k))
         nodes, scanners = sums.nodes[index], sums.scanners[index]
-        group = [scanners]
-        if self.trajectory_free:
-            first = np.where(nodes >= 0, nodes, np.iinfo(np.int64).max).min(axis=1)
-            group = [(first // BLOCK_NODES)[:, None], (nodes.max(axis=1) // BLOCK_NODES)[:, None],
-                     scanners]
-        _, block_of = np.unique(np.concatenate(group, axis=1), axis=0, return_inverse=True)
+        key = block_keys(nodes, scanners) if self.trajectory_free else scanners
+        _, block_of = np.unique(key, axis=0, return_inverse=True)
         block_of = block_of.ravel()
         order = np.argsort(block_of, kind="stable")
         bounds = np.r_[0, np.flatnonzero(np.diff(block_of[order])) + 1, len(order)]
@@ -564,8 +574,11 @@ class Adjustment:
             global_nodes = nodes[rows]
             valid = global_nodes >= 0
             block_nodes = np.unique(global_nodes[valid])
-            sub = sums.subset(index[rows], np.where(valid, np.searchsorted(block_nodes,
-                                                                           global_nodes), -1))
+            picked = index[rows]
+            if picked[-1] - picked[0] + 1 == len(picked):  # a run of rows (sums in block order)
+                picked = slice(int(picked[0]), int(picked[-1]) + 1)  # views, not copies
+            sub = sums.subset(picked, np.where(valid, np.searchsorted(block_nodes,
+                                                                      global_nodes), -1))
             used = set(np.unique(sub.scanners[sub.scanners >= 0]).tolist())
             keys = FactorKeys(
                 node_keys=[node_key(int(g)) for g in block_nodes] if self.trajectory_free
@@ -669,7 +682,7 @@ class Adjustment:
                         "[matching] are too strict (try a larger cell_size_m or max_rms_m)")
                 associated_at = state.est.copy()
                 t0 = time.perf_counter()
-                data = self.pair_sums(patches, corr)
+                data, corr = self.sums_in_block_order(patches, corr)
                 base = self.base_sigmas(patches, corr)
                 self.timings["factors"] += time.perf_counter() - t0
             t0 = time.perf_counter()
@@ -1209,6 +1222,13 @@ class _SolveState:
     tau_changed: bool = False  # whether the last choice changed them
     tau_settled: bool = False  # a later choice kept them: not chosen again
     warnings: list[str] = field(default_factory=list)
+
+
+def block_keys(nodes: NDArray[np.int64], scanners: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(M, 2 + S) what puts correspondences into one block factor: the windows of
+    ``BLOCK_NODES`` nodes of their first and last node, and their scanners."""
+    first = np.where(nodes >= 0, nodes, np.iinfo(np.int64).max).min(axis=1)
+    return np.column_stack([first // BLOCK_NODES, nodes.max(axis=1) // BLOCK_NODES, scanners])
 
 
 def _block_key(kind: str, index: int) -> int:

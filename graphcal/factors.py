@@ -154,10 +154,11 @@ class PairSums:
             "Wm": self.W[..., None] * m[:, None, :],
         }
 
-    def subset(self, index: NDArray[np.int64], nodes: NDArray[np.int64] | None = None
+    def subset(self, index: NDArray[np.int64] | slice, nodes: NDArray[np.int64] | None = None
                ) -> PairSums:
         """The sums of the correspondences ``index`` (rows of every array), with their node
-        slots renumbered to ``nodes`` (len(index), J) when given (e.g. a block's own nodes)."""
+        slots renumbered to ``nodes`` (len(index), J) when given (e.g. a block's own nodes).
+        A slice gives views of these sums' arrays (and of their products), not copies."""
         out = PairSums(self.p0[index], self.normal[index], self.W[index], self.T0[index],
                        self.b0[index], self.Tj[index], self.bj[index],
                        self.nodes[index] if nodes is None else nodes, self.scanners[index])
@@ -281,38 +282,46 @@ def _ranks(group: NDArray[np.int64], value: NDArray[np.int64], size: int
     return rank[inverse.ravel()], u_group, uniq % size, rank, int(rank.max()) + 1
 
 
-def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64],
-              patch_run: NDArray[np.int64], patch_count: NDArray[np.int64],
-              point_index: NDArray[np.int64], side_a: NDArray[np.int64],
-              side_b: NDArray[np.int64], normal: Array) -> PairSums:
-    """Form the sums of all correspondences at once, each patch's points summed once.
+def _gather(runs: list[RunGeometry], bounds: NDArray[np.int64], point_index: NDArray[np.int64],
+            get) -> Array:
+    """``get(run, shots)`` of every run's shots in ``point_index[bounds[r]:bounds[r + 1]]``,
+    filled into one array (one run's part at a time: no list of parts beside the result)."""
+    out = None
+    for r, run in enumerate(runs):
+        if bounds[r + 1] == bounds[r]:
+            continue
+        part = get(run, point_index[bounds[r]:bounds[r + 1]])
+        if out is None:
+            out = np.empty((bounds[-1],) + part.shape[1:], part.dtype)
+        out[bounds[r]:bounds[r + 1]] = part
+    return out
 
-    U patches, sorted by run: ``patch_run`` (U,) their runs, ``patch_count`` (U,) their
-    points, ``point_index`` the shot indices of every patch's points, patch after patch.
-    ``run_node_offset[r]`` is the global index of run r's first node (of its node group).
-    Correspondence c joins patch ``side_a[c]`` (coefficient -1/n_A) and ``side_b[c]``
-    (+1/n_B) along ``normal`` (M, 3). A patch seen by several correspondences is summed once:
-    per patch and node the sums of w R_nav (x) u, w R_nav, w and p_nav over its points (w the
-    interpolation weight of the node), then per correspondence their signed, scaled sum.
+
+def _patch_sums(runs: list[RunGeometry], patch_run: NDArray[np.int64],
+                patch_count: NDArray[np.int64], point_index: NDArray[np.int64]
+                ) -> tuple[Array, Array, Array, Array, NDArray[np.int64], NDArray[np.int64],
+                           NDArray[np.int64]]:
+    """Per patch and node slot the sums of w R_nav (x) u (S, 3, 3, 3), w R_nav (S, 3, 3) and w
+    (S,), per patch the sum of p_nav (U, 3); each patch's first node, slot count and first slot.
+
+    Its own function so that the per-point arrays are gone before the per-correspondence ones
+    are made (the larger half of pair_sums' peak).
     """
-    M, U = len(normal), len(patch_run)
+    U = len(patch_run)
     starts = np.r_[0, np.cumsum(patch_count)]
     patch_of = np.repeat(np.arange(U), patch_count)
-    run_of = patch_run[patch_of]
-    bounds = np.searchsorted(run_of, np.arange(len(runs) + 1))
-    parts = [(runs[r], point_index[bounds[r]:bounds[r + 1]]) for r in range(len(runs))]
-    seg = np.concatenate([run.seg[i] for run, i in parts])
-    alpha = np.concatenate([run.alpha[i] for run, i in parts])
-    R_nav = np.concatenate([run.R_nav[i] for run, i in parts])
-    p_nav = np.concatenate([run.p_nav_at(i) for run, i in parts])
-    u = np.concatenate([run.u_at(i) for run, i in parts])
+    bounds = np.searchsorted(patch_run[patch_of], np.arange(len(runs) + 1))
+    seg = _gather(runs, bounds, point_index, lambda run, i: run.seg[i])
+    alpha = _gather(runs, bounds, point_index, lambda run, i: run.alpha[i])
+    R_nav = _gather(runs, bounds, point_index, lambda run, i: run.R_nav[i])
+    u = _gather(runs, bounds, point_index, lambda run, i: run.u_at(i))
 
     # Per patch: node slots from its first node on; each point feeds slots seg and seg + 1.
     seg_min = np.minimum.reduceat(seg, starts[:-1])
     n_slots = np.maximum.reduceat(seg, starts[:-1]) - seg_min + 2
-    Jp = int(n_slots.max())
-    key = patch_of * Jp + seg - seg_min[patch_of]
-    size = U * Jp
+    first_slot = np.r_[0, np.cumsum(n_slots)[:-1]]  # patch p's slots: first_slot[p] + j
+    key = first_slot[patch_of] + seg - seg_min[patch_of]
+    size = int(n_slots.sum())
     w0, w1 = 1.0 - alpha, alpha
 
     def per_slot(values: Array) -> Array:
@@ -327,7 +336,29 @@ def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64],
             for m in range(3):
                 Tp[:, a, k, m] = per_slot(Rak * u[:, m])
     Wp = per_slot(np.ones(len(seg)))
+    del R_nav, u
+    p_nav = _gather(runs, bounds, point_index, lambda run, i: run.p_nav_at(i))
     pn = np.stack([np.bincount(patch_of, p_nav[:, k], U) for k in range(3)], -1)
+    return Tp, bp, Wp, pn, seg_min, n_slots, first_slot
+
+
+def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64],
+              patch_run: NDArray[np.int64], patch_count: NDArray[np.int64],
+              point_index: NDArray[np.int64], side_a: NDArray[np.int64],
+              side_b: NDArray[np.int64], normal: Array) -> PairSums:
+    """Form the sums of all correspondences at once, each patch's points summed once.
+
+    U patches, sorted by run: ``patch_run`` (U,) their runs, ``patch_count`` (U,) their
+    points, ``point_index`` the shot indices of every patch's points, patch after patch.
+    ``run_node_offset[r]`` is the global index of run r's first node (of its node group).
+    Correspondence c joins patch ``side_a[c]`` (coefficient -1/n_A) and ``side_b[c]``
+    (+1/n_B) along ``normal`` (M, 3). A patch seen by several correspondences is summed once:
+    per patch and node the sums of w R_nav (x) u, w R_nav, w and p_nav over its points (w the
+    interpolation weight of the node), then per correspondence their signed, scaled sum.
+    """
+    M = len(normal)
+    Tp, bp, Wp, pn, seg_min, n_slots, first_slot = _patch_sums(runs, patch_run, patch_count,
+                                                              point_index)
 
     # Per correspondence: both patches' node entries, ranked into the correspondence's slots.
     sides = []
@@ -337,7 +368,7 @@ def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64],
         j = np.arange(len(c)) - np.repeat(np.cumsum(n) - n, n)
         patch = side[c]
         node = run_node_offset[patch_run[patch]] + seg_min[patch] + j
-        sides.append((c, patch * Jp + j, node, sign / patch_count[side]))
+        sides.append((c, first_slot[patch] + j, node, sign / patch_count[side]))
     n_nodes = int(max(s[2].max() for s in sides)) + 1
     slot, u_corr, u_node, u_rank, J = _ranks(np.concatenate([sides[0][0], sides[1][0]]),
                                      np.concatenate([sides[0][2], sides[1][2]]), n_nodes + 1)
