@@ -123,13 +123,22 @@ def record_before(recorder: Recorder, problem: Problem, initial: Estimate, drive
     return clouds
 
 
-def _navigation_at_nodes(drive: Drive, run: RunGeometry) -> tuple[NDArray[np.bool_], Array]:
-    """Which of a run's node times the trajectory serves, and its IMU positions there (K', 3).
+def _navigation_at_nodes(drive: Drive, run: RunGeometry) -> tuple[NDArray[np.int64], Array]:
+    """The run's node indices its trajectory strip is drawn at, and the IMU positions there.
 
-    A spinning drive's nodes span the drive and may fall inside a trajectory gap.
+    The nodes that bracket the run's shots (a spinning lidar's chunks share the drive's nodes:
+    each chunk draws its own stretch, not the whole drive again) and that the trajectory serves
+    (they may fall inside a trajectory gap).
     """
-    served = drive.local.coverage(run.node_times).inside
-    return served, drive.local.interpolate(run.node_times[served])[0]
+    nt = run.node_times
+    if len(run.t):
+        lo = max(int(np.searchsorted(nt, run.t.min(), side="right")) - 1, 0)
+        hi = min(int(np.searchsorted(nt, run.t.max(), side="left")) + 1, len(nt))
+    else:
+        lo, hi = 0, 0
+    k = np.arange(lo, hi)
+    k = k[drive.local.coverage(nt[k]).inside]
+    return k, drive.local.interpolate(nt[k])[0]
 
 
 def record_after(recorder: Recorder, problem: Problem, sol: Solution,
@@ -141,8 +150,8 @@ def record_after(recorder: Recorder, problem: Problem, sol: Solution,
     after = {r.name: georeference_run(r, sol.estimate) for r in problem.runs}
     for i, r in enumerate(problem.runs):
         recorder.cloud("after", r.name, i, after[r.name], max_points)
-        served, p_nav = _navigation_at_nodes(drive, r)
-        recorder.trajectory("corrected", r.name, p_nav + sol.estimate.nodes[r.group][served, 3:], i)
+        k, p_nav = _navigation_at_nodes(drive, r)
+        recorder.trajectory("corrected", r.name, p_nav + sol.estimate.nodes[r.group][k, 3:], i)
         p = sol.patches[i]
         recorder.patches(r.name, p.centroid, p.normal, p.size, i)
     corr = sol.correspondences

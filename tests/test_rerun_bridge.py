@@ -236,3 +236,28 @@ def test_pure_helpers() -> None:
     assert RUN_PALETTE.shape[1] == 3 and len({tuple(c) for c in RUN_PALETTE}) == len(RUN_PALETTE)
     edges = residual_bin_edges(np.array([-0.02, 0.01]), bins=10)
     assert len(edges) == 11 and edges[0] == pytest.approx(-edges[-1])
+
+
+def test_a_chunk_draws_its_own_stretch_of_the_shared_trajectory() -> None:
+    """A spinning lidar's chunks share the drive's nodes; each draws the nodes bracketing its
+    shots, not the whole drive again (which a 40-chunk recording once held 25 times over)."""
+    from types import SimpleNamespace
+
+    from graphcal.model import RunGeometry
+    from graphcal.recording import _navigation_at_nodes
+    from graphcal.trajectory import LocalTrajectory
+
+    time = np.linspace(0.0, 10.0, 201)
+    local = LocalTrajectory(time, np.column_stack([8.0 * time, 0 * time, 0 * time]),
+                            np.repeat(np.eye(3)[None], len(time), axis=0))
+    drive = SimpleNamespace(local=local)
+    nodes = np.arange(0.0, 10.5, 1.0)
+    t = np.linspace(3.2, 5.5, 50)
+    chunk = RunGeometry("chunk_4", 0, 0, t, np.zeros((50, 3)), np.zeros((50, 3)),
+                        np.repeat(np.eye(3)[None], 50, axis=0), nodes)
+    k, p = _navigation_at_nodes(drive, chunk)
+    np.testing.assert_array_equal(k, [3, 4, 5, 6])
+    np.testing.assert_allclose(p[:, 0], 8.0 * nodes[k])
+    whole = RunGeometry("run_1", 0, 0, nodes.copy(), np.zeros((11, 3)), np.zeros((11, 3)),
+                        np.repeat(np.eye(3)[None], 11, axis=0), nodes)
+    np.testing.assert_array_equal(_navigation_at_nodes(drive, whole)[0], np.arange(11))
