@@ -1,7 +1,7 @@
 """A matrix of randomised drives: graphcal joint calibration against error processes, priors and
 streets that are not the estimator's own model, with PASS/FAIL per drive.
 
-    .venv/bin/python scripts/bench_matrix.py              # all cases -> bench/matrix.json, .md
+    .venv/bin/python scripts/bench_matrix.py              # 14 cases x 3 seeds -> bench/matrix.json, .md
     .venv/bin/python scripts/bench_matrix.py --only weak_sinusoids perfect_a  # merged in
     .venv/bin/python scripts/bench_matrix.py --quick      # two short drives -> bench/matrix_quick.*
 
@@ -82,6 +82,18 @@ CASES: dict[str, dict] = {
     "fast_12mps": _case(113, "fast: 12 m/s", drive={"speed_mps": 12.0}),
     "heading_x3": _case(114, "heading error 3 x what the smrmsg says", {"heading_factor": 3.0}),
 }
+
+def replicated(cases: dict[str, dict], replicates: int) -> dict[str, dict]:
+    """Each case, then each again on ``replicates - 1`` other seeds (another street, boresight,
+    error realisation; named ``<case>_s<seed>``): fourteen drives say little about a failure
+    rate, and a change that moves one drive's yaw by 10 mdeg moves another's the other way."""
+    out = dict(cases)
+    for k in range(1, replicates):
+        for i, (name, case) in enumerate(cases.items()):
+            seed = 100 * (k + 1) + i
+            out[f"{name}_s{seed}"] = {**case, "seed": seed}
+    return out
+
 
 # --quick: two short drives (a 50 m street, coarse scans), the smoke test
 _SHORT = {"world": {"street_length_m": 50.0}, "drive": {"lead_m": 10.0},
@@ -268,6 +280,33 @@ def _cm(before, after, ratio) -> str:
         f"({ratio:.2f})"
 
 
+def summary(drives: dict) -> list[str]:
+    """Failure counts per target and the spread of the errors over all drives."""
+    done = [d for d in drives.values() if "boresight_error_deg" in (d.get("calibrate") or {})]
+    if not done:
+        return []
+    err = 1000 * np.array([d["calibrate"]["boresight_error_deg"] for d in done])
+    ratio = np.array([d["calibrate"]["error_over_sigma"] for d in done])
+    checks: dict[str, list[int]] = {}
+    for d in done:
+        for k, ok in d["checks"].items():
+            checks.setdefault(k, [0, 0])[0 if ok else 1] += 1
+    good = [d["good_run_ratio_max"] for d in done if d.get("good_run_ratio_max") is not None]
+    return [
+        "Failures per target: " + "; ".join(f"{k} {bad} of {ok + bad}"
+                                            for k, (ok, bad) in checks.items()) + ".",
+        "",
+        "Over the drives: RMS error roll / pitch / yaw "
+        + " / ".join(f"{x:.1f}" for x in np.sqrt(np.mean(err ** 2, axis=0)))
+        + " mdeg (largest |yaw| " + f"{np.abs(err[:, 2]).max():.1f}); RMS of error / sigma "
+        + " / ".join(f"{x:.2f}" for x in np.sqrt(np.mean(ratio ** 2, axis=0)))
+        + " (1 for honest sigmas); angles beyond 3 sigma "
+        + f"{int((ratio > MAX_SIGMA_RATIO).sum())} of {ratio.size}"
+        + (f"; worst good run after / before {max(good):.2f}, mean of the drives' worst "
+           f"{np.mean(good):.2f}" if good else "") + ".",
+    ]
+
+
 def markdown(doc: dict) -> str:
     drives = doc["drives"]
     n_pass = sum(d.get("pass", False) for d in drives.values())
@@ -279,6 +318,7 @@ def markdown(doc: dict) -> str:
          f"every good run and <= {MAX_WEAK_RATIO:g} on weak stretches; perfect navigation within "
          f"{100 * MAX_PERFECT_DEVIATION_M:g} cm; last three iteration RMS within "
          f"{100 * MAX_LAST_THREE_SPREAD:g} %. Cases: scripts/bench_matrix.py.", "",
+         *summary(drives), "",
          "| drive | what | points | roll / pitch / yaw error [mdeg] | error / sigma "
          "| observability | good before -> after [cm] (max run ratio) "
          "| weak before -> after [cm] (ratio) | perfect dev. [cm] | iter | last 3 RMS [mm] "
@@ -333,6 +373,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="two short drives, the smoke test")
     ap.add_argument("--only", nargs="+", metavar="NAME", help="run only these cases "
                     f"(merged into an existing matrix.json): {', '.join(CASES)}")
+    ap.add_argument("--replicates", type=int, default=3,
+                    help="each case on this many seeds (default 3: 42 drives)")
     ap.add_argument("--jobs", type=int, default=1, help="drives at a time (default 1)")
     ap.add_argument("--simulate-only", action="store_true",
                     help="only simulate the drives (or find them up to date); no results")
@@ -346,7 +388,7 @@ def main() -> None:
         child(args)
         return
 
-    cases = QUICK_CASES if args.quick else CASES
+    cases = QUICK_CASES if args.quick else replicated(CASES, max(1, args.replicates))
     unknown = sorted(set(args.only or []) - set(cases))
     if unknown:
         ap.error(f"unknown case(s) {', '.join(unknown)}; cases: {', '.join(cases)}")
