@@ -709,6 +709,8 @@ def markdown(doc: dict) -> str:
         meas = "-" if t["measured"] is None else f"{t['measured']:.3g}"
         L.append(f"| {t['name']} | {meas} {t['unit']} | {t['threshold']:g} | "
                  f"{'PASS' if t['pass'] else 'MISS'} | {t['detail']} |")
+    L += ["", "City-scale runs, measured by hand (`/usr/bin/time -v graphcal calibrate`): "
+          "bench/city.md."]
     return "\n".join(L) + "\n"
 
 
