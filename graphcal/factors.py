@@ -141,15 +141,21 @@ class PairSums:
         """The per-row products of :meth:`_constants` (rows of a subset are rows of these)."""
         M, J, S = self.Tj.shape[:3]
         m = self.normal
-        T = np.concatenate([self.Tj.reshape(M, J, S, 3, 9), self.bj], axis=-1)  # (M,J,S,3,12)
-        mj = m[:, None, None, :, None]
-        # (T x m)[..., a, :] = T[..., b, :] m_c - T[..., c, :] m_b, (a, b, c) cyclic
-        TX = np.stack([T[..., 1, :] * mj[..., 2, :] - T[..., 2, :] * mj[..., 1, :],
-                       T[..., 2, :] * mj[..., 0, :] - T[..., 0, :] * mj[..., 2, :],
-                       T[..., 0, :] * mj[..., 1, :] - T[..., 1, :] * mj[..., 0, :]], axis=3)
+        # T = [Tj, bj] (M, J, S, 3, 12), seen as (M, S, J, 3, 12); (T x m)[..., a, :] =
+        # T[..., b, :] m_c - T[..., c, :] m_b, (a, b, c) cyclic, written into its final layout
+        # part by part (no concatenated, stacked or transposed copy of T).
+        TX = np.empty((M, S, J, 3, 12))
+        mj = m[:, None, None, :]
+        for part, cols in ((self.Tj.reshape(M, J, S, 3, 9), slice(0, 9)),
+                           (self.bj, slice(9, 12))):
+            T = part.transpose(0, 2, 1, 3, 4)
+            for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+                out = TX[..., a, cols]
+                np.multiply(T[..., b, :], mj[..., c, None], out=out)
+                out -= T[..., c, :] * mj[..., b, None]
         T0 = np.concatenate([self.T0.reshape(M, S, 3, 9), self.b0], axis=-1)  # (M, S, 3, 12)
         return {
-            "TX": np.ascontiguousarray(TX.transpose(0, 2, 1, 3, 4).reshape(M, S, 3 * J, 12)),
+            "TX": TX.reshape(M, S, 3 * J, 12),
             "m0": np.einsum("ma,msak->msk", m, T0),
             "Wm": self.W[..., None] * m[:, None, :],
         }

@@ -173,10 +173,25 @@ def interpolate_nodes(nodes: Array, seg: NDArray[np.int64], alpha: Array) -> tup
     return v[:, :3], v[:, 3:]
 
 
+# Shots georeferenced at a time: the temporaries of one chunk (about 250 B a shot) stay near
+# 50 MB however long the run, instead of being the largest transient of an association.
+GEOREFERENCE_CHUNK = 1 << 18
+
+
 def georeference_run(geom: RunGeometry, est: Estimate, index: NDArray[np.int64] | None = None
                      ) -> Array:
     """Local ENU points (N, 3) of a run (or of the shots ``index``) under an estimate."""
-    sl = slice(None) if index is None else index
+    n = len(geom) if index is None else len(index)
+    if n <= GEOREFERENCE_CHUNK:
+        return _georeference(geom, est, slice(None) if index is None else index)
+    out = np.empty((n, 3))
+    for start in range(0, n, GEOREFERENCE_CHUNK):
+        part = slice(start, min(start + GEOREFERENCE_CHUNK, n))
+        out[part] = _georeference(geom, est, part if index is None else index[part])
+    return out
+
+
+def _georeference(geom: RunGeometry, est: Estimate, sl: slice | NDArray[np.int64]) -> Array:
     R_bore = rpy_to_matrix(*est.boresight_rpy[geom.scanner])
     x_body = geom.body_points(R_bore, sl) + est.lever_arm[geom.scanner]
     y = np.einsum("nij,nj->ni", geom.R_nav[sl], x_body)

@@ -114,7 +114,10 @@ def extract_patches(p_local: Array, t: Array, cfg: PatchConfig, run: int = 0) ->
     q = p - anchor[cell_of_sorted]
     seg = starts_in_members(counts)
     s1 = np.add.reduceat(q, seg, axis=0)
-    s2 = np.add.reduceat(q[:, :, None] * q[:, None, :], seg, axis=0)
+    s2 = np.empty((len(seg), 3, 3))
+    for a in range(3):  # the six distinct second moments, one (N,) product at a time
+        for b in range(a, 3):
+            s2[:, a, b] = s2[:, b, a] = np.add.reduceat(q[:, a] * q[:, b], seg)
     n = counts[:, None].astype(np.float64)
     mean = s1 / n
     cov = s2 / n[:, :, None] - mean[:, :, None] * mean[:, None, :]
