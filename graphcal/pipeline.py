@@ -89,7 +89,7 @@ def _solve(project: Project, drive: Drive, problem: Problem, mode: str, recorder
     """Adjust a problem, with the recording before and after and the leave-one-run-out sigmas."""
     output = project.config.output
     initial = Adjustment(problem).initial_estimate()
-    clouds_before = record_before(recorder, problem, initial, drive, output.max_points_per_run)
+    before = record_before(recorder, problem, initial, drive, output.max_points_per_run)
 
     def on_iteration(rec, corr, patches) -> None:
         recorder.iteration(rec.iteration, rec.rms_m,
@@ -106,7 +106,7 @@ def _solve(project: Project, drive: Drive, problem: Problem, mode: str, recorder
     result = to_result(drive, problem, solution, time.perf_counter() - start, spread)
     if tiling:
         result.settings["tiles"] = tiling
-    record_after(recorder, problem, solution, clouds_before, output.cross_section_width_m,
+    record_after(recorder, problem, solution, before, output.cross_section_width_m,
                  output.max_points_per_run, drive)
     return Calibration(result, drive, problem, solution)
 

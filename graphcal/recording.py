@@ -14,13 +14,13 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from graphcal.model import Estimate, RunGeometry, georeference_run
-from graphcal.sections import facade_of
+from graphcal.sections import facade_of, select_cross_section
 
 if TYPE_CHECKING:
     from graphcal.adjustment import Problem, Solution
@@ -107,20 +107,28 @@ class Recorder:
         """A residual histogram."""
 
 
+class Before(NamedTuple):
+    """What the recording needs of the start for the before/after cross-section: the problem
+    and estimate the "before" clouds were georeferenced with (not the clouds themselves: the
+    section's points are georeferenced again at the end, run by run, and the rest dropped)."""
+
+    problem: Problem
+    initial: Estimate
+
+
 def record_before(recorder: Recorder, problem: Problem, initial: Estimate, drive: Drive,
-                  max_points: int) -> dict[str, Array]:
-    """Record every run's cloud and navigation before the adjustment; returns the clouds.
+                  max_points: int) -> Before | None:
+    """Record every run's cloud and navigation before the adjustment.
 
     Georeferencing every run once more is for the recording only: nothing when it is off.
     """
     if not recorder.enabled:
-        return {}
+        return None
     recorder.world_axes()
-    clouds = {r.name: georeference_run(r, initial) for r in problem.runs}
     for i, r in enumerate(problem.runs):
-        recorder.cloud("before", r.name, i, clouds[r.name], max_points)
+        recorder.cloud("before", r.name, i, georeference_run(r, initial), max_points)
         recorder.trajectory("navigation", r.name, _navigation_at_nodes(drive, r)[1], i)
-    return clouds
+    return Before(problem, initial)
 
 
 def _navigation_at_nodes(drive: Drive, run: RunGeometry) -> tuple[NDArray[np.int64], Array]:
@@ -141,15 +149,26 @@ def _navigation_at_nodes(drive: Drive, run: RunGeometry) -> tuple[NDArray[np.int
     return k, drive.local.interpolate(nt[k])[0]
 
 
-def record_after(recorder: Recorder, problem: Problem, sol: Solution,
-                 clouds_before: dict[str, Array], width_m: float, max_points: int,
-                 drive: Drive) -> None:
+def record_after(recorder: Recorder, problem: Problem, sol: Solution, before: Before | None,
+                 width_m: float, max_points: int, drive: Drive) -> None:
     """Record the adjusted clouds, trajectory, patches, residuals and a before/after section."""
     if not recorder.enabled:
         return
-    after = {r.name: georeference_run(r, sol.estimate) for r in problem.runs}
+    plane = facade_of(sol.patches)
+    section_before, section_after = {}, {}
+    before_runs = {g.name: g for g in before.problem.runs} if before is not None else {}
     for i, r in enumerate(problem.runs):
-        recorder.cloud("after", r.name, i, after[r.name], max_points)
+        after = georeference_run(r, sol.estimate)
+        recorder.cloud("after", r.name, i, after, max_points)
+        if plane is not None:  # keep the points of the section's slab only, run by run
+            section_after[r.name] = after[select_cross_section(after, plane.origin,
+                                                               plane.normal, width_m)]
+            first = before_runs.get(r.name)
+            if first is not None:
+                start = georeference_run(first, before.initial)
+                section_before[r.name] = start[select_cross_section(start, plane.origin,
+                                                                    plane.normal, width_m)]
+        del after
         k, p_nav = _navigation_at_nodes(drive, r)
         recorder.trajectory("corrected", r.name, p_nav + sol.estimate.nodes[r.group][k, 3:], i)
         p = sol.patches[i]
@@ -163,8 +182,9 @@ def record_after(recorder: Recorder, problem: Problem, sol: Solution,
     recorder.correspondences("after", p1, p2, sol.residuals_after)
     recorder.histogram("before", sol.residuals_before)
     recorder.histogram("after", sol.residuals_after)
-    plane = facade_of(sol.patches)
     if plane is not None:
         idx = {r.name: i for i, r in enumerate(problem.runs)}
-        recorder.cross_section("before", clouds_before, plane.origin, plane.normal, width_m, idx)
-        recorder.cross_section("after", after, plane.origin, plane.normal, width_m, idx)
+        if section_before:
+            recorder.cross_section("before", section_before, plane.origin, plane.normal,
+                                   width_m, idx)
+        recorder.cross_section("after", section_after, plane.origin, plane.normal, width_m, idx)

@@ -261,3 +261,45 @@ def test_a_chunk_draws_its_own_stretch_of_the_shared_trajectory() -> None:
     whole = RunGeometry("run_1", 0, 0, nodes.copy(), np.zeros((11, 3)), np.zeros((11, 3)),
                         np.repeat(np.eye(3)[None], 11, axis=0), nodes)
     np.testing.assert_array_equal(_navigation_at_nodes(drive, whole)[0], np.arange(11))
+
+
+class _SectionRecorder(Recorder):
+    """Keeps what the pipeline sends for the before/after cross-section."""
+
+    def __init__(self) -> None:
+        self.sections: dict[str, dict[str, np.ndarray]] = {}
+
+    @property
+    def enabled(self) -> bool:
+        return True
+
+    def cross_section(self, stage, points_by_run, origin, normal, width_m, run_indices=None):
+        self.sections[stage] = {k: np.asarray(v) for k, v in points_by_run.items()}
+        self.plane = (np.asarray(origin), np.asarray(normal), width_m)
+
+
+def test_the_cross_section_holds_every_point_of_its_slab_before_and_after(tmp_path_factory):
+    """The clouds before are not kept through the solve (a city's would be gigabytes): the
+    section's slab is georeferenced again at the end. It must hold the very points the whole
+    clouds would have given, before and after."""
+    from sims import simulate_small, small_street
+
+    import graphcal
+    from graphcal.adjustment import Adjustment
+    from graphcal.model import georeference_run
+    from graphcal.pipeline import calibrate
+
+    sim = simulate_small(tmp_path_factory, "section", small_street(4, (0.3, -0.2, 0.4)))
+    project = graphcal.load_project(sim.project, {"solver": {"max_iterations": 2,
+                                                                  "jackknife": "off"}})
+    rec = _SectionRecorder()
+    calib = calibrate(project, "joint", recorder=rec)
+    origin, normal, width = rec.plane
+    initial = Adjustment(calib.problem).initial_estimate()
+    for stage, est in (("before", initial), ("after", calib.solution.estimate)):
+        assert set(rec.sections[stage]) == {r.name for r in calib.problem.runs}
+        for r in calib.problem.runs:
+            full = georeference_run(r, est)
+            expected = full[select_cross_section(full, origin, normal, width)]
+            assert len(expected) > 0
+            np.testing.assert_array_equal(rec.sections[stage][r.name], expected)

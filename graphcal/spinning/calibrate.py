@@ -68,7 +68,7 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
                                lidar.lever_arm_init[None, :].copy(),
                                [np.zeros((len(problem.node_times[0]), 6))])
     output = cfg.output
-    clouds_before = record_before(recorder, problem, problem.initial, drive,
+    before = record_before(recorder, problem, problem.initial, drive,
                                   output.max_points_per_run)
 
     def on_iteration(rec, corr, patches) -> None:
@@ -125,7 +125,7 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
     result.scanners[problem.scanners[0].name].time_offset_rounds = [
         {"time_offset_s": st.time_offset_s, "step_s": st.delta_s, "sigma_s": st.sigma_s,
          "seconds": st.seconds, "left_out": st.n_mismatched} for st in steps]
-    record_after(recorder, problem, sol, clouds_before, output.cross_section_width_m,
+    record_after(recorder, problem, sol, before, output.cross_section_width_m,
                  output.max_points_per_run, drive)
     R_body_lidar = result.scanners[problem.scanners[0].name].rotation
     record_odometry(recorder, drive, problem, sol, R_body_lidar, offset)
