@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from graphcal.errors import ConfigError
-from graphcal.rotations import rpy_to_matrix
+from graphcal.rotations import rotate_by, rpy_to_matrix
 from graphcal.trajectory import LocalTrajectory
 
 Array = NDArray[np.float64]
@@ -80,7 +80,7 @@ def georeference(x_scanner: Array, t: Array, trajectory: LocalTrajectory, mounti
         sl = slice(s, s + CHUNK)
         p, R = trajectory.interpolate(t[sl], source=source)
         x_body = mounting.scanner_to_body(x_scanner[sl])
-        out[sl] = p + np.einsum("nij,nj->ni", R, x_body)
+        out[sl] = p + rotate_by(R, x_body)
     return out
 
 

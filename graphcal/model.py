@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from graphcal.rotations import rpy_to_matrix
+from graphcal.rotations import rotate_by, rpy_to_matrix
 
 Array = NDArray[np.float64]
 
@@ -48,7 +48,12 @@ def rotate_vectors(theta: Array, v: Array) -> Array:
         a[large] = np.sin(angle) / angle
         b[large] = (1.0 - np.cos(angle)) / angle2[large]
     c = _cross(theta, v)
-    return v + a[:, None] * c + b[:, None] * _cross(theta, c)
+    out = _cross(theta, c)
+    out *= b[:, None]
+    c *= a[:, None]
+    out += c
+    out += v
+    return out
 
 
 def _cross(a: Array, b: Array) -> Array:
@@ -169,7 +174,8 @@ def interpolate_nodes(nodes: Array, seg: NDArray[np.int64], alpha: Array) -> tup
     The one place node corrections are interpolated: the factors, the georeferencing, the
     corrected trajectory and the comparison with truth all go through it.
     """
-    v = nodes[seg] * (1.0 - alpha)[:, None] + nodes[seg + 1] * alpha[:, None]
+    v = nodes[seg]
+    v += (nodes[seg + 1] - v) * alpha[:, None]
     return v[:, :3], v[:, 3:]
 
 
@@ -194,6 +200,6 @@ def georeference_run(geom: RunGeometry, est: Estimate, index: NDArray[np.int64] 
 def _georeference(geom: RunGeometry, est: Estimate, sl: slice | NDArray[np.int64]) -> Array:
     R_bore = rpy_to_matrix(*est.boresight_rpy[geom.scanner])
     x_body = geom.body_points(R_bore, sl) + est.lever_arm[geom.scanner]
-    y = np.einsum("nij,nj->ni", geom.R_nav[sl], x_body)
+    y = rotate_by(geom.R_nav[sl], x_body)
     theta, d = interpolate_nodes(est.nodes[geom.group], geom.seg[sl], geom.alpha[sl])
     return geom.p_nav_at(sl) + d + rotate_vectors(theta, y)

@@ -36,7 +36,7 @@ from graphcal.factors import robust_weights
 from graphcal.matching import Correspondences
 from graphcal.model import Estimate, interpolate_nodes, node_segments, rotate_vectors
 from graphcal.patches import Patches
-from graphcal.rotations import rpy_to_matrix
+from graphcal.rotations import rotate_by, rpy_to_matrix
 
 Array = NDArray[np.float64]
 
@@ -129,7 +129,7 @@ def residuals_at(problem: Problem, drive: Drive, est: Estimate, corr: Correspond
     t = t_stamp[start] - time_offset_s
     p_nav, R_nav = drive.local.interpolate(t, source=str(drive.spinning.path))
     x_body = u_all[start] @ rpy_to_matrix(*est.boresight_rpy[0]).T + est.lever_arm[0]
-    y = np.einsum("nij,nj->ni", R_nav, x_body)
+    y = rotate_by(R_nav, x_body)
     theta, d = interpolate_nodes(est.nodes[0], *node_segments(problem.node_times[0], t))
     points = p_nav + d + rotate_vectors(theta, y)
     normal = corr.normal[samples.factor]
