@@ -174,8 +174,9 @@ def interpolate_nodes(nodes: Array, seg: NDArray[np.int64], alpha: Array) -> tup
     The one place node corrections are interpolated: the factors, the georeferencing, the
     corrected trajectory and the comparison with truth all go through it.
     """
-    v = nodes[seg]
-    v += (nodes[seg + 1] - v) * alpha[:, None]
+    k = np.asarray(seg, np.intp)
+    v = np.take(nodes, k, axis=0)  # each segment's start and slope: one gather of each
+    v += np.take(np.diff(nodes, axis=0), k, axis=0) * alpha[:, None]
     return v[:, :3], v[:, 3:]
 
 
