@@ -85,6 +85,10 @@ class NodePrior:
 
     covariance: Array
     whitening: Array | None = None
+    # (K, 6, 6) row k: node k-1's whitening in node k's channels, for the chain's increments
+    # (None: whitening[k - 1]). The position channels turn with the vehicle; a world-fixed
+    # position error must not look like a jump to the chain where the vehicle turns.
+    whitening_previous: Array | None = None
 
     def __post_init__(self) -> None:
         if self.whitening is None:
@@ -210,15 +214,19 @@ class PriorRows:
     component: NDArray[np.int64]  # (L,) 0..4, PRIOR_COMPONENTS
 
     @staticmethod
-    def chain(first_node: int, times: Array, whitening: Array, tau: float | Array) -> PriorRows:
-        """``tau``: one correlation time, or one per component (PRIOR_COMPONENTS), s."""
+    def chain(first_node: int, times: Array, whitening: Array, tau: float | Array,
+              previous: Array | None = None) -> PriorRows:
+        """``tau``: one correlation time, or one per component (PRIOR_COMPONENTS), s.
+        ``previous`` (K, 6, 6): row k is node k-1's whitening in node k's channels (see
+        :class:`NodePrior`); without it, node k-1's own."""
         K = len(times)
         tau_channel = np.broadcast_to(np.asarray(tau, float), (len(PRIOR_COMPONENTS),))[_CHANNEL_COMPONENT]
         rho = np.exp(-np.diff(times)[:, None] / tau_channel)  # (K-1, 6) per channel
         scale = 1.0 / np.sqrt(np.maximum(1.0 - rho**2, 1e-12))
         coef = np.zeros((K, 6, 12))
         coef[0, :, 6:] = whitening[0]  # the first node: absolute prior (its pair is itself)
-        coef[1:, :, :6] = -(rho * scale)[:, :, None] * whitening[:-1]
+        before = whitening[:-1] if previous is None else previous[1:]
+        coef[1:, :, :6] = -(rho * scale)[:, :, None] * before
         coef[1:, :, 6:] = scale[:, :, None] * whitening[1:]
         k = np.arange(K)
         nodes = np.stack([np.r_[0, k[:-1]], k], -1) + first_node
@@ -333,7 +341,8 @@ class Adjustment:
         return self._rows_for(self.tau)
 
     def _rows_for(self, tau: Array) -> list[PriorRows]:
-        return [PriorRows.chain(int(self.node_offset[g]), times, prior.whitening, tau)
+        return [PriorRows.chain(int(self.node_offset[g]), times, prior.whitening, tau,
+                                prior.whitening_previous)
                 for g, (times, prior) in enumerate(zip(self.node_times, self.p.node_priors))]
 
     def prior_factors(self, prior_variance: Array | None = None, chain: bool = True

@@ -55,7 +55,13 @@ def node_priors(local: LocalTrajectory, accuracy: TrajectoryAccuracy | None, nod
     Q[:, 1, :2] = np.stack([along[:, 1], -along[:, 0]], -1)
     Q[:, 2, 2] = 1.0
     whitening[:, 3:, 3:] = Q / sigma_enu[:, None, :]
-    return NodePrior(cov, whitening)
+    # The chain's increment into node k compares both nodes in node k's channels: a world-fixed
+    # position error then costs the same on a straight and through a turn (in each node's own
+    # channels a U-turn would turn it into a jump from +along to -along).
+    previous = whitening.copy()
+    previous[1:, 3:, 3:] = Q[1:] / sigma_enu[:-1, None, :]
+    previous[1:, :3, :3] = whitening[:-1, :3, :3]
+    return NodePrior(cov, whitening, previous)
 
 
 def node_groups(spans: list[tuple[float, float]]) -> tuple[list[int], list[tuple[float, float]]]:

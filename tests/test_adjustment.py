@@ -264,3 +264,34 @@ def test_the_evidence_tells_fast_navigation_errors_from_slow_ones(periods, fast)
     for name in ("cross", "vertical"):
         assert (tau[name] <= 5.0) if fast else (tau[name] >= 60.0)
     assert tau["along"] == tau["tilt"] == tau["heading"] == 15.0  # not chosen by default
+
+
+def test_a_world_fixed_position_error_costs_the_same_through_a_u_turn():
+    """The position channels are along- and cross-track of the vehicle: the chain's increments
+    compare two nodes in the later node's channels, so a navigation error fixed in the world
+    (a GNSS bias) is as likely through a U-turn as on a straight. In each node's own channels
+    the turn made it a jump from +along to -along: the prior fought the error, and a spinning
+    lidar's forward lever arm, which an along-track offset mimics, took the difference."""
+    from graphcal.adjustment import PriorRows
+    from graphcal.problem import node_priors
+    from graphcal.trajectory import LocalTrajectory
+
+    def cost(heading_deg: np.ndarray) -> float:
+        time = np.linspace(0.0, 20.0, 401)
+        yaw = np.radians(np.interp(time, np.linspace(0.0, 20.0, len(heading_deg)), heading_deg))
+        R = np.zeros((len(time), 3, 3))  # body to local ENU, x forward
+        R[:, 0, 0], R[:, 1, 0] = np.cos(yaw), np.sin(yaw)
+        R[:, 0, 1], R[:, 1, 1] = np.sin(yaw), -np.cos(yaw)
+        R[:, 2, 2] = -1.0
+        local = LocalTrajectory(time, np.zeros((len(time), 3)), R)
+        nodes = np.arange(0.0, 20.5, 1.0)
+        prior = node_priors(local, None, nodes, [0.02, 0.02, 0.03], [0.005, 0.005, 0.015])
+        rows = PriorRows.chain(0, nodes, prior.whitening, 15.0, prior.whitening_previous)
+        v = np.zeros((len(nodes), 6))
+        v[:, 3:] = [0.03, -0.02, 0.01]  # the same offset in east, north, up at every node
+        e = np.einsum("lc,lc->l", rows.coef, v.ravel()[rows.columns()])
+        return float(e @ e)
+
+    straight = cost(np.array([90.0, 90.0]))
+    u_turn = cost(np.array([90.0, 90.0, 90.0, 270.0, 270.0, 270.0]))
+    assert u_turn == pytest.approx(straight, rel=1e-9)
