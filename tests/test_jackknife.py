@@ -116,7 +116,9 @@ def test_runs_are_dealt_round_robin_into_groups():
 
 def test_more_runs_than_groups_leave_a_group_out(simulated, calibrated):
     """[solver] jackknife_groups below the runs: the delete-a-group jackknife, said so; its sigma
-    estimates the same spread as leaving each run out (within a factor 2.5 with 4 groups)."""
+    estimates the same spread as leaving each run out. With 4 groups each angle's estimate has 3
+    degrees of freedom (a 90 % interval of 0.34-1.6 times its expectation), so the two agree in
+    their geometric mean over the angles (within 1.6), and each angle within a factor 4."""
     project = graphcal.load_project(simulated.project, {"solver": {"jackknife_groups": 4}})
     calib = graphcal.calibrate(project)
     s = calib.result.scanners["VZ-400"]
@@ -126,6 +128,7 @@ def test_more_runs_than_groups_leave_a_group_out(simulated, calibrated):
     per_run = calibrated[0].result.scanners["VZ-400"].jackknife_sigma_deg
     print(f"grouped {np.round(1000 * s.jackknife_sigma_deg, 2)}, per run "
           f"{np.round(1000 * per_run, 2)} mdeg")
-    assert np.all(s.jackknife_sigma_deg < 2.5 * per_run)
-    assert np.all(per_run < 2.5 * s.jackknife_sigma_deg)
+    ratio = s.jackknife_sigma_deg / per_run
+    assert 1 / 1.6 < np.exp(np.mean(np.log(ratio))) < 1.6
+    assert np.all((ratio > 0.25) & (ratio < 4.0))
     assert "jackknife_groups" not in result_json(calibrated[0].result)["scanners"]["VZ-400"]
