@@ -58,6 +58,7 @@ from graphcal.tiles import TileEngine
 
 if TYPE_CHECKING:
     from graphcal.incremental import FrozenRuns
+    from graphcal.spinning.relative import RelativeMotions
 
 Array = NDArray[np.float64]
 
@@ -108,6 +109,8 @@ class Problem:
     initial: Estimate | None = None  # start (and held) values; default nominal and zero
     frozen: FrozenRuns | None = None  # stored runs of an earlier adjustment (runs added to it)
     stored_paths: dict[int, str] | None = None  # the files of those runs, by run index
+    # a spinning lidar's odometry between consecutive nodes of group 0 (relative-pose factors)
+    motions: RelativeMotions | None = None
 
     @property
     def node_times(self) -> list[Array]:
@@ -345,9 +348,12 @@ class Adjustment:
                                 prior.whitening_previous)
                 for g, (times, prior) in enumerate(zip(self.node_times, self.p.node_priors))]
 
-    def prior_factors(self, prior_variance: Array | None = None, chain: bool = True
-                      ) -> gtsam.NonlinearFactorGraph:
-        """Navigation priors (scaled per group and component) and the weak mounting priors."""
+    def prior_factors(self, prior_variance: Array | None = None, chain: bool = True,
+                      at: Estimate | None = None) -> gtsam.NonlinearFactorGraph:
+        """Navigation priors (scaled per group and component), the weak mounting priors and,
+        with ``at``, the lidar odometry's relative-pose factors made at that estimate's
+        mounting (:meth:`motion_factors`). ``chain=False``: all but the navigation prior (the
+        factors whose weights the variance components do not change)."""
         graph = gtsam.NonlinearFactorGraph()
         solver = self.cfg.solver
         if self.trajectory_free and chain:
@@ -364,7 +370,34 @@ class Adjustment:
                 graph.add(gtsam.PriorFactorVector(
                     lever_key(s), sc.lever_arm,
                     gtsam.noiseModel.Isotropic.Sigma(3, solver.lever_arm_prior_sigma_m)))
+        if at is not None:
+            for lin in self.motion_factors(at):
+                zero = gtsam.Values()
+                for key in lin.keys():
+                    zero.insert(key, np.zeros(6))
+                graph.add(gtsam.LinearContainerFactor(lin, zero))
         return graph
+
+    def motion_factors(self, est: Estimate) -> list[gtsam.JacobianFactor]:
+        """The lidar odometry over each node step as a linear 6-row factor on its two nodes,
+        with the mounting held at ``est`` (graphcal.spinning.relative); none while the
+        trajectory is held or without odometry."""
+        m = self.p.motions
+        if m is None or not len(m) or not self.trajectory_free:
+            return []
+        from graphcal.rotations import rpy_to_matrix
+        from graphcal.spinning.relative import motion_residual_rows
+
+        s = self.p.runs[0].scanner
+        R_bl = rpy_to_matrix(*est.boresight_rpy[s]) @ m.C
+        r0, J = motion_residual_rows(m, R_bl, est.lever_arm[s])
+        A = J / m.sigma[None, :, None]
+        b = -r0 / m.sigma
+        unit = gtsam.noiseModel.Unit.Create(6)
+        first = int(self.node_offset[0])
+        return [gtsam.JacobianFactor(node_key(first + int(k)), A[i, :, :6],
+                                     node_key(first + int(k) + 1), A[i, :, 6:], b[i], unit)
+                for i, k in enumerate(m.step)]
 
     @staticmethod
     def _chain_factors(graph: gtsam.NonlinearFactorGraph, rows: PriorRows, sigma: Array) -> None:
@@ -700,7 +733,7 @@ class Adjustment:
                 state.residuals_before = self.residuals(data, state.est)
             obs_at = self.observations(data, sigmas, state.est)
             obs = obs_at(None)
-            priors = self.prior_factors(state.prior_variance)
+            priors = self.prior_factors(state.prior_variance, at=state.est)
             self.timings["factors"] += time.perf_counter() - t0
 
             t0 = time.perf_counter()
@@ -731,7 +764,7 @@ class Adjustment:
             vce_obs = (obs_at(inliers) if cfg.factor_core == "custom"
                        else self.observations(data, sigmas, state.est)(inliers))
             sigma0 = self._estimate_variances(data, sigmas, inliers, priors, vce_obs, values,
-                                              order, state)
+                                              order, state, start)
             # Settled: the observations' component and each prior component's median over the
             # runs (a single run's component has few degrees of freedom and wanders with the
             # re-association).
@@ -812,7 +845,7 @@ class Adjustment:
         last = state.last
         t0 = time.perf_counter()
         last.sigmas = last.base * np.sqrt(state.obs_variance)
-        last.priors = self.prior_factors(state.prior_variance)
+        last.priors = self.prior_factors(state.prior_variance, at=state.est)
         last.obs = self.observations(last.data, last.sigmas, state.est)(last.inliers)
         values = self._optimise(self._graph(last.priors, last.obs), state.est, order, polish=True)
         state.est = self.estimate_of(values, state.est)
@@ -823,7 +856,8 @@ class Adjustment:
     def _estimate_variances(self, data: PairSums, sigmas: Array, inliers: NDArray[np.bool_],
                             priors: gtsam.NonlinearFactorGraph,
                             obs: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                            order: gtsam.Ordering, state: _SolveState) -> float:
+                            order: gtsam.Ordering, state: _SolveState,
+                            priors_at: Estimate) -> float:
         """Variance components by Foerstner's iteration on the problem linearised at ``values``.
 
         Groups: the observations (inliers), and per node group and component the navigation
@@ -834,12 +868,14 @@ class Adjustment:
         components converge within the outer iteration instead of oscillating with it.
         The traces need only the blocks of Q = N^-1 that the chain rows and the mounting priors
         touch ([solver] covariance: from the Bayes tree, or the reference's dense inverse).
+        ``priors_at``: the estimate ``priors`` were made at (the odometry factors' mounting).
         Returns sigma0 of the observations at the weights the iteration was solved with.
         """
         cfg = self.cfg.solver
         x0 = self._vector(state.est)
         rows = self.prior_rows() if self.trajectory_free else []
-        system = self._linear_system(rows, priors, obs, values, order, x0, state.prior_variance)
+        system = self._linear_system(rows, priors, obs, values, order, x0, state.prior_variance,
+                                     priors_at)
         if rows and cfg.select_correlation_time and not state.tau_settled:
             # chosen again at each iteration until a choice keeps the last one
             t_select = time.perf_counter()
@@ -860,11 +896,13 @@ class Adjustment:
 
     def _linear_system(self, rows: list[PriorRows], priors: gtsam.NonlinearFactorGraph,
                        obs: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                       order: gtsam.Ordering, x0: Array, prior: Array
+                       order: gtsam.Ordering, x0: Array, prior: Array, est: Estimate
                        ) -> _SparseVariances | _DenseVariances:
-        """The problem linearised at ``values`` ([solver] covariance: Bayes tree or dense)."""
+        """The problem linearised at ``values`` (``est``) ([solver] covariance: Bayes tree or
+        dense)."""
         kind = _SparseVariances if self.cfg.solver.covariance == "sparse" else _DenseVariances
-        return kind(self, rows, priors, obs, values, order, x0, prior)
+        fixed = self.prior_factors(chain=False, at=est)
+        return kind(self, rows, priors, obs, fixed, values, order, x0, prior)
 
     def _select_correlation_times(self, system: _SparseVariances | _DenseVariances,
                                   data: PairSums, sigmas: Array, inliers: NDArray[np.bool_],
@@ -996,7 +1034,7 @@ class Adjustment:
         data = self.pair_sums(sol.patches, sol.correspondences)
         obs_at = self.observations(data, sol.observation_sigma, est)
         values = self.values_of(est)
-        priors = self.prior_factors(sol.prior_variance)
+        priors = self.prior_factors(sol.prior_variance, at=est)
         x0 = self._vector(est)
         rows = self.prior_rows() if self.trajectory_free else []
         prior = (sol.prior_variance if sol.prior_variance is not None
@@ -1005,24 +1043,27 @@ class Adjustment:
         out = []
         for left_out in sets:
             keep = sol.inliers & ~np.isin(corr.run_a, left_out) & ~np.isin(corr.run_b, left_out)
-            system = self._linear_system(rows, priors, obs_at(keep), values, order, x0, prior)
+            system = self._linear_system(rows, priors, obs_at(keep), values, order, x0, prior,
+                                         est)
             step = self._from_vector(x0 + system.step(1.0, prior), est)
             out.append(step.boresight_rpy.copy())
         sol.timings["jackknife"] = sol.timings.get("jackknife", 0.0) + time.perf_counter() - t0
         return np.array(out)
 
-    def _mount_prior_system(self, values: gtsam.Values, n_cols: int) -> tuple[Array, Array]:
-        """Information and right-hand side of the weak mounting priors, full-size."""
+    def _fixed_prior_system(self, fixed: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                            n_cols: int) -> tuple[Array, Array]:
+        """Information and right-hand side of the factors whose weights the variance
+        components leave alone (the mounting priors, the odometry), full-size."""
         N, eta = np.zeros((n_cols, n_cols)), np.zeros(n_cols)
-        mount = self.prior_factors(chain=False)
         _, blocks = self.ordering()
-        mounted = [b for b in blocks if b[0] != "node"]
+        present = {int(k) for i in range(fixed.size()) for k in fixed.at(i).keys()}
+        mounted = [b for b in blocks if _block_key(b[0], b[1]) in present]
         if not mounted:
             return N, eta
         sub = gtsam.Ordering()
         for kind, index, _, _ in mounted:
-            sub.push_back(rpy_key(index) if kind == "rpy" else lever_key(index))
-        N_sub, eta_sub = mount.linearize(values).hessian(sub)
+            sub.push_back(_block_key(kind, index))
+        N_sub, eta_sub = fixed.linearize(values).hessian(sub)
         cols = np.concatenate([np.arange(c, c + d) for _, _, c, d in mounted])
         N[np.ix_(cols, cols)] = N_sub
         eta[cols] = eta_sub
@@ -1240,6 +1281,15 @@ def block_keys(nodes: NDArray[np.int64], scanners: NDArray[np.int64]) -> NDArray
     return np.column_stack([first // BLOCK_NODES, nodes.max(axis=1) // BLOCK_NODES, scanners])
 
 
+def _joint_block(cov: CliqueCovariance, keys: list[int]) -> Array:
+    """The covariance block of one or two variables (two: consecutive nodes, in one clique)."""
+    if len(keys) == 1:
+        return cov.block(keys[0])
+    a, b = keys
+    ab = cov.block(a, b)
+    return np.block([[cov.block(a), ab], [ab.T, cov.block(b)]])
+
+
 def _block_key(kind: str, index: int) -> int:
     return {"node": node_key, "rpy": rpy_key, "lever": lever_key}[kind](index)
 
@@ -1249,10 +1299,11 @@ class _DenseVariances:
     reference: memory quadratic and time cubic in the drive)."""
 
     def __init__(self, adj: Adjustment, rows: list[PriorRows], priors: gtsam.NonlinearFactorGraph,
-                 obs: gtsam.NonlinearFactorGraph, values: gtsam.Values, order: gtsam.Ordering,
-                 x0: Array, prior_variance: Array) -> None:
+                 obs: gtsam.NonlinearFactorGraph, fixed: gtsam.NonlinearFactorGraph,
+                 values: gtsam.Values, order: gtsam.Ordering, x0: Array,
+                 prior_variance: Array) -> None:
         self.x0, self.rows = x0, rows
-        self.N_m, self.eta_m = adj._mount_prior_system(values, len(x0))
+        self.N_m, self.eta_m = adj._fixed_prior_system(fixed, values, len(x0))
         self.A = [adj._dense_rows(r, len(x0)) for r in rows]  # (L, P) per node group
         self.comp = [r.component for r in rows]
         # The observations' system: the whole graph's (every variable in it) less the priors',
@@ -1266,7 +1317,7 @@ class _DenseVariances:
         self.N_obs, self.eta_obs = N_obs, eta_obs
         # chi2 of the observations and of the mounting priors at the linearisation point
         self.c_obs = 2.0 * obs.error(values)
-        self.c_m = 2.0 * adj.prior_factors(chain=False).error(values)
+        self.c_m = 2.0 * fixed.error(values)
 
     def with_rows(self, rows: list[PriorRows]) -> _DenseVariances:
         other = copy.copy(self)
@@ -1320,19 +1371,21 @@ class _SparseVariances:
     """
 
     def __init__(self, adj: Adjustment, rows: list[PriorRows], priors: gtsam.NonlinearFactorGraph,
-                 obs: gtsam.NonlinearFactorGraph, values: gtsam.Values, order: gtsam.Ordering,
-                 x0: Array, prior_variance: Array) -> None:
+                 obs: gtsam.NonlinearFactorGraph, fixed: gtsam.NonlinearFactorGraph,
+                 values: gtsam.Values, order: gtsam.Ordering, x0: Array,
+                 prior_variance: Array) -> None:
         self.rows, self.x0 = rows, x0
         _, blocks = adj.ordering()
         self.keys = [_block_key(kind, i) for kind, i, _, _ in blocks]
         self.dims = {k: d for k, (_, _, _, d) in zip(self.keys, blocks)}
         self.obs = obs.linearize(values)
-        mount = adj.prior_factors(chain=False).linearize(values)
+        # the factors the components leave alone (mounting priors, odometry): keys, A, b, A^T A
+        lin = fixed.linearize(values)
         self.mount_AtA = []
-        for i in range(mount.size()):
-            factor = mount.at(i)
+        for i in range(lin.size()):
+            factor = lin.at(i)
             A, b = factor.jacobian()
-            self.mount_AtA.append((int(factor.keys()[0]), A, b, A.T @ A))
+            self.mount_AtA.append(([int(k) for k in factor.keys()], A, b, A.T @ A))
         self.pairs = [[(node_key(int(a)), node_key(int(b))) for a, b in r.nodes[::6]]
                       for r in rows]
         mounting = [k for k, (kind, _, _, _) in zip(self.keys, blocks) if kind != "node"]
@@ -1365,9 +1418,14 @@ class _SparseVariances:
         graph = gtsam.GaussianFactorGraph()
         graph.push_back(self.obs)
         root_f = np.sqrt(f_obs)
-        for key, A, b, _ in self.mount_AtA:
-            graph.add(gtsam.JacobianFactor(key, A * root_f, b * root_f,
-                                           gtsam.noiseModel.Unit.Create(len(b))))
+        unit = gtsam.noiseModel.Unit.Create
+        for keys, A, b, _ in self.mount_AtA:
+            if len(keys) == 1:
+                graph.add(gtsam.JacobianFactor(keys[0], A * root_f, b * root_f, unit(len(b))))
+            else:  # an odometry factor on two nodes
+                d = self.dims[keys[0]]
+                graph.add(gtsam.JacobianFactor(keys[0], A[:, :d] * root_f, keys[1],
+                                               A[:, d:] * root_f, b * root_f, unit(len(b))))
         for g, r in enumerate(self.rows):
             for factor in Adjustment._chain_linear(r, np.sqrt(prior[g][r.component] / f_obs),
                                                    self.x0):
@@ -1393,6 +1451,6 @@ class _SparseVariances:
             q_g = f_obs * np.einsum("kri,kij,krj->kr", coef, Qp, coef).ravel()
             q.append(q_g)
             weighted += float(np.sum(q_g / prior[g][r.component]))
-        tr_mount = sum(f_obs * float(np.sum(AtA * cov.block(key))) for key, _, _, AtA
+        tr_mount = sum(f_obs * float(np.sum(AtA * _joint_block(cov, keys))) for keys, _, _, AtA
                        in self.mount_AtA)
         return delta, q, len(self.x0) - tr_mount - weighted

@@ -175,6 +175,8 @@ class SpinningConfig(_Section):
     round_iterations: int = Field(3, ge=1, description="Most outer iterations of the graph's solve after the clock offset settled (it starts from the steps' estimate)")
     time_offset_tolerance_s: float = Field(0.0001, gt=0, description="The clock offset has settled when a step moves it less than this (or half its sigma), s")
     time_offset_step_s: float = Field(0.001, gt=0, description="Step of the numerical derivative of the residuals with respect to the clock offset, s")
+    odometry_factors: Literal["weak", "all", "off"] = Field("weak", description="kiss-icp's lidar motion over a node step joins the graph as a relative-pose factor, weighted by its spread against the navigation where the smrmsg is low: 'weak' on the steps where the smrmsg is raised (a GNSS outage is bridged by the lidar itself), 'all' on every step, 'off' on none")
+    odometry_gate: float = Field(5.0, gt=0, description="Odometry steps further than this many sigmas from the navigation at the starting mounting are left out (a registration that slipped)")
 
 
 class TileConfig(_Section):

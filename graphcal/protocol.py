@@ -335,7 +335,8 @@ def spinning_lines(s: Mapping[str, Any]) -> list[str]:
                      _num(None if peer_sig is None else 1e3 * peer_sig, "{:.3f}")))
     lines += ["  graphcal (factor graph) beside the peer (kiss-icp odometry + hand-eye alone)"]
     lines += _table(("Quantity", "graphcal", "hand-eye"), rows, "lrr")
-    lines += [f"  observability  {n}" for n in s.get("spinning_notes") or []]
+    lines += [f"  {'odometry' if n.startswith('odometry factors') else 'observability':13s}  {n}"
+              for n in s.get("spinning_notes") or []]
     return lines
 
 

@@ -25,6 +25,7 @@ from graphcal.recording import Recorder
 from graphcal.rotations import matrix_to_rpy, rpy_to_matrix
 from graphcal.simulate import parse_simulation_config, simulate
 from graphcal.spinning.handeye import axis_angle_deg
+from graphcal.spinning.relative import MIN_SIGMA
 from tests.data_paths import LEO_VLP16, require
 
 
@@ -242,3 +243,59 @@ def test_calibrates_the_real_leo_drive(tmp_path: Path) -> None:
     print(f"  odometry - INS: RMS {rms:.2f} m, at most {distance.max():.2f} m, {len(t)} scans")
     assert len(t) == len(calib.drive.spinning.odometry)
     assert rms < 0.5
+
+
+@pytest.fixture(scope="module")
+def outage_problem(tmp_path_factory):
+    """The short drive with a GNSS outage on the way out, set up with odometry factors on every
+    node step."""
+    from graphcal.drive import load_drive
+    from graphcal.model import Estimate
+    from graphcal.spinning.problem import spinning_problem
+
+    cfg = _sim_config(False)
+    cfg["navigation"] = {"weak_gnss": [{"run": 1, "start_fraction": 0.2, "end_fraction": 0.8,
+                                        "position_sigma_m": [0.3, 0.3, 0.4]}]}
+    out = simulate(parse_simulation_config(cfg), tmp_path_factory.mktemp("spinning_outage"))
+    project = load_project(out.out_dir / "project.toml",
+                           {"spinning": {"odometry_factors": "all"}, "output": {"rerun": False}})
+    drive = load_drive(project)
+    lidar = drive.spinning
+    problem = spinning_problem(drive, lidar.time_offset_init_s)
+    problem.initial = Estimate(lidar.boresight_rpy_init[None].copy(),
+                               lidar.lever_arm_init[None].copy(),
+                               [np.zeros((len(problem.node_times[0]), 6))])
+    return problem
+
+
+def test_odometry_factors_enter_the_solve_and_the_variance_components_alike(outage_problem):
+    """With kiss-icp's motions in the graph, the Bayes tree's variance components and
+    covariances equal the dense inverse's (the motions are fixed-weight factors on two nodes in
+    both systems), and they change the answer (they are not left out of the solve)."""
+    from graphcal.adjustment import Adjustment, Problem
+
+    problem = outage_problem
+    m = problem.motions
+    assert m is not None and len(m) > 10
+    # the data's sigmas: rotation and translation per body axis, above the floor
+    assert np.all(m.sigma > MIN_SIGMA) and np.all(m.sigma[3:] < 1.0)
+
+    def solve(covariance: str, motions):
+        cfg = problem.config.model_copy(deep=True)
+        cfg.solver.covariance = covariance
+        cfg.solver.max_iterations = 3
+        return Adjustment(Problem(problem.runs, problem.scanners, problem.node_priors, cfg,
+                                  True, problem.run_pairs, problem.initial,
+                                  motions=motions)).solve()
+
+    sparse, dense = solve("sparse", m), solve("dense", m)
+    np.testing.assert_allclose(sparse.estimate.boresight_rpy, dense.estimate.boresight_rpy,
+                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sparse.prior_variance, dense.prior_variance, rtol=1e-8)
+    np.testing.assert_allclose(sparse.boresight_cov[0], dense.boresight_cov[0], rtol=1e-6)
+    for a, b in zip(sparse.node_sigma, dense.node_sigma):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    assert sparse.variance_factor == pytest.approx(dense.variance_factor, rel=1e-8)
+    without = solve("sparse", None)
+    moved = np.abs(sparse.estimate.nodes[0][:, 3:] - without.estimate.nodes[0][:, 3:]).max()
+    assert moved > 1e-3  # m

@@ -183,6 +183,24 @@ def hand_eye_peer(he: HandEyeResult, n_scans: int, scans_per_second: float, n_ok
     }
 
 
+def odometry_note(problem: Problem) -> str:
+    """What the odometry factors were: how many node steps, where, and their sigmas."""
+    mode = problem.config.spinning.odometry_factors
+    m = problem.motions
+    if m is None:
+        return "odometry factors off ([spinning] odometry_factors = \"off\")"
+    where = ("on the node steps where the smrmsg is raised (weak GNSS)" if mode == "weak"
+             else "on every node step")
+    if not len(m):
+        return (f"odometry factors: none ({where}: no such step, or kiss-icp registered none "
+                "of them)")
+    rot = ", ".join(f"{1000 * np.degrees(v):.0f}" for v in m.sigma[:3])
+    tra = ", ".join(f"{100 * v:.1f}" for v in m.sigma[3:])
+    return (f"odometry factors: kiss-icp's motion over {len(m)} node steps {where}; sigma per "
+            f"step rotation {rot} mdeg, translation {tra} cm about / along body x, y, z "
+            "(their spread against the navigation where it is good)")
+
+
 def _spinning_result(result: CalibrationResult, drive: Drive, problem: Problem, sol: Solution,
                      step: OffsetStep | None, offset: float) -> None:
     """Add R_bs, the clock offset, the joint sigmas, the peer and the observability notes."""
@@ -210,6 +228,7 @@ def _spinning_result(result: CalibrationResult, drive: Drive, problem: Problem, 
     sr.spinning_notes = list(lidar.notes) + observability_notes(
         lidar.hand_eye, sr.boresight_sigma_deg, sr.lever_arm_sigma_m,
         problem.config.solver.lever_arm_prior_sigma_m, step)
+    sr.spinning_notes.append(odometry_note(problem))
     if lidar.C_source == "hand-eye":
         result.warnings.append(f"{name}: rotation omitted in the project; the boresight is "
                                "against the hand-eye's rotation (calibration.json 'rotation' "

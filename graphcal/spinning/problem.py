@@ -12,6 +12,10 @@ Each point's time is its stamp corrected by the clock offset (measured at t - of
 navigation is interpolated there. The offset is not a graph variable (graphcal.spinning.timing
 estimates it between solves), so a new offset means new run geometry with the same points:
 :func:`with_time_offset`.
+
+With ``[spinning] odometry_factors``, kiss-icp's lidar motion over every node step joins the
+graph as a relative-pose factor (graphcal.spinning.relative): where GNSS is weak the lidar
+itself holds the trajectory's shape.
 """
 
 from __future__ import annotations
@@ -23,7 +27,9 @@ from graphcal.adjustment import Problem, ScannerSetup
 from graphcal.drive import Drive
 from graphcal.model import RunGeometry, node_times_for
 from graphcal.problem import node_priors
+from graphcal.rotations import rpy_to_matrix
 from graphcal.spinning.drive import OFFSET_MARGIN_S
+from graphcal.spinning.relative import RelativeMotions, relative_motions, weighted
 from graphcal.trajectory import LocalTrajectory
 
 Array = NDArray[np.float64]
@@ -78,12 +84,52 @@ def spinning_problem(drive: Drive, time_offset_s: float) -> Problem:
     scanner = ScannerSetup(cfg.scanner[lidar.scanner].name, m.boresight_rpy.copy(),
                            m.lever_arm.copy(), estimate_boresight=True,
                            estimate_lever_arm=solver.estimate_lever_arm)
+    motions = odometry_motions(drive, node_times, time_offset_s, bridged) \
+        if spin.odometry_factors != "off" else None
     return Problem(runs, [scanner], [prior], cfg, estimate_trajectory=True,
-                   run_pairs=pair_mask(runs, spin.min_pair_separation_s))
+                   run_pairs=pair_mask(runs, spin.min_pair_separation_s), motions=motions)
+
+
+def odometry_motions(drive: Drive, node_times: Array, time_offset_s: float,
+                     local: LocalTrajectory, sigma: Array | None = None) -> RelativeMotions:
+    """kiss-icp's motion over the node steps, weighted by its spread against the navigation
+    where the navigation is good (horizontal smrmsg within 1.5x its median), or by ``sigma``;
+    steps beyond ``[spinning] odometry_gate`` sigmas at the mounting the solve starts from (the
+    hand-eye's) are left out, and with ``odometry_factors = "weak"`` the good steps too (on the
+    simulated good-GNSS demo, factors on every step moved the lever arm's x from -9.4 to
+    -14.3 mm)."""
+    odo, m = drive.spinning.odometry, drive.mountings[0]
+    p_nav, R_nav = local.interpolate(node_times, source=str(drive.spinning.path))
+    motions = relative_motions(odo.time, odo.T_odom_lidar, odo.ok, node_times, time_offset_s,
+                               m.C, R_nav, p_nav)
+    if drive.accuracy is not None:
+        pos, _ = drive.accuracy.at(node_times)
+        horizontal = np.hypot(pos[:, 0], pos[:, 1])
+        good_node = horizontal <= 1.5 * np.median(horizontal)
+    else:
+        good_node = np.ones(len(node_times), bool)
+    good = good_node[motions.step] & good_node[motions.step + 1]
+    lidar = drive.spinning  # the mounting the solve starts from (the hand-eye's)
+    R_bl = rpy_to_matrix(*lidar.boresight_rpy_init) @ m.C
+    gate = drive.project.config.spinning.odometry_gate
+    motions = weighted(motions, R_bl, lidar.lever_arm_init, good, gate, sigma)
+    if drive.project.config.spinning.odometry_factors == "weak":
+        weak = ~good_node[motions.step] | ~good_node[motions.step + 1]
+        motions = motions.subset(weak)
+    return motions
 
 
 def with_time_offset(problem: Problem, drive: Drive, time_offset_s: float) -> Problem:
-    """The same problem (pairs, priors, scanners, start) with the points' times re-corrected."""
-    runs = chunk_geometry(drive, time_offset_s, problem.runs[0].node_times)
+    """The same problem (pairs, priors, scanners, start, odometry weights) with the points'
+    times re-corrected."""
+    node_times = problem.runs[0].node_times
+    runs = chunk_geometry(drive, time_offset_s, node_times)
+    motions = problem.motions
+    if motions is not None:
+        local = drive.local
+        bridged = LocalTrajectory(local.time, local.p_local, local.R_local_body,
+                                  source=local.source, gap_factor=np.inf)
+        motions = odometry_motions(drive, node_times, time_offset_s, bridged, motions.sigma)
     return Problem(runs, problem.scanners, problem.node_priors, problem.config,
-                   problem.estimate_trajectory, problem.run_pairs, problem.initial)
+                   problem.estimate_trajectory, problem.run_pairs, problem.initial,
+                   motions=motions)

@@ -40,6 +40,10 @@ from graphcal.rotations import rotate_by, rpy_to_matrix
 
 Array = NDArray[np.float64]
 
+# Whitened residuals of the factors and of this module's georeferencing that differ by more
+# than this are left out of the offset's column (see offset_step).
+MATCH_TOLERANCE = 0.05
+
 
 @dataclass
 class OffsetStep:
@@ -157,11 +161,11 @@ def offset_step(problem: Problem, drive: Drive, sol: Solution, time_offset_s: fl
         cfg.solver.robust_kernel = "cauchy"
         adj = Adjustment(Problem(problem.runs, problem.scanners, problem.node_priors, cfg,
                                                   problem.estimate_trajectory, problem.run_pairs,
-                                 problem.initial))
+                                 problem.initial, motions=problem.motions))
         patches, corr = adj.associate(est)
         sigma = adj.base_sigmas(patches, corr) * np.sqrt(sol.variance_factor)
         inliers = np.ones(len(corr), bool)
-        main = adj.prior_factors(sol.prior_variance)
+        main = adj.prior_factors(sol.prior_variance, at=est)
     else:
         adj = Adjustment(problem)
         patches, corr, sigma = sol.patches, sol.correspondences, sol.observation_sigma
@@ -197,10 +201,12 @@ def offset_step(problem: Problem, drive: Drive, sol: Solution, time_offset_s: fl
                                           gtsam.noiseModel.Isotropic.Sigma(dim, 1e9)))
     A, b_lin = graph.linearize(values).jacobian(order)
     A, b_lin = A[:n_obs], b_lin[:n_obs]
-    # The factors and this module georeference alike: their whitened residuals agree to a
-    # hundredth of a sigma. A correspondence where they do not is left out of the offset's
-    # column (counted); many such mean the factor core has changed under this module.
-    mismatched = np.abs(b_lin - b) > 0.01
+    # The factors and this module georeference alike: their whitened residuals agree to a few
+    # hundredths of a sigma (on the simulated spinning drive with a GNSS outage: at most 0.024,
+    # 0.036 with the odometry factors, whose trajectory corrections are rougher). A
+    # correspondence where they do not is left out of the offset's column (counted); many such
+    # mean the factor core has changed under this module.
+    mismatched = np.abs(b_lin - b) > MATCH_TOLERANCE
     if mismatched.mean() > 0.05:
         raise SolverError(f"clock offset: {mismatched.sum()} of {len(b)} linearised observations "
                           "do not match the recomputed residuals (graphcal.spinning.timing "
