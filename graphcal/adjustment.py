@@ -1028,6 +1028,14 @@ class Adjustment:
         k: what those runs' observations pull the boresight by, at the cost of one elimination
         per set instead of a whole re-solve (graphcal.jackknife).
         """
+        corr = sol.correspondences
+        return self.drop_out_correspondences(
+            sol, [np.isin(corr.run_a, left_out) | np.isin(corr.run_b, left_out)
+                  for left_out in sets])
+
+    def drop_out_correspondences(self, sol: Solution, drops: list[NDArray[np.bool_]]) -> Array:
+        """The boresight (n, S, 3, rad) with each mask's correspondences left out in turn (one
+        Gauss-Newton step of the final linearised problem each, as drop_out_boresights)."""
         t0 = time.perf_counter()
         order, _ = self.ordering()
         est = sol.estimate
@@ -1039,10 +1047,9 @@ class Adjustment:
         rows = self.prior_rows() if self.trajectory_free else []
         prior = (sol.prior_variance if sol.prior_variance is not None
                  else np.ones((len(self.node_times), len(PRIOR_COMPONENTS))))
-        corr = sol.correspondences
         out = []
-        for left_out in sets:
-            keep = sol.inliers & ~np.isin(corr.run_a, left_out) & ~np.isin(corr.run_b, left_out)
+        for drop in drops:
+            keep = sol.inliers & ~drop
             system = self._linear_system(rows, priors, obs_at(keep), values, order, x0, prior,
                                          est)
             step = self._from_vector(x0 + system.step(1.0, prior), est)

@@ -8,7 +8,8 @@ sigma of n drop-one estimates b_k is
 
     sigma_J = sqrt((n - 1) / n * sum_k (b_k - mean b)^2),
 
-and the reported sigma is the larger of the formal and the jackknife one per angle. Measured on
+and the reported sigma is at least the larger of the formal and the jackknife one per angle
+(and of the block one, below). Measured on
 the drive matrix's good_sinusoids drive: yaw error -28.8 mdeg, formal sigma 8.0, jackknife 30.8;
 on good_gm1 (the prior's own error family) the two agree within 30 %.
 
@@ -23,6 +24,17 @@ many groups and a group is left out at a time (the delete-a-group jackknife, the
 with n the number of groups): a 42-run city pays 12 eliminations, not 42.
 - ``full``: each drop-one problem solved again from the full solution's boresight (no held
   first stage), re-associating as it goes: about one joint solve per run.
+
+Beside the runs, the drive is cut into ``[solver] jackknife_blocks`` (8) bands across its
+longest horizontal axis, equal in correspondences, and each band's correspondences are left out
+in turn (linear, whatever ``jackknife`` says): the block jackknife of dependent data. A
+navigation error that pulls the boresight where one stretch of street is seen (the same error
+in every run there) moves every run's estimate alike, so leaving a run out cannot show it;
+leaving the stretch out does. The reported sigma is the largest of the formal, the run and the
+block one per angle. Measured on the 42-drive matrix (bench/matrix.md): the block sigma alone
+is too small in roll and pitch (RMS error / sigma 2.8 / 2.0), but as a third bound it takes the
+drive beyond 3 sigma (smrmsg_optimistic_s304, yaw +47.3 mdeg: 9.3 -> 15.9 mdeg) inside, and the
+RMS of yaw error / sigma over the drives from 1.48 to 1.26, the median yaw sigma 11.6 -> 12.0.
 """
 
 from __future__ import annotations
@@ -49,12 +61,16 @@ class Jackknife:
     sigma_deg : (S, 3) the jackknife sigma per scanner and angle.
     dropped : what each set left out ("run_3", or "run_1+run_13+run_25" for a group).
     groups : the number of sets; grouped : whether a set is a group of runs, not one run.
+    block_sigma_deg : (S, 3) the block jackknife's sigma (bands of the drive left out), or None.
+    blocks : the number of bands.
     """
 
     boresight_rpy_deg: Array
     sigma_deg: Array
     dropped: list[str]
     grouped: bool = False
+    block_sigma_deg: Array | None = None
+    blocks: int = 0
 
     @property
     def groups(self) -> int:
@@ -78,7 +94,33 @@ def linear_jackknife(adjustment: Adjustment, solution: Solution) -> Jackknife | 
         return None
     sets = run_groups(len(runs), adjustment.cfg.solver.jackknife_groups)
     b = np.degrees(adjustment.drop_out_boresights(solution, sets))
-    return _from_estimates(b, _names(runs, sets), len(sets) < len(runs))
+    return with_blocks(_from_estimates(b, _names(runs, sets), len(sets) < len(runs)),
+                       adjustment, solution)
+
+
+def spatial_blocks(solution: Solution, n_blocks: int) -> list[NDArray[np.bool_]]:
+    """Masks of the correspondences in ``n_blocks`` bands across the drive's longest horizontal
+    axis (the principal axis of their first patches' centroids), equal in count."""
+    corr = solution.correspondences
+    first = np.cumsum([0] + [len(p.centroid) for p in solution.patches])
+    xy = np.concatenate([p.centroid[:, :2] for p in solution.patches])[
+        first[corr.run_a] + corr.patch_a]
+    xy = xy - xy.mean(axis=0)
+    axis = np.linalg.svd(xy, full_matrices=False)[2][0]
+    rank = np.argsort(np.argsort(xy @ axis, kind="stable"), kind="stable")
+    band = rank * n_blocks // max(len(rank), 1)
+    return [band == k for k in range(n_blocks)]
+
+
+def with_blocks(jackknife: Jackknife, adjustment: Adjustment, solution: Solution) -> Jackknife:
+    """The jackknife with its block sigma ([solver] jackknife_blocks bands; 0: none)."""
+    n = adjustment.cfg.solver.jackknife_blocks
+    if n < 2 or len(solution.correspondences) < 10 * n:
+        return jackknife
+    b = np.degrees(adjustment.drop_out_correspondences(solution, spatial_blocks(solution, n)))
+    jackknife.block_sigma_deg = _from_estimates(b, []).sigma_deg
+    jackknife.blocks = n
+    return jackknife
 
 
 def _names(runs, sets: list[NDArray[np.int64]]) -> list[str]:
@@ -92,7 +134,8 @@ def _from_estimates(b: Array, dropped: list[str], grouped: bool = False) -> Jack
 
 
 def jackknife_boresight(drive: Drive, problem: Problem, solution: Solution,
-                        progress: Progress = no_progress) -> Jackknife | None:
+                        progress: Progress = no_progress,
+                        adjustment: Adjustment | None = None) -> Jackknife | None:
     """Re-solve the joint once without each run (or group); None with fewer than MIN_RUNS."""
     n = len(problem.runs)
     if n < MIN_RUNS:
@@ -109,4 +152,5 @@ def jackknife_boresight(drive: Drive, problem: Problem, solution: Solution,
         sub.config.solver.coarse_to_fine = False
         sol = Adjustment(sub).solve()
         estimates.append(np.degrees(sol.estimate.boresight_rpy))
-    return _from_estimates(np.array(estimates), names, len(sets) < n)
+    spread = _from_estimates(np.array(estimates), names, len(sets) < n)
+    return spread if adjustment is None else with_blocks(spread, adjustment, solution)

@@ -134,12 +134,13 @@ def _tile_engine(project: Project, problem: Problem) -> Iterator[TileEngine | No
 
 def _jackknife(adjustment: Adjustment, drive: Drive, problem: Problem, solution: Solution,
                mode: str, progress: Progress) -> Jackknife | None:
-    """The leave-one-run-out sigmas ([solver] jackknife) of a joint solve."""
+    """The leave-one-run-out and block sigmas ([solver] jackknife, jackknife_blocks) of a
+    joint solve."""
     kind = problem.config.solver.jackknife
     if mode != "joint" or kind == "off":
         return None
     if kind == "full":
-        return jackknife_boresight(drive, problem, solution, progress)
+        return jackknife_boresight(drive, problem, solution, progress, adjustment)
     return linear_jackknife(adjustment, solution)
 
 

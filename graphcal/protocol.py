@@ -159,9 +159,15 @@ def sigma_origin(s: Mapping[str, Any]) -> str | None:
     groups = s.get("jackknife_groups")
     left_out = (f"leave-one-group-out ({groups} groups of runs)" if groups
                 else "leave-one-run-out")
-    return ("1-sigma: the larger of the formal (" + format_vector(
-        s.get("boresight_sigma_formal_deg"), "{:.4f}") + f") and the {left_out} ("
-        + format_vector(s.get("boresight_sigma_jackknife_deg"), "{:.4f}") + ") per angle, deg")
+    formal = format_vector(s.get("boresight_sigma_formal_deg"), "{:.4f}")
+    runs = format_vector(s.get("boresight_sigma_jackknife_deg"), "{:.4f}")
+    if s.get("boresight_sigma_block_jackknife_deg"):
+        blocks = format_vector(s.get("boresight_sigma_block_jackknife_deg"), "{:.4f}")
+        return (f"1-sigma: the largest of the formal ({formal}), the {left_out} ({runs}) and "
+                f"the {s.get('jackknife_blocks')} bands of the drive left out in turn ({blocks}) "
+                "per angle, deg")
+    return (f"1-sigma: the larger of the formal ({formal}) and the {left_out} ({runs}) per "
+            "angle, deg")
 
 
 def format_vector(values: Any, fmt: str) -> str:

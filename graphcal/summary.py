@@ -27,7 +27,8 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
               jackknife: Jackknife | None = None) -> CalibrationResult:
     """The CalibrationResult of a solution: values, sigmas, verdicts, noise model and history.
 
-    With a ``jackknife`` each angle's sigma is the larger of the formal and the jackknife one.
+    With a ``jackknife`` each angle's sigma is the largest of the formal, the run and the block
+    jackknife one.
     """
     cfg = problem.config
     mode = cfg.solver.mode
@@ -36,7 +37,11 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
     for s, sc in enumerate(problem.scanners):
         formal = np.degrees(np.sqrt(np.clip(np.diag(sol.boresight_cov[s]), 0, None)))
         spread = jackknife.sigma_deg[s] if jackknife is not None else None
+        block = (jackknife.block_sigma_deg[s] if jackknife is not None
+                 and jackknife.block_sigma_deg is not None else None)
         sigma = formal if spread is None else np.maximum(formal, spread)
+        if block is not None:
+            sigma = np.maximum(sigma, block)
         cond = np.degrees(sol.boresight_cond_sigma[s])
         obs = boresight_verdicts(sigma, cond, cfg.solver.boresight_prior_sigma_deg, mode,
                                  [r for r in problem.runs if r.scanner == s],
@@ -53,7 +58,9 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
             formal_sigma_deg=formal if spread is not None else None,
             jackknife_sigma_deg=spread,
             jackknife_groups=jackknife.groups if jackknife is not None and spread is not None
-            and jackknife.grouped else None)
+            and jackknife.grouped else None,
+            block_jackknife_sigma_deg=block,
+            jackknife_blocks=jackknife.blocks if block is not None else None)
         for o in obs:
             if o.verdict != "determined":
                 warnings.append(f"{sc.name} {o.angle}: {o.verdict} ({o.note})")

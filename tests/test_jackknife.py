@@ -1,5 +1,6 @@
-"""Leave-one-run-out sigmas ([solver] jackknife): the reported sigma is the larger of the
-formal and the jackknife one, both are in calibration.json and the protocol says so. The default
+"""Leave-one-run-out and block sigmas ([solver] jackknife, jackknife_blocks): the reported
+sigma is the largest of the formal, the run and the block jackknife one, all are in
+calibration.json and the protocol says so. The default
 (linear: one Gauss-Newton step of the final problem without each run's pairs) against the full
 drop-one re-solves."""
 
@@ -60,10 +61,42 @@ def test_the_sigma_is_the_larger_of_formal_and_jackknife(calibrated):
     s = calib.result.scanners["VZ-400"]
     assert s.jackknife_sigma_deg is not None and np.all(np.isfinite(s.jackknife_sigma_deg))
     assert np.all(s.jackknife_sigma_deg > 0)
-    np.testing.assert_allclose(s.boresight_sigma_deg,
-                               np.maximum(s.formal_sigma_deg, s.jackknife_sigma_deg))
+    assert s.block_jackknife_sigma_deg is not None and s.jackknife_blocks == 8
+    assert np.all(s.block_jackknife_sigma_deg > 0)
+    np.testing.assert_allclose(s.boresight_sigma_deg, np.maximum.reduce(
+        [s.formal_sigma_deg, s.jackknife_sigma_deg, s.block_jackknife_sigma_deg]))
     formal = np.degrees(np.sqrt(np.diag(calib.solution.boresight_cov[0])))
     np.testing.assert_allclose(s.formal_sigma_deg, formal)
+
+
+def test_the_block_jackknife_leaves_out_bands_of_the_street(calibrated):
+    """Eight bands across the street's axis, equal in correspondences, each one stretch of the
+    street (not interleaved), every correspondence in exactly one; the block sigma is the spread
+    of the eight drop-out boresights made here pair mask by pair mask."""
+    from graphcal.adjustment import Adjustment
+    from graphcal.jackknife import spatial_blocks
+
+    calib, _ = calibrated
+    sol = calib.solution
+    masks = spatial_blocks(sol, 8)
+    stacked = np.array(masks)
+    assert np.all(stacked.sum(axis=0) == 1)
+    counts = stacked.sum(axis=1)
+    assert counts.max() - counts.min() <= 1
+    corr = sol.correspondences
+    first = np.cumsum([0] + [len(p.centroid) for p in sol.patches])
+    xy = np.concatenate([p.centroid[:, :2] for p in sol.patches])[first[corr.run_a]
+                                                                 + corr.patch_a]
+    axis = np.linalg.svd(xy - xy.mean(axis=0), full_matrices=False)[2][0]
+    along = xy @ axis
+    spans = sorted((along[m].min(), along[m].max()) for m in masks)
+    assert all(a[1] <= b[0] + 1e-9 for a, b in zip(spans, spans[1:]))  # bands do not overlap
+    adj = Adjustment(calib.problem)
+    adj.trajectory_free = True
+    adj.tau = sol.correlation_time_s.copy()
+    b = np.degrees(adj.drop_out_correspondences(sol, masks))[:, 0]
+    np.testing.assert_allclose(calib.result.scanners["VZ-400"].block_jackknife_sigma_deg,
+                               _spread(b), rtol=1e-6)
 
 
 def test_the_full_jackknife_is_the_spread_of_drop_one_solves(calibrated_full,

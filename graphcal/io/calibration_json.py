@@ -96,6 +96,10 @@ def result_json(result: CalibrationResult) -> dict[str, Any]:
             entry["boresight_sigma_jackknife_deg"] = _floats(s.jackknife_sigma_deg)
             if s.jackknife_groups is not None:
                 entry["jackknife_groups"] = s.jackknife_groups
+            if s.block_jackknife_sigma_deg is not None:
+                entry["boresight_sigma_block_jackknife_deg"] = _floats(
+                    s.block_jackknife_sigma_deg)
+                entry["jackknife_blocks"] = s.jackknife_blocks
         if s.nominal_boresight_rpy_deg is not None:
             entry["nominal_boresight_rpy_deg"] = _floats(s.nominal_boresight_rpy_deg)
         if s.rotation is not None:
