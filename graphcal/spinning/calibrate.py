@@ -183,7 +183,7 @@ def hand_eye_peer(he: HandEyeResult, n_scans: int, scans_per_second: float, n_ok
     }
 
 
-def odometry_note(problem: Problem) -> str:
+def odometry_note(problem: Problem, has_accuracy: bool = True) -> str:
     """What the odometry factors were: how many node steps, where, and their sigmas."""
     mode = problem.config.spinning.odometry_factors
     m = problem.motions
@@ -192,6 +192,9 @@ def odometry_note(problem: Problem) -> str:
     where = ("on the node steps where the smrmsg is raised (weak GNSS)" if mode == "weak"
              else "on every node step")
     if not len(m):
+        if mode == "weak" and not has_accuracy:
+            return ("odometry factors: none (the trajectory gives no accuracy to find weak GNSS "
+                    "by; [spinning] odometry_factors = \"all\" puts them on every node step)")
         return (f"odometry factors: none ({where}: no such step, or kiss-icp registered none "
                 "of them)")
     rot = ", ".join(f"{1000 * np.degrees(v):.0f}" for v in m.sigma[:3])
@@ -228,7 +231,7 @@ def _spinning_result(result: CalibrationResult, drive: Drive, problem: Problem, 
     sr.spinning_notes = list(lidar.notes) + observability_notes(
         lidar.hand_eye, sr.boresight_sigma_deg, sr.lever_arm_sigma_m,
         problem.config.solver.lever_arm_prior_sigma_m, step)
-    sr.spinning_notes.append(odometry_note(problem))
+    sr.spinning_notes.append(odometry_note(problem, drive.accuracy is not None))
     if lidar.C_source == "hand-eye":
         result.warnings.append(f"{name}: rotation omitted in the project; the boresight is "
                                "against the hand-eye's rotation (calibration.json 'rotation' "
