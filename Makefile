@@ -30,6 +30,7 @@ bench: $(STAMP)
 	$(BIN)/python scripts/bench.py
 	$(BIN)/python scripts/bench_matrix.py
 	$(BIN)/python scripts/bench_scale.py
+	$(BIN)/python scripts/bench_spinning.py
 
 bench-matrix: $(STAMP)
 	$(BIN)/python scripts/bench_matrix.py

@@ -710,7 +710,8 @@ def markdown(doc: dict) -> str:
         L.append(f"| {t['name']} | {meas} {t['unit']} | {t['threshold']:g} | "
                  f"{'PASS' if t['pass'] else 'MISS'} | {t['detail']} |")
     L += ["", "City-scale runs, measured by hand (`/usr/bin/time -v graphcal calibrate`): "
-          "bench/city.md."]
+          "bench/city.md. Spinning lidars (the demo and a GNSS outage on three seeds): "
+          "bench/spinning.md (scripts/bench_spinning.py)."]
     return "\n".join(L) + "\n"
 
 
