@@ -7,6 +7,8 @@ yaw vector per scanner (and a lever arm when asked). Factors:
   in the navigation's own accuracy, its whitened channels (roll, pitch, heading, east, north, up)
   scaled by variance components estimated from the data (PriorRows);
 - a weak prior on each boresight around the nominal (and on each estimated lever arm);
+- for a spinning lidar, kiss-icp's motion over node steps as linear two-node factors made at
+  the current mounting (graphcal.spinning.relative; fixed weights, like the mounting priors);
 - the patch correspondences (graphcal.factors) as block factors: those whose nodes fall in the
   same windows stacked into one gtsam.CustomFactor with vectorised analytic Jacobians, the
   Huber or Cauchy kernel as IRLS weights of the residuals where each solve starts ([solver]
@@ -54,6 +56,7 @@ from graphcal.matching import Correspondences, match_patches
 from graphcal.model import Estimate, RunGeometry, georeference_run
 from graphcal.patches import Patches, extract_patches
 from graphcal.result import PRIOR_COMPONENTS
+from graphcal.rotations import rpy_to_matrix
 from graphcal.tiles import TileEngine
 
 if TYPE_CHECKING:
@@ -385,8 +388,7 @@ class Adjustment:
         m = self.p.motions
         if m is None or not len(m) or not self.trajectory_free:
             return []
-        from graphcal.rotations import rpy_to_matrix
-        from graphcal.spinning.relative import motion_residual_rows
+        from graphcal.spinning.relative import motion_residual_rows  # numpy only, not kiss-icp
 
         s = self.p.runs[0].scanner
         R_bl = rpy_to_matrix(*est.boresight_rpy[s]) @ m.C
@@ -1063,15 +1065,15 @@ class Adjustment:
         components leave alone (the mounting priors, the odometry), full-size."""
         N, eta = np.zeros((n_cols, n_cols)), np.zeros(n_cols)
         _, blocks = self.ordering()
-        present = {int(k) for i in range(fixed.size()) for k in fixed.at(i).keys()}
-        mounted = [b for b in blocks if _block_key(b[0], b[1]) in present]
-        if not mounted:
+        keys = {int(k) for i in range(fixed.size()) for k in fixed.at(i).keys()}
+        touched = [b for b in blocks if _block_key(b[0], b[1]) in keys]
+        if not touched:
             return N, eta
         sub = gtsam.Ordering()
-        for kind, index, _, _ in mounted:
+        for kind, index, _, _ in touched:
             sub.push_back(_block_key(kind, index))
         N_sub, eta_sub = fixed.linearize(values).hessian(sub)
-        cols = np.concatenate([np.arange(c, c + d) for _, _, c, d in mounted])
+        cols = np.concatenate([np.arange(c, c + d) for _, _, c, d in touched])
         N[np.ix_(cols, cols)] = N_sub
         eta[cols] = eta_sub
         return N, eta

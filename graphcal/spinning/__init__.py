@@ -8,6 +8,8 @@
 - :mod:`graphcal.spinning.drive`: the scans read and initialised (odometry, hand-eye), grouped
   into chunks of consecutive revolutions that the adjustment treats as runs.
 - :mod:`graphcal.spinning.problem`: every chunk on one trajectory, pairs far apart in time.
+- :mod:`graphcal.spinning.relative`: kiss-icp's motion over each node step as a relative-pose
+  factor where GNSS is weak, weighted by its spread against the navigation.
 - :mod:`graphcal.spinning.timing`: the clock offset beside the factor graph (profile
   Gauss-Newton steps, its sigma and correlations from the bordered information).
 - :mod:`graphcal.spinning.calibrate`: the whole calibration and its result (R_bs, lever-arm
