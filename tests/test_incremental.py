@@ -22,11 +22,9 @@ SMALL_SIM = small_street(9, (0.05, -0.03, 0.1), 'error_model = "sinusoids"')
 RUNS = [f"run_{i}.las" for i in range(1, 7)]
 
 
-def assert_agree(calib, reference, k: float = 2.0) -> None:
+def assert_agree(calib, reference, k: float = 1.5) -> None:
     """Every node correction of every run within k of the reference's sigmas of it (the
-    navigation's prior and the pairs make them about a centimetre on this street). k is a bound
-    on the largest of every node's six components: at 1 s nodes they stayed within 1.5, at 0.5 s
-    nodes (twice the components) the largest is 1.53 (run_5)."""
+    navigation's prior and the pairs make them about a centimetre on this street)."""
     by_name = {r.name: r.group for r in reference.problem.runs}
     for r in calib.problem.runs:
         g = by_name[r.name]

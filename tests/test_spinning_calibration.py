@@ -206,8 +206,6 @@ lever_arm_m = [0.0, 0.0, 0.0]
 [solver]
 estimate_lever_arm = true
 estimate_time_offset = true
-
-[spinning]
 node_interval_s = 2.0
 
 [matching]

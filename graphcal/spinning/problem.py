@@ -67,12 +67,11 @@ def spinning_problem(drive: Drive, time_offset_s: float) -> Problem:
                                                spin.boresight_prior_sigma_deg)
     cfg.solver.mode = "joint"
     cfg.solver.select_correlation_time = spin.select_correlation_time
-    cfg.solver.node_interval_s = spin.node_interval_s
     margin = OFFSET_MARGIN_S  # the node span covers every offset the chunks allow
     t_min = min(float(r.t.min()) for r in drive.runs) - lidar.time_offset_init_s - margin
     t_max = max(float(r.t.max()) for r in drive.runs) - lidar.time_offset_init_s + margin
     t_min, t_max = max(t_min, drive.local.time[0]), min(t_max, drive.local.time[-1])
-    node_times = node_times_for(t_min, t_max, spin.node_interval_s)
+    node_times = node_times_for(t_min, t_max, solver.node_interval_s)
     # A node may fall inside a trajectory gap (chunks skip it, the nodes do not): its prior's
     # attitude (which only turns the covariance into the local frame) is interpolated across it.
     local = drive.local
