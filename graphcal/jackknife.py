@@ -33,8 +33,9 @@ in every run there) moves every run's estimate alike, so leaving a run out canno
 leaving the stretch out does. The reported sigma is the largest of the formal, the run and the
 block one per angle. Measured on the 42-drive matrix (bench/matrix.md): the block sigma alone
 is too small in roll and pitch (RMS error / sigma 2.8 / 2.0), but as a third bound it takes the
-drive beyond 3 sigma (smrmsg_optimistic_s304, yaw +47.3 mdeg: 9.3 -> 15.9 mdeg) inside, and the
-RMS of yaw error / sigma over the drives from 1.48 to 1.26, the median yaw sigma 11.6 -> 12.0.
+drive beyond 3 sigma (smrmsg_optimistic_s304, yaw +47.3 mdeg: 9.3 -> 15.9 mdeg, 3.0 sigma) just
+inside, and the RMS of yaw error / sigma over the drives from 1.48 to 1.26, the median yaw sigma
+11.6 -> 12.0. With 4, 6, 12 or 16 bands that ratio is 1.31-1.40 and s304 stays outside.
 """
 
 from __future__ import annotations

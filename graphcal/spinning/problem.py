@@ -13,9 +13,10 @@ navigation is interpolated there. The offset is not a graph variable (graphcal.s
 estimates it between solves), so a new offset means new run geometry with the same points:
 :func:`with_time_offset`.
 
-With ``[spinning] odometry_factors``, kiss-icp's lidar motion over every node step joins the
-graph as a relative-pose factor (graphcal.spinning.relative): where GNSS is weak the lidar
-itself holds the trajectory's shape.
+With ``[spinning] odometry_factors`` ("weak", the default: the node steps where the smrmsg is
+raised; "all"; "off"), kiss-icp's lidar motion over a node step joins the graph as a
+relative-pose factor (graphcal.spinning.relative): where GNSS is weak the lidar itself holds
+the trajectory's shape.
 """
 
 from __future__ import annotations
