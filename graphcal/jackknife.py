@@ -95,8 +95,7 @@ def linear_jackknife(adjustment: Adjustment, solution: Solution) -> Jackknife | 
         return None
     sets = run_groups(len(runs), adjustment.cfg.solver.jackknife_groups)
     b = np.degrees(adjustment.drop_out_boresights(solution, sets))
-    return with_blocks(_from_estimates(b, _names(runs, sets), len(sets) < len(runs)),
-                       adjustment, solution)
+    return _from_estimates(b, _names(runs, sets), len(sets) < len(runs))
 
 
 def spatial_blocks(solution: Solution, n_blocks: int) -> list[NDArray[np.bool_]]:
@@ -135,8 +134,7 @@ def _from_estimates(b: Array, dropped: list[str], grouped: bool = False) -> Jack
 
 
 def jackknife_boresight(drive: Drive, problem: Problem, solution: Solution,
-                        progress: Progress = no_progress,
-                        adjustment: Adjustment | None = None) -> Jackknife | None:
+                        progress: Progress = no_progress) -> Jackknife | None:
     """Re-solve the joint once without each run (or group); None with fewer than MIN_RUNS."""
     n = len(problem.runs)
     if n < MIN_RUNS:
@@ -153,5 +151,4 @@ def jackknife_boresight(drive: Drive, problem: Problem, solution: Solution,
         sub.config.solver.coarse_to_fine = False
         sol = Adjustment(sub).solve()
         estimates.append(np.degrees(sol.estimate.boresight_rpy))
-    spread = _from_estimates(np.array(estimates), names, len(sets) < n)
-    return spread if adjustment is None else with_blocks(spread, adjustment, solution)
+    return _from_estimates(np.array(estimates), names, len(sets) < n)

@@ -31,7 +31,7 @@ from graphcal.adjustment import Adjustment, Problem, Solution
 from graphcal.config import Project
 from graphcal.drive import Drive, Progress, load_drive, no_progress
 from graphcal.incremental import Added, build_added_problem
-from graphcal.jackknife import Jackknife, jackknife_boresight, linear_jackknife
+from graphcal.jackknife import Jackknife, jackknife_boresight, linear_jackknife, with_blocks
 from graphcal.problem import build_problem
 from graphcal.recording import Recorder, record_after, record_before
 from graphcal.result import CalibrationResult
@@ -139,9 +139,9 @@ def _jackknife(adjustment: Adjustment, drive: Drive, problem: Problem, solution:
     kind = problem.config.solver.jackknife
     if mode != "joint" or kind == "off":
         return None
-    if kind == "full":
-        return jackknife_boresight(drive, problem, solution, progress, adjustment)
-    return linear_jackknife(adjustment, solution)
+    spread = (jackknife_boresight(drive, problem, solution, progress) if kind == "full"
+              else linear_jackknife(adjustment, solution))
+    return None if spread is None else with_blocks(spread, adjustment, solution)
 
 
 def _calibrate_against_reference(project: Project, drive: Drive, mode: str, recorder: Recorder,

@@ -1,7 +1,8 @@
 """kiss-icp's lidar motions between trajectory nodes, as relative-pose factors of the graph.
 
-    motions = relative_motions(odometry, node_times, time_offset_s)     # one per node step
-    rows = motion_rows(motions, R_nav, p_nav, R_body_lidar, lever_arm)   # linear 6-row blocks
+    motions = relative_motions(time, T_odom_lidar, ok, node_times, offset, C, R_nav, p_nav)
+    motions = weighted(motions, R_body_lidar, lever_arm, good, gate)   # the data's sigmas, gated
+    r0, J = motion_residual_rows(motions, R_body_lidar, lever_arm)     # 6 linear rows a step
 
 Where GNSS is weak, the navigation prior lets the trajectory wander by decimetres; the lidar's own
 odometry knows how the vehicle moved from one node to the next. The lidar pose is interpolated
