@@ -1033,11 +1033,13 @@ class Adjustment:
         corr = sol.correspondences
         return self.drop_out_correspondences(
             sol, [np.isin(corr.run_a, left_out) | np.isin(corr.run_b, left_out)
-                  for left_out in sets])
+                  for left_out in sets])[0]
 
-    def drop_out_correspondences(self, sol: Solution, drops: list[NDArray[np.bool_]]) -> Array:
-        """The boresight (n, S, 3, rad) with each mask's correspondences left out in turn (one
-        Gauss-Newton step of the final linearised problem each, as drop_out_boresights)."""
+    def drop_out_correspondences(self, sol: Solution, drops: list[NDArray[np.bool_]]
+                                 ) -> tuple[Array, Array]:
+        """The boresight (n, S, 3, rad) and lever arm (n, S, 3, m) with each mask's
+        correspondences left out in turn (one Gauss-Newton step of the final linearised problem
+        each, as drop_out_boresights)."""
         t0 = time.perf_counter()
         order, _ = self.ordering()
         est = sol.estimate
@@ -1049,15 +1051,16 @@ class Adjustment:
         rows = self.prior_rows() if self.trajectory_free else []
         prior = (sol.prior_variance if sol.prior_variance is not None
                  else np.ones((len(self.node_times), len(PRIOR_COMPONENTS))))
-        out = []
+        rpy, lever = [], []
         for drop in drops:
             keep = sol.inliers & ~drop
             system = self._linear_system(rows, priors, obs_at(keep), values, order, x0, prior,
                                          est)
             step = self._from_vector(x0 + system.step(1.0, prior), est)
-            out.append(step.boresight_rpy.copy())
+            rpy.append(step.boresight_rpy.copy())
+            lever.append(step.lever_arm.copy())
         sol.timings["jackknife"] = sol.timings.get("jackknife", 0.0) + time.perf_counter() - t0
-        return np.array(out)
+        return np.array(rpy), np.array(lever)
 
     def _fixed_prior_system(self, fixed: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                             n_cols: int) -> tuple[Array, Array]:

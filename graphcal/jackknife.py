@@ -63,14 +63,18 @@ class Jackknife:
     dropped : what each set left out ("run_3", or "run_1+run_13+run_25" for a group).
     groups : the number of sets; grouped : whether a set is a group of runs, not one run.
     block_sigma_deg : (S, 3) the block jackknife's sigma (bands of the drive left out), or None.
+    block_lever_sigma_m : (S, 3) the block jackknife's lever-arm sigma, or None.
     blocks : the number of bands.
+    A block jackknife alone (a spinning lidar's chunks are not runs) has no drop-run estimates:
+    ``sigma_deg`` None.
     """
 
     boresight_rpy_deg: Array
-    sigma_deg: Array
+    sigma_deg: Array | None
     dropped: list[str]
     grouped: bool = False
     block_sigma_deg: Array | None = None
+    block_lever_sigma_m: Array | None = None
     blocks: int = 0
 
     @property
@@ -112,13 +116,18 @@ def spatial_blocks(solution: Solution, n_blocks: int) -> list[NDArray[np.bool_]]
     return [band == k for k in range(n_blocks)]
 
 
-def with_blocks(jackknife: Jackknife, adjustment: Adjustment, solution: Solution) -> Jackknife:
-    """The jackknife with its block sigma ([solver] jackknife_blocks bands; 0: none)."""
+def with_blocks(jackknife: Jackknife | None, adjustment: Adjustment, solution: Solution
+                ) -> Jackknife | None:
+    """The jackknife with its block sigmas ([solver] jackknife_blocks bands; 0: none), of the
+    boresight and the lever arm; ``jackknife`` None: the block jackknife alone."""
     n = adjustment.cfg.solver.jackknife_blocks
     if n < 2 or len(solution.correspondences) < 10 * n:
         return jackknife
-    b = np.degrees(adjustment.drop_out_correspondences(solution, spatial_blocks(solution, n)))
-    jackknife.block_sigma_deg = _from_estimates(b, []).sigma_deg
+    rpy, lever = adjustment.drop_out_correspondences(solution, spatial_blocks(solution, n))
+    if jackknife is None:
+        jackknife = Jackknife(np.empty((0, *rpy.shape[1:])), None, [])
+    jackknife.block_sigma_deg = _from_estimates(np.degrees(rpy), []).sigma_deg
+    jackknife.block_lever_sigma_m = _from_estimates(lever, []).sigma_deg
     jackknife.blocks = n
     return jackknife
 

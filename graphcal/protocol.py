@@ -153,21 +153,30 @@ def scanner_rows(s: Mapping[str, Any]) -> list[tuple[str, str, str, str, str, st
 
 
 def sigma_origin(s: Mapping[str, Any]) -> str | None:
-    """Where the 1-sigma column comes from, when a jackknife ran ([solver] jackknife)."""
-    if not s.get("boresight_sigma_jackknife_deg"):
+    """Where the 1-sigma column comes from, when a jackknife ran ([solver] jackknife,
+    jackknife_blocks)."""
+    runs, blocks = s.get("boresight_sigma_jackknife_deg"), s.get(
+        "boresight_sigma_block_jackknife_deg")
+    if not runs and not blocks:
         return None
-    groups = s.get("jackknife_groups")
-    left_out = (f"leave-one-group-out ({groups} groups of runs)" if groups
-                else "leave-one-run-out")
-    formal = format_vector(s.get("boresight_sigma_formal_deg"), "{:.4f}")
-    runs = format_vector(s.get("boresight_sigma_jackknife_deg"), "{:.4f}")
-    if s.get("boresight_sigma_block_jackknife_deg"):
-        blocks = format_vector(s.get("boresight_sigma_block_jackknife_deg"), "{:.4f}")
-        return (f"1-sigma: the largest of the formal ({formal}), the {left_out} ({runs}) and "
-                f"the {s.get('jackknife_blocks')} bands of the drive left out in turn ({blocks}) "
-                "per angle, deg")
-    return (f"1-sigma: the larger of the formal ({formal}) and the {left_out} ({runs}) per "
-            "angle, deg")
+    parts = [f"the formal ({format_vector(s.get('boresight_sigma_formal_deg'), '{:.4f}')})"]
+    if runs:
+        groups = s.get("jackknife_groups")
+        left_out = (f"leave-one-group-out ({groups} groups of runs)" if groups
+                    else "leave-one-run-out")
+        parts.append(f"the {left_out} ({format_vector(runs, '{:.4f}')})")
+    if blocks:
+        parts.append(f"the {s.get('jackknife_blocks')} bands of the drive left out in turn "
+                     f"({format_vector(blocks, '{:.4f}')})")
+    which = "larger" if len(parts) == 2 else "largest"
+    listed = " and ".join(parts) if len(parts) == 2 else ", ".join(parts[:-1]) + " and " + \
+        parts[-1]
+    line = f"1-sigma: the {which} of {listed} per angle, deg"
+    if s.get("lever_arm_sigma_block_jackknife_m"):
+        line += (f"; lever arm: the larger of the formal ("
+                 f"{format_vector(s.get('lever_arm_sigma_formal_m'), '{:.4f}')}) and the bands' ("
+                 f"{format_vector(s.get('lever_arm_sigma_block_jackknife_m'), '{:.4f}')}), m")
+    return line
 
 
 def format_vector(values: Any, fmt: str) -> str:

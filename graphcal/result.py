@@ -47,6 +47,8 @@ class ScannerResult:
     jackknife_groups: int | None = None  # groups of runs left out, when fewer than the runs
     block_jackknife_sigma_deg: Array | None = None  # bands of the drive left out (jackknife_blocks)
     jackknife_blocks: int | None = None
+    lever_arm_formal_sigma_m: Array | None = None  # the covariance's, when the blocks widened it
+    lever_arm_block_jackknife_sigma_m: Array | None = None
     # Spinning lidars (CONVENTIONS.md "Spinning lidars"); None for line scanners.
     rotation: Array | None = None  # (3, 3) full R_bs = R_bore C
     nominal_rotation: Array | None = None  # (3, 3) the C the boresight is against

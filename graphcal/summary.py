@@ -28,7 +28,7 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
     """The CalibrationResult of a solution: values, sigmas, verdicts, noise model and history.
 
     With a ``jackknife`` each angle's sigma is the largest of the formal, the run and the block
-    jackknife one.
+    jackknife one; an estimated lever arm's, the larger of the formal and the block one.
     """
     cfg = problem.config
     mode = cfg.solver.mode
@@ -36,7 +36,8 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
     warnings: list[str] = []
     for s, sc in enumerate(problem.scanners):
         formal = np.degrees(np.sqrt(np.clip(np.diag(sol.boresight_cov[s]), 0, None)))
-        spread = jackknife.sigma_deg[s] if jackknife is not None else None
+        spread = (jackknife.sigma_deg[s] if jackknife is not None
+                  and jackknife.sigma_deg is not None else None)
         block = (jackknife.block_sigma_deg[s] if jackknife is not None
                  and jackknife.block_sigma_deg is not None else None)
         sigma = formal if spread is None else np.maximum(formal, spread)
@@ -47,20 +48,27 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
                                  [r for r in problem.runs if r.scanner == s],
                                  spinning=drive.spinning is not None) \
             if sc.estimate_boresight else []
-        lever_sigma = (np.sqrt(np.clip(np.diag(sol.lever_cov[s]), 0, None))
-                       if sol.lever_cov[s] is not None else None)
+        lever_formal = (np.sqrt(np.clip(np.diag(sol.lever_cov[s]), 0, None))
+                        if sol.lever_cov[s] is not None else None)
+        lever_block = (jackknife.block_lever_sigma_m[s] if lever_formal is not None
+                       and block is not None and jackknife.block_lever_sigma_m is not None
+                       else None)
+        lever_sigma = lever_formal if lever_block is None else np.maximum(lever_formal,
+                                                                           lever_block)
         scanners[sc.name] = ScannerResult(
             name=sc.name, boresight_rpy_deg=np.degrees(sol.estimate.boresight_rpy[s]),
             boresight_sigma_deg=sigma if sc.estimate_boresight else np.full(3, np.nan),
             lever_arm_m=sol.estimate.lever_arm[s].copy(), lever_arm_sigma_m=lever_sigma,
             nominal_boresight_rpy_deg=np.degrees(sc.boresight_rpy),
             estimated=sc.estimate_boresight, observability=obs,
-            formal_sigma_deg=formal if spread is not None else None,
+            formal_sigma_deg=formal if spread is not None or block is not None else None,
             jackknife_sigma_deg=spread,
             jackknife_groups=jackknife.groups if jackknife is not None and spread is not None
             and jackknife.grouped else None,
             block_jackknife_sigma_deg=block,
-            jackknife_blocks=jackknife.blocks if block is not None else None)
+            jackknife_blocks=jackknife.blocks if block is not None else None,
+            lever_arm_formal_sigma_m=lever_formal if lever_block is not None else None,
+            lever_arm_block_jackknife_sigma_m=lever_block)
         for o in obs:
             if o.verdict != "determined":
                 warnings.append(f"{sc.name} {o.angle}: {o.verdict} ({o.note})")

@@ -94,7 +94,7 @@ def test_the_block_jackknife_leaves_out_bands_of_the_street(calibrated):
     adj = Adjustment(calib.problem)
     adj.trajectory_free = True
     adj.tau = sol.correlation_time_s.copy()
-    b = np.degrees(adj.drop_out_correspondences(sol, masks))[:, 0]
+    b = np.degrees(adj.drop_out_correspondences(sol, masks)[0])[:, 0]
     np.testing.assert_allclose(calib.result.scanners["VZ-400"].block_jackknife_sigma_deg,
                                _spread(b), rtol=1e-6)
 

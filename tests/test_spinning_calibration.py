@@ -18,9 +18,11 @@ import laspy
 import numpy as np
 import pytest
 
+from graphcal.adjustment import Adjustment
 from graphcal.api import calibrate, load_project, write_outputs
 from graphcal.io.calibration_json import load_result_json
 from graphcal.io.scans import unix_to_gps_offset_s
+from graphcal.jackknife import spatial_blocks
 from graphcal.recording import Recorder
 from graphcal.rotations import matrix_to_rpy, rpy_to_matrix
 from graphcal.simulate import parse_simulation_config, simulate
@@ -129,6 +131,44 @@ def test_writes_the_spinning_outputs(simulated, tmp_path: Path) -> None:
     cloud = laspy.read(laz)
     assert len(cloud.points) == sum(len(r) for r in calib.problem.runs)
     assert len(np.unique(cloud.point_source_id)) == len(calib.problem.runs)
+
+
+def test_the_sigmas_are_bounded_by_bands_of_the_drive_left_out(simulated, tmp_path: Path
+                                                                ) -> None:
+    """The rotation and lever-arm sigmas are the larger of the joint (graph and clock) formal one
+    and the block jackknife's: the drive cut into 8 bands along its longest axis, each band's
+    correspondences left out in turn. The block sigma is recomputed here from the drop-outs;
+    calibration.json and the protocol say where each sigma comes from."""
+    _, _, calib, _, _ = simulated
+    s = calib.result.scanners["VLP-16"]
+    assert s.jackknife_blocks == 8 and s.jackknife_sigma_deg is None  # chunks are not runs
+    np.testing.assert_allclose(s.boresight_sigma_deg,
+                               np.maximum(s.formal_sigma_deg, s.block_jackknife_sigma_deg))
+    np.testing.assert_allclose(s.lever_arm_sigma_m, np.maximum(
+        s.lever_arm_formal_sigma_m, s.lever_arm_block_jackknife_sigma_m))
+    sol = calib.solution
+    adj = Adjustment(calib.problem)
+    adj.trajectory_free = True
+    adj.tau = sol.correlation_time_s.copy()
+    rpy, lever = adj.drop_out_correspondences(sol, spatial_blocks(sol, 8))
+
+    def spread(b):
+        return np.sqrt((len(b) - 1) / len(b) * ((b - b.mean(axis=0)) ** 2).sum(axis=0))
+
+    np.testing.assert_allclose(s.block_jackknife_sigma_deg, spread(np.degrees(rpy[:, 0])),
+                               rtol=1e-6)
+    np.testing.assert_allclose(s.lever_arm_block_jackknife_sigma_m, spread(lever[:, 0]),
+                               rtol=1e-6)
+    write_outputs(calib, tmp_path)
+    entry = load_result_json(tmp_path)["scanners"]["VLP-16"]
+    for key in ("boresight_sigma_formal_deg", "boresight_sigma_block_jackknife_deg",
+                "lever_arm_sigma_formal_m", "lever_arm_sigma_block_jackknife_m"):
+        assert len(entry[key]) == 3, key
+    assert "boresight_sigma_jackknife_deg" not in entry
+    protocol = (tmp_path / "protocol.txt").read_text()
+    assert "1-sigma: the larger of the formal (" in protocol
+    assert "the 8 bands of the drive left out in turn" in protocol
+    assert "lever arm: the larger of the formal (" in protocol
 
 
 def test_records_the_odometry_against_the_ins(simulated) -> None:

@@ -91,15 +91,19 @@ def result_json(result: CalibrationResult) -> dict[str, Any]:
         }
         if s.lever_arm_sigma_m is not None:
             entry["lever_arm_sigma_m"] = _floats(s.lever_arm_sigma_m)
-        if s.jackknife_sigma_deg is not None:
+        if s.formal_sigma_deg is not None:
             entry["boresight_sigma_formal_deg"] = _floats(s.formal_sigma_deg)
+        if s.jackknife_sigma_deg is not None:
             entry["boresight_sigma_jackknife_deg"] = _floats(s.jackknife_sigma_deg)
             if s.jackknife_groups is not None:
                 entry["jackknife_groups"] = s.jackknife_groups
-            if s.block_jackknife_sigma_deg is not None:
-                entry["boresight_sigma_block_jackknife_deg"] = _floats(
-                    s.block_jackknife_sigma_deg)
-                entry["jackknife_blocks"] = s.jackknife_blocks
+        if s.block_jackknife_sigma_deg is not None:
+            entry["boresight_sigma_block_jackknife_deg"] = _floats(s.block_jackknife_sigma_deg)
+            entry["jackknife_blocks"] = s.jackknife_blocks
+        if s.lever_arm_block_jackknife_sigma_m is not None:
+            entry["lever_arm_sigma_formal_m"] = _floats(s.lever_arm_formal_sigma_m)
+            entry["lever_arm_sigma_block_jackknife_m"] = _floats(
+                s.lever_arm_block_jackknife_sigma_m)
         if s.nominal_boresight_rpy_deg is not None:
             entry["nominal_boresight_rpy_deg"] = _floats(s.nominal_boresight_rpy_deg)
         if s.rotation is not None:

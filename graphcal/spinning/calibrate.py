@@ -12,7 +12,10 @@
    (graphcal.spinning.timing), until the offset moves less than ``time_offset_tolerance_s`` or
    half its sigma; then the graph solves again at that offset (its joint stage alone, from the
    steps' estimate). The reported covariance of the boresight and lever arm is the joint one
-   with the offset (the final graph's information, bordered by the offset's column).
+   with the offset (the final graph's information, bordered by the offset's column), bounded
+   from below per angle and axis by the block jackknife ([solver] jackknife_blocks bands of the
+   drive left out in turn, graphcal.jackknife): on the outage drive of seed 11 the formal yaw
+   sigma was 5.6 mdeg against a -17.2 mdeg error; the bands give 7.8.
 4. The result carries R_bs, the lever-arm sigma, the offset and its sigma, the hand-eye beside
    them, and what the drive could not determine, why, and which manoeuvre would.
 5. The recording shows kiss-icp's odometry against the INS (:func:`record_odometry`).
@@ -29,6 +32,7 @@ from numpy.typing import NDArray
 from graphcal.adjustment import Adjustment, Problem, Solution
 from graphcal.drive import Drive, Progress
 from graphcal.errors import ConfigError
+from graphcal.jackknife import with_blocks
 from graphcal.model import Estimate, interpolate_nodes, node_segments
 from graphcal.recording import Recorder, record_after, record_before
 from graphcal.result import ANGLES, CalibrationResult, RunCorrection
@@ -77,7 +81,8 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
                            rec.n_correspondences, rec.sigma0)
 
     t0 = time.perf_counter()
-    first = sol = Adjustment(problem, progress=progress, on_iteration=on_iteration).solve()
+    adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration)
+    first = sol = adjustment.solve()
     history = list(sol.history)
     steps: list[OffsetStep] = []
     if cfg.solver.estimate_time_offset:
@@ -109,7 +114,8 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
         problem.config.solver.max_iterations = min(problem.config.solver.max_iterations,
                                                    spin.round_iterations)
         problem.initial = est
-        sol = Adjustment(problem, progress=progress, on_iteration=on_iteration).solve()
+        adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration)
+        sol = adjustment.solve()
         history += sol.history
         sol.residuals_before = first.residuals_before
         # The sigma and joint covariance from the final solve's own pairs and weights.
@@ -119,7 +125,8 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
         h.iteration = i + 1
     sol.history, sol.iterations = history, len(history)
     solve_s = time.perf_counter() - t0
-    result = to_result(drive, problem, sol, time.perf_counter() - start)
+    blocks = (with_blocks(None, adjustment, sol) if cfg.solver.jackknife != "off" else None)
+    result = to_result(drive, problem, sol, time.perf_counter() - start, blocks)
     result.timings_s["graph_and_clock"] = solve_s
     _spinning_result(result, drive, problem, sol, steps[-1] if steps else None, offset)
     result.scanners[problem.scanners[0].name].time_offset_rounds = [
@@ -216,10 +223,20 @@ def _spinning_result(result: CalibrationResult, drive: Drive, problem: Problem, 
     if step is not None:
         sr.time_offset_s, sr.time_offset_sigma_s = offset, step.sigma_s
         rpy_cov, lever_cov = step.block("rpy"), step.block("lever")
+        # The joint covariance with the offset is the formal one; the bands of the drive left
+        # out (the block jackknife, when it ran) bound it from below, as for a line scanner.
         if rpy_cov is not None:
             sr.boresight_sigma_deg = np.degrees(np.sqrt(np.diag(rpy_cov)))
+            if sr.block_jackknife_sigma_deg is not None:
+                sr.formal_sigma_deg = sr.boresight_sigma_deg
+                sr.boresight_sigma_deg = np.maximum(sr.formal_sigma_deg,
+                                                    sr.block_jackknife_sigma_deg)
         if lever_cov is not None:
             sr.lever_arm_sigma_m = np.sqrt(np.diag(lever_cov))
+            if sr.lever_arm_block_jackknife_sigma_m is not None:
+                sr.lever_arm_formal_sigma_m = sr.lever_arm_sigma_m
+                sr.lever_arm_sigma_m = np.maximum(sr.lever_arm_formal_sigma_m,
+                                                  sr.lever_arm_block_jackknife_sigma_m)
         result.warnings.append(
             f"{name}: the clock offset is estimated beside the factor graph (Gauss-Newton steps "
             "of the offset with the graph's unknowns on fresh associations, then the graph "
