@@ -7,8 +7,9 @@ Every text that carries user data (messages, paths, names) is printed literally:
 from __future__ import annotations
 
 import functools
+import gc
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from enum import Enum
 from pathlib import Path
@@ -143,13 +144,19 @@ def _recorder(out: Path, enabled: bool, spawn: bool, connect: Optional[str]):
         from graphcal.recording import Recorder
 
         return Recorder()  # records nothing, and rerun is never imported
-    from graphcal.rerun_bridge import RerunRecorder
+    if spawn or connect:  # a viewer watches the solve live
+        from graphcal.rerun_bridge import RerunRecorder
 
-    if spawn:
-        return RerunRecorder.spawn()
-    if connect:
-        return RerunRecorder.connect(connect)
-    return RerunRecorder.to_file(out / "graphcal.rrd")
+        return RerunRecorder.spawn() if spawn else RerunRecorder.connect(connect)
+    from graphcal.recording import DeferredRecorder
+
+    def to_file():
+        from graphcal.rerun_bridge import RerunRecorder
+
+        return RerunRecorder.to_file(out / "graphcal.rrd")
+
+    # a file: written at the end, so rerun is not imported beside the solve's peak
+    return DeferredRecorder(to_file, out / "graphcal.rrd")
 
 
 def _project_inputs(project) -> list[Path]:
@@ -167,12 +174,16 @@ def run_calibration(project_path: Path, out: Path, mode: Optional[str], ui: _Ui,
                     spawn: bool = False, connect: Optional[str] = None,
                     calibration: Optional[Path] = None, export_points: bool = False,
                     into_input: bool = False, tiles: Optional[bool] = None,
-                    scheduler: Optional[str] = None, add: Optional[list[Path]] = None):
+                    scheduler: Optional[str] = None, add: Optional[list[Path]] = None,
+                    check: Optional[Callable] = None):
     """Shared by calibrate, adjust and demo: solve, then write every output.
 
     mode, optimizer, rerun, tiles and scheduler override the project's [solver] mode /
     optimizer, [output] rerun and [tiles] enabled / scheduler only when given (not None), so
     config_effective.json holds what was run. A scheduler turns the tiles on.
+    Returns the result, the files written and ``check(calibration)`` (None without a check):
+    the calibration itself (the drive's points, the problem) is let go before the rerun
+    recording is written, so the two never take memory at once.
     """
     from graphcal.api import load_project, mounting_from_result, write_outputs
     from graphcal.pipeline import calibrate
@@ -201,16 +212,20 @@ def run_calibration(project_path: Path, out: Path, mode: Optional[str], ui: _Ui,
                               boresight_deg=boresight, lever_arm=lever, added=added)
             progress("writing outputs", 0.95)
             written = write_outputs(calib, out, export_points=export_points)
+            checked = None if check is None else check(calib)
+        result = calib.result
+        del calib
+        gc.collect()
     if recorder.path is not None:
         written.append(recorder.path)
-    return calib, written
+    return result, written, checked
 
 
-def _print_protocol(ui: _Ui, calib) -> None:
+def _print_protocol(ui: _Ui, result) -> None:
     from graphcal.terminal import render_protocol
 
     if not ui.quiet:
-        render_protocol(calib.result, ui.console)
+        render_protocol(result, ui.console)
 
 
 def _print_written(ui: _Ui, out: Path, written: list[Path]) -> None:
@@ -256,12 +271,12 @@ def calibrate_cmd(
 ) -> None:
     """Estimate the boresight (and trajectory corrections) from plane patches."""
     ui = _Ui(quiet, verbose)
-    calib, written = run_calibration(
+    result, written, _ = run_calibration(
         project, out, mode.value if mode else None, ui, force=force,
         optimizer=optimizer.value if optimizer else None, rerun=rerun, spawn=rerun_spawn,
         connect=rerun_connect, export_points=export_points, into_input=into_input,
         tiles=tiles, scheduler=scheduler)
-    _print_protocol(ui, calib)
+    _print_protocol(ui, result)
     _print_written(ui, out, written)
 
 
@@ -286,11 +301,11 @@ def adjust_cmd(
 ) -> None:
     """Strip adjustment with a fixed calibration: corrected LAS/LAZ per run and a corrected SBET."""
     ui = _Ui(quiet, verbose)
-    calib, written = run_calibration(
+    result, written, _ = run_calibration(
         project, out, "strip", ui, force=force, optimizer=optimizer.value if optimizer else None,
         rerun=rerun, spawn=rerun_spawn, connect=rerun_connect, calibration=calibration,
         export_points=True, into_input=into_input, tiles=tiles, scheduler=scheduler, add=add)
-    _print_protocol(ui, calib)
+    _print_protocol(ui, result)
     _print_written(ui, out, written)
 
 
@@ -349,10 +364,10 @@ def demo_cmd(
         sim = simulate(load_simulation_config(config), data_dir)
     ui.say(escape(f"simulated {sum(sim.points_per_run):,} points in {len(sim.runs)} runs -> "
                   f"{data_dir}"))
-    calib, written = run_calibration(sim.project, out / "calibration", "joint", ui, force=True,
-                                     rerun=rerun)
-    _print_protocol(ui, calib)
-    cmp = compare_to_truth(calib, sim.truth_json)
+    result, written, cmp = run_calibration(
+        sim.project, out / "calibration", "joint", ui, force=True, rerun=rerun,
+        check=lambda calib: compare_to_truth(calib, sim.truth_json))
+    _print_protocol(ui, result)
     for name, err in cmp.boresight_error_deg.items():
         ratio = cmp.sigma_ratio[name]
         ui.say(f"[bold]error against truth[/bold] {escape(name)}: roll {err[0]:+.4f}, pitch "

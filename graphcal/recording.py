@@ -11,7 +11,10 @@ lidar's calibration also records its odometry against the INS
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import ctypes
+import os
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, NamedTuple
@@ -20,7 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from graphcal.model import Estimate, RunGeometry, georeference_run
-from graphcal.sections import facade_of, select_cross_section
+from graphcal.sections import facade_of, select_cross_section, thin_evenly
 
 if TYPE_CHECKING:
     from graphcal.adjustment import Problem, Solution
@@ -105,6 +108,120 @@ class Recorder:
 
     def histogram(self, stage: str, residuals_m: ArrayLike, bins: int | ArrayLike = 41) -> None:
         """A residual histogram."""
+
+
+class DeferredRecorder(Recorder):
+    """A file recording made at the end: every call is kept and replayed on :meth:`close` into
+    the recorder ``open_recorder()`` makes (e.g. a RerunRecorder.to_file).
+
+    rerun is then imported only once the solve is done: its runtime (about 90 MB here, pyarrow
+    and the SDK) would otherwise sit on top of the solve's peak (the demo: 287 against 246 bytes
+    a point). A cloud is kept thinned to the points that will be logged (``max_points``,
+    float32), so the queue is the recording's own size. :meth:`abort` keeps nothing, and no file
+    is written. ``path``: the .rrd it will write, checked writable now (not after the solve).
+    """
+
+    def __init__(self, open_recorder: Callable[[], Recorder], path: Path) -> None:
+        self.path = Path(path)
+        self._open = open_recorder
+        self._calls: list[tuple[str, tuple, dict]] | None = []
+        _check_writable(self.path)
+
+    @property
+    def enabled(self) -> bool:
+        return self._calls is not None
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        calls, self._calls = self._calls, None
+        if calls is None:
+            return
+        _return_freed_memory()
+        recorder = self._open()
+        try:
+            for name, args, kwargs in calls:
+                getattr(recorder, name)(*args, **kwargs)
+        except BaseException:
+            recorder.abort()
+            raise
+        recorder.close(timeout_s)
+
+    def abort(self) -> None:
+        self._calls = None
+
+    def _keep(self, name: str, *args, **kwargs) -> None:
+        if self._calls is not None:
+            self._calls.append((name, args, kwargs))
+
+    def cloud(self, stage: str, run_name: str, run_index: int, p_local: ArrayLike,
+              max_points: int) -> None:
+        p = np.asarray(p_local)
+        self._keep("cloud", stage, run_name, run_index,
+                   p[thin_evenly(len(p), max_points)].astype(np.float32), max_points)
+
+    def world_axes(self, length_m: float = 5.0) -> None:
+        self._keep("world_axes", length_m)
+
+    def trajectory(self, kind: str, run_name: str, p_local: ArrayLike,
+                   run_index: int | None = None) -> None:
+        self._keep("trajectory", kind, run_name, np.array(p_local), run_index)
+
+    def odometry_vs_ins(self, scanner: str, time_s: ArrayLike, p_odometry: ArrayLike,
+                        p_navigation: ArrayLike, p_corrected: ArrayLike) -> None:
+        self._keep("odometry_vs_ins", scanner, *(np.array(a) for a in (
+            time_s, p_odometry, p_navigation, p_corrected)))
+
+    def patches(self, run_name: str, centroids: ArrayLike, normals: ArrayLike, sizes: ArrayLike,
+                run_index: int = 0) -> None:
+        self._keep("patches", run_name, np.array(centroids), np.array(normals), np.array(sizes),
+                   run_index)
+
+    def correspondences(self, stage: str, p1: ArrayLike, p2: ArrayLike, residuals_m: ArrayLike,
+                        scale_m: float = 0.05) -> None:
+        self._keep("correspondences", stage, np.array(p1), np.array(p2), np.array(residuals_m),
+                   scale_m)
+
+    def cross_section(self, stage: str, points_by_run: Mapping[str, ArrayLike],
+                      origin: ArrayLike, normal: ArrayLike, width_m: float,
+                      run_indices: Mapping[str, int] | None = None) -> None:
+        self._keep("cross_section", stage, {k: np.array(v) for k, v in points_by_run.items()},
+                   np.array(origin), np.array(normal), width_m,
+                   None if run_indices is None else dict(run_indices))
+
+    def iteration(self, i: int, rms_m: float, boresight_rpy_deg: Mapping[str, ArrayLike],
+                  n_correspondences: int, sigma0: float) -> None:
+        self._keep("iteration", i, rms_m, {k: np.array(v) for k, v in boresight_rpy_deg.items()},
+                   n_correspondences, sigma0)
+
+    def iterations_columns(self, history: Sequence[IterationStats]) -> None:
+        self._keep("iterations_columns", list(history))
+
+    def histogram(self, stage: str, residuals_m: ArrayLike, bins: int | ArrayLike = 41) -> None:
+        self._keep("histogram", stage, np.array(residuals_m), bins)
+
+
+def _return_freed_memory() -> None:
+    """Hand the heap's free memory back to the system (glibc's malloc_trim; a no-op elsewhere).
+
+    What the calibration freed stays in glibc's heap, and rerun's runtime allocates beside it
+    rather than in it: measured on the demo, 479 MB resident before the trim, 196 after.
+    """
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
+def _check_writable(path: Path) -> None:
+    """A file can be made beside ``path`` (its folder made if missing), or an OutputError."""
+    from graphcal.errors import OutputError
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot create the rerun recording ({exc.strerror})") from None
+    os.close(fd)
+    os.unlink(probe)
 
 
 class Before(NamedTuple):

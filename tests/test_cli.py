@@ -212,6 +212,27 @@ def test_recording_passes_rerun_verify(calibrated):
     assert out.returncode == 0, out.stderr
 
 
+def test_the_recording_is_made_after_the_solve(drive, tmp_path):
+    """A file recording does not import rerun (about 90 MB) until the solve and the outputs are
+    done, and the calibration's points are let go first: the peak memory is the solve's."""
+    script = (
+        "import sys, graphcal.adjustment as a\n"
+        "solve = a.Adjustment.solve\n"
+        "def watched(self):\n"
+        "    out = solve(self)\n"
+        "    print('rerun imported by the end of the solve:', 'rerun' in sys.modules)\n"
+        "    return out\n"
+        "a.Adjustment.solve = watched\n"
+        "from graphcal.cli import app\n"
+        f"app(['calibrate', {str(drive / 'project.toml')!r}, '--out', {str(tmp_path / 'o')!r}, "
+        "'--quiet'])\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert "rerun imported by the end of the solve: False" in done.stdout
+    assert (tmp_path / "o" / "graphcal.rrd").stat().st_size > 0
+
+
 def test_interrupt_leaves_no_half_written_file(drive, tmp_path):
     import signal
     import time

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graphcal.errors import ConfigError
+from graphcal.errors import ConfigError, OutputError
 from graphcal.plots import RUN_PALETTE, residual_bin_edges
-from graphcal.recording import Recorder
+from graphcal.recording import DeferredRecorder, Recorder
 from graphcal.rerun_bridge import RerunRecorder, residual_colors
 from graphcal.result import IterationStats
 from graphcal.sections import (
@@ -189,6 +189,35 @@ def test_abort_keeps_an_older_recording(tmp_path: Path) -> None:
     rec.world_axes()
     rec.abort()
     assert path.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["graphcal.rrd"]
+
+
+def test_a_deferred_recording_is_the_same_recording(rrd: Path, tmp_path: Path) -> None:
+    """DeferredRecorder keeps every call and makes the .rrd on close: the same entities and
+    series as the recorder it defers to, and no file until then."""
+    path = tmp_path / "graphcal.rrd"
+    with DeferredRecorder(lambda: RerunRecorder.to_file(path), path) as rec:
+        assert rec.enabled and rec.path == path
+        record_session(rec)
+        assert list(tmp_path.iterdir()) == []
+    assert [p.name for p in tmp_path.iterdir()] == ["graphcal.rrd"]
+    assert entity_paths(path) == entity_paths(rrd)
+    for entity in ("/odometry_minus_ins/VLP-16/north_m", "/metrics/rms_m"):
+        np.testing.assert_allclose(scalar_series(path, entity), scalar_series(rrd, entity))
+
+
+def test_a_deferred_recording_aborted_writes_nothing(tmp_path: Path) -> None:
+    path = tmp_path / "graphcal.rrd"
+    with pytest.raises(RuntimeError, match="boom"):
+        with DeferredRecorder(lambda: RerunRecorder.to_file(path), path) as rec:
+            record_session(rec)
+            raise RuntimeError("boom")
+    assert not rec.enabled and list(tmp_path.iterdir()) == []
+
+
+def test_a_deferred_recording_checks_its_folder_before_the_solve(tmp_path: Path) -> None:
+    (tmp_path / "taken").write_text("a file, not a folder")
+    with pytest.raises(OutputError, match="cannot create the rerun recording"):
+        DeferredRecorder(lambda: pytest.fail("opened"), tmp_path / "taken" / "graphcal.rrd")
 
 
 def test_connect_rejects_a_bad_url() -> None:
