@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from graphcal.errors import OutputError
 from graphcal.model import Estimate, RunGeometry, georeference_run
 from graphcal.sections import facade_of, select_cross_section, thin_evenly
 
@@ -117,15 +118,23 @@ class DeferredRecorder(Recorder):
     rerun is then imported only once the solve is done: its runtime (about 90 MB here, pyarrow
     and the SDK) would otherwise sit on top of the solve's peak (the demo: 287 against 246 bytes
     a point). A cloud is kept thinned to the points that will be logged (``max_points``,
-    float32), so the queue is the recording's own size. :meth:`abort` keeps nothing, and no file
-    is written. ``path``: the .rrd it will write, checked writable now (not after the solve).
+    float32) in a file of a temporary folder beside ``path``, read back on close: the clouds
+    (29 MB on the demo) are not resident at the calibration's peak either. :meth:`abort` keeps
+    nothing, and no file is left. ``path``: the .rrd it will write, checked writable now (not
+    after the solve).
     """
 
     def __init__(self, open_recorder: Callable[[], Recorder], path: Path) -> None:
         self.path = Path(path)
         self._open = open_recorder
         self._calls: list[tuple[str, tuple, dict]] | None = []
-        _check_writable(self.path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._spill = tempfile.TemporaryDirectory(prefix=f".{self.path.name}.",
+                                                      dir=self.path.parent)
+        except OSError as exc:
+            raise OutputError(f"{self.path}: cannot create the rerun recording "
+                              f"({exc.strerror})") from None
 
     @property
     def enabled(self) -> bool:
@@ -135,18 +144,24 @@ class DeferredRecorder(Recorder):
         calls, self._calls = self._calls, None
         if calls is None:
             return
-        _return_freed_memory()
-        recorder = self._open()
         try:
-            for name, args, kwargs in calls:
-                getattr(recorder, name)(*args, **kwargs)
-        except BaseException:
-            recorder.abort()
-            raise
-        recorder.close(timeout_s)
+            _return_freed_memory()
+            recorder = self._open()
+            try:
+                for name, args, kwargs in calls:
+                    getattr(recorder, name)(*(np.load(a) if isinstance(a, Path) else a
+                                              for a in args), **kwargs)
+            except BaseException:
+                recorder.abort()
+                raise
+            recorder.close(timeout_s)
+        finally:
+            self._spill.cleanup()
 
     def abort(self) -> None:
-        self._calls = None
+        if self._calls is not None:
+            self._calls = None
+            self._spill.cleanup()
 
     def _keep(self, name: str, *args, **kwargs) -> None:
         if self._calls is not None:
@@ -154,9 +169,12 @@ class DeferredRecorder(Recorder):
 
     def cloud(self, stage: str, run_name: str, run_index: int, p_local: ArrayLike,
               max_points: int) -> None:
+        if self._calls is None:
+            return
         p = np.asarray(p_local)
-        self._keep("cloud", stage, run_name, run_index,
-                   p[thin_evenly(len(p), max_points)].astype(np.float32), max_points)
+        spilled = Path(self._spill.name) / f"cloud_{len(self._calls)}.npy"
+        np.save(spilled, p[thin_evenly(len(p), max_points)].astype(np.float32))
+        self._keep("cloud", stage, run_name, run_index, spilled, max_points)
 
     def world_axes(self, length_m: float = 5.0) -> None:
         self._keep("world_axes", length_m)
@@ -209,19 +227,6 @@ def _return_freed_memory() -> None:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):  # not glibc
         pass
-
-
-def _check_writable(path: Path) -> None:
-    """A file can be made beside ``path`` (its folder made if missing), or an OutputError."""
-    from graphcal.errors import OutputError
-
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
-    except OSError as exc:
-        raise OutputError(f"{path}: cannot create the rerun recording ({exc.strerror})") from None
-    os.close(fd)
-    os.unlink(probe)
 
 
 class Before(NamedTuple):

@@ -193,12 +193,15 @@ def test_abort_keeps_an_older_recording(tmp_path: Path) -> None:
 
 def test_a_deferred_recording_is_the_same_recording(rrd: Path, tmp_path: Path) -> None:
     """DeferredRecorder keeps every call and makes the .rrd on close: the same entities and
-    series as the recorder it defers to, and no file until then."""
+    series as the recorder it defers to; until then no .rrd, only its hidden folder of clouds
+    (one file a cloud), which goes with the close."""
     path = tmp_path / "graphcal.rrd"
     with DeferredRecorder(lambda: RerunRecorder.to_file(path), path) as rec:
         assert rec.enabled and rec.path == path
         record_session(rec)
-        assert list(tmp_path.iterdir()) == []
+        (spill,) = tmp_path.iterdir()
+        assert spill.name.startswith(".graphcal.rrd.")
+        assert len(list(spill.glob("cloud_*.npy"))) == 2 * len(RUNS)
     assert [p.name for p in tmp_path.iterdir()] == ["graphcal.rrd"]
     assert entity_paths(path) == entity_paths(rrd)
     for entity in ("/odometry_minus_ins/VLP-16/north_m", "/metrics/rms_m"):
