@@ -157,6 +157,12 @@ class IterationRecord:
     n_outliers: int = 0  # correspondences beyond the gate after the solve
     observation_variance: float = 1.0  # variance component of the observations
     prior_variance: Array | None = None  # (G, 5) components of the navigation prior
+    split_s: dict[str, float] = field(default_factory=dict)  # seconds per part (ITERATION_PARTS)
+
+
+# The parts of an outer iteration, each timed on its own (IterationRecord.split_s).
+ITERATION_PARTS = ("association", "factors", "solve", "variance_components",
+                   "correlation_time")
 
 
 @dataclass
@@ -708,6 +714,7 @@ class Adjustment:
         state.converged = False
         for it in range(budget):
             t_it = time.perf_counter()
+            before = dict(self.timings)
             n = len(state.history) + 1
             self.progress(f"iteration {n} ({stage}): patches and correspondences",
                           min(n / (cfg.max_iterations + cfg.first_stage_iterations), 1.0))
@@ -780,7 +787,8 @@ class Adjustment:
                 time.perf_counter() - t_it, solve_s, stage=stage, robust_std_m=spread,
                 gate_m=gate if gate is not None else self.cfg.matching.max_normal_distance_m,
                 n_outliers=int((~inliers).sum()), observation_variance=state.obs_variance,
-                prior_variance=state.prior_variance.copy() if self.trajectory_free else None)
+                prior_variance=state.prior_variance.copy() if self.trajectory_free else None,
+                split_s=self._split_since(before))
             state.history.append(record)
             state.last = _Last(patches, corr, data, sigmas, res, inliers, priors, obs, values,
                                base, associated_at)
@@ -811,6 +819,15 @@ class Adjustment:
             state.warnings.append(
                 f"{stage} stage: not converged in {budget} iterations (RMS change or variance "
                 "components still moving); raise [solver] max_iterations")
+
+    def _split_since(self, before: dict[str, float]) -> dict[str, float]:
+        """The seconds of each iteration part since ``before`` (a copy of the timings): the
+        association is patches + matching; the variance components exclude the correlation
+        time's choice, timed inside them."""
+        d = {k: self.timings[k] - before.get(k, 0.0) for k in self.timings}
+        return dict(zip(ITERATION_PARTS, (
+            d["patches"] + d["matching"], d["factors"], d["solve"],
+            d["covariance"] - d["correlation_time"], d["correlation_time"])))
 
     def _moved(self, a: Estimate, b: Estimate) -> float:
         """A bound on how far any point moved between two estimates, m (ranges up to 30 m)."""

@@ -23,8 +23,9 @@ Methods per scenario:
   onto run 1 (rigid per run, coarse 1.0 m then fine 0.25 m correspondence distance), on the runs'
   as-exported points in the local frame voxel-downsampled to 0.1 m; this child also evaluates
   the as-exported clouds ("before") and the true clouds ("truth", the noise floor);
-- ``micro``: extract_patches throughput on the demo's runs and outer-iteration time with
-  matching.max_correspondences = 5000.
+- ``micro``: extract_patches throughput on the demo's runs and each outer iteration's time, part by
+  part (association, factors, solve, variance components, correlation time), at the project's
+  12,000 correspondences.
 
 Strip discrepancy, defined identically for every method: on each method's corrected clouds (all
 points), plane patches per run with graphcal.patches.extract_patches and correspondences with
@@ -417,7 +418,8 @@ def run_icp(sim_dir: Path) -> dict:
 
 
 def run_micro(sim_dir: Path) -> dict:
-    """extract_patches throughput and outer-iteration time at 5,000 correspondences."""
+    """extract_patches throughput and the outer iterations' time at the project's
+    correspondences (12,000 by default), part by part (IterationRecord.split_s)."""
     from graphcal.adjustment import Adjustment
     from graphcal.config import load_project
     from graphcal.model import georeference_run
@@ -425,10 +427,7 @@ def run_micro(sim_dir: Path) -> dict:
     from graphcal.drive import load_drive
     from graphcal.problem import build_problem
 
-    project = load_project(sim_dir / "project.toml", {
-        "output": {"rerun": False},
-        "matching": {"max_correspondences": 5000},
-        "solver": {"max_iterations": 3, "min_change_m": 1e-9}})
+    project = load_project(sim_dir / "project.toml", {"output": {"rerun": False}})
     drive = load_drive(project)
     problem = build_problem(drive, "joint")
     initial = Adjustment(problem).initial_estimate()
@@ -454,6 +453,8 @@ def run_micro(sim_dir: Path) -> dict:
         "extract_patches_s": best, "extract_patches_points_per_s": n / best,
         "iteration_correspondences": [h.n_correspondences for h in sol.history],
         "iteration_s": its, "iteration_median_s": float(np.median(its)),
+        "iteration_stage": [h.stage for h in sol.history],
+        "iteration_split_s": [h.split_s for h in sol.history],
         "solve_timings_s": {k: v for k, v in sol.timings.items()},
         "solve_total_s": total,
     }
@@ -557,11 +558,26 @@ def summarise(results: dict, small: str, large: str, weak: str, micro_from: str)
     v = micro.get("extract_patches_points_per_s")
     target("patch extraction", v and v / 1e6, 1.0, "M points/s", v and v >= 1e6,
            f"{micro_from}: extract_patches on the as-exported runs, best of 3")
-    its = micro.get("iteration_s") or []
-    v = max(its) if its else None
-    target("outer iteration at 5,000 correspondences", v, 2.0, "s (slowest)", v is not None
-           and v < 2.0, f"iterations {', '.join(f'{x:.2f}' for x in its)} s with "
-           f"{micro.get('iteration_correspondences')} correspondences")
+    # Issue 11: an outer iteration at 12,000 correspondences within 1 s (solver, factors and
+    # re-association); the variance components and the correlation time's choice on top.
+    splits = [sp for sp, stage in zip(micro.get("iteration_split_s") or [],
+                                      micro.get("iteration_stage") or []) if stage != "boresight"]
+    n_corr = max(micro.get("iteration_correspondences") or [0])
+    core = [sp["association"] + sp["factors"] + sp["solve"] for sp in splits]
+    whole = [sum(sp.values()) for sp in splits]
+    v = max(core) if core else None
+    parts = "; ".join(
+        f"{i + 1}: " + " + ".join(f"{sp[k]:.2f}" for k in ("association", "factors", "solve"))
+        + f" (+ {sp['variance_components']:.2f} + {sp['correlation_time']:.2f})"
+        for i, sp in enumerate(splits))
+    target(f"outer iteration (association, factors, solve) at {n_corr:,} correspondences", v,
+           1.0, "s (slowest joint)", v is not None and v <= 1.0,
+           f"per joint iteration association + factors + solve (+ variance components + "
+           f"correlation time) s: {parts}")
+    v = max(whole) if whole else None
+    target(f"outer iteration with the noise model at {n_corr:,} correspondences", v, 1.0,
+           "s (slowest joint)", v is not None and v <= 1.0,
+           "the same iterations with the variance components and the correlation time's choice")
     a, b = _get(results, small, "methods", "joint"), _get(results, large, "methods", "joint")
     scaling = None
     if a and b and "runtime_s" in a and "runtime_s" in b:

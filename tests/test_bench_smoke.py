@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from graphcal.adjustment import ITERATION_PARTS
+
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "scripts" / "bench.py"
 NAMES = ("quick", "quick_long", "quick", "quick")  # small, large, weak, micro_from in --quick
@@ -129,10 +131,16 @@ def test_micro_benchmarks_and_targets(results):
     again = load_bench().summarise(results["scenarios"], *NAMES)["targets"]
     assert [(t["name"], t["pass"]) for t in again] == \
         [(t["name"], t["pass"]) for t in results["targets"]]
-    assert len(results["targets"]) == 5
+    assert len(results["targets"]) == 6
     rules = {"reading": lambda m, t: m >= t, "patch extraction": lambda m, t: m >= t,
-             "outer iteration": lambda m, t: m < t, "runtime growth": lambda m, t: m <= t,
-             "strip discrepancy": lambda m, t: m <= t}
+             "outer iteration (association": lambda m, t: m <= t,
+             "outer iteration with the noise model": lambda m, t: m <= t,
+             "runtime growth": lambda m, t: m <= t, "strip discrepancy": lambda m, t: m <= t}
+    # the parts of every joint iteration are measured, and add up to at most its runtime
+    joint = [(sp, s) for sp, st, s in zip(micro["iteration_split_s"], micro["iteration_stage"],
+                                          micro["iteration_s"]) if st != "boresight"]
+    assert joint and all(set(sp) == set(ITERATION_PARTS) for sp, _ in joint)
+    assert all(0 < sum(sp.values()) <= s for sp, s in joint)
     for t, (name, rule) in zip(results["targets"], rules.items()):
         assert t["name"].startswith(name)
         if name == "runtime growth":
@@ -153,8 +161,11 @@ def verdict(scenarios: dict, name: str) -> bool:
      True),
     ("patch extraction", lambda s: s["quick"]["micro"].update(extract_patches_points_per_s=9e5),
      False),
-    ("outer iteration", lambda s: s["quick"]["micro"].update(iteration_s=[0.4, 1.9]), True),
-    ("outer iteration", lambda s: s["quick"]["micro"].update(iteration_s=[0.4, 2.1]), False),
+    ("outer iteration (association", lambda s: set_split(s, association=0.5), True),
+    ("outer iteration (association", lambda s: set_split(s, association=0.8), False),
+    ("outer iteration with the noise model", lambda s: set_split(s, correlation_time=0.1), True),
+    ("outer iteration with the noise model", lambda s: set_split(s, correlation_time=0.5),
+     False),
     ("runtime growth", lambda s: scale_long_runtime(s, 0.9), True),
     ("runtime growth", lambda s: scale_long_runtime(s, 1.2), False),
     ("strip discrepancy", lambda s: set_joint_discrepancy(s, 0.4), True),
@@ -165,6 +176,15 @@ def test_verdict_flips_with_the_figure(results, name, edit, expected):
     scenarios = copy.deepcopy(results["scenarios"])
     edit(scenarios)
     assert verdict(scenarios, name) is expected
+
+
+def set_split(scenarios: dict, **seconds: float) -> None:
+    """A boresight iteration (not counted) and two joint ones of 0.8 s (0.5 s association,
+    factors and solve), the second with ``seconds`` instead."""
+    parts = dict.fromkeys(ITERATION_PARTS, 0.2) | {"factors": 0.1, "variance_components": 0.1}
+    micro = scenarios["quick"]["micro"]
+    micro["iteration_stage"] = ["boresight", "joint", "joint"]
+    micro["iteration_split_s"] = [dict(parts, association=5.0), parts, parts | seconds]
 
 
 def scale_long_runtime(scenarios: dict, per_point: float) -> None:
