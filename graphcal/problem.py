@@ -82,6 +82,34 @@ def node_groups(spans: list[tuple[float, float]]) -> tuple[list[int], list[tuple
     return group_of, [(a, b) for a, b in merged]
 
 
+WEAK_GNSS_FACTOR = 1.5  # weak GNSS: the horizontal smrmsg above 1.5x its median over the drive
+
+
+def refine_weak(group_times: list[Array], accuracy: TrajectoryAccuracy | None, fine_s: float
+                ) -> list[Array]:
+    """Node times with every step that touches weak GNSS split into steps of at most ``fine_s``.
+
+    Where the smrmsg is raised the navigation error is larger and faster (decimetres within a
+    few seconds): nodes a second apart, linearly interpolated, cannot follow it, and what they
+    miss goes into the other runs and the boresight. Weak: the horizontal smrmsg at a node above
+    WEAK_GNSS_FACTOR x its median over all the drive's nodes. Without an accuracy file, or with
+    ``fine_s`` 0, the times are kept.
+    """
+    if accuracy is None or fine_s <= 0:
+        return group_times
+    horizontal = [np.hypot(*accuracy.at(t)[0][:, :2].T) for t in group_times]
+    limit = WEAK_GNSS_FACTOR * np.median(np.concatenate(horizontal))
+    out = []
+    for times, h in zip(group_times, horizontal):
+        weak = (h[:-1] > limit) | (h[1:] > limit)
+        dt = np.diff(times)
+        n = np.where(weak, np.maximum(np.ceil(dt / fine_s - 1e-9), 1), 1).astype(np.int64)
+        first = np.repeat(np.cumsum(n) - n, n)
+        frac = (np.arange(n.sum()) - first) / np.repeat(n, n)
+        out.append(np.r_[np.repeat(times[:-1], n) + np.repeat(dt, n) * frac, times[-1]])
+    return out
+
+
 def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | None = None,
                   lever_arm: dict[str, Array] | None = None, only: list[int] | None = None
                   ) -> Problem:
@@ -94,7 +122,8 @@ def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | Non
     solver = cfg.solver
     chosen = [drive.runs[i] for i in (only if only is not None else range(len(drive.runs)))]
     group_of, spans = node_groups([(float(r.t.min()), float(r.t.max())) for r in chosen])
-    group_times = [node_times_for(t0, t1, solver.node_interval_s) for t0, t1 in spans]
+    group_times = refine_weak([node_times_for(t0, t1, solver.node_interval_s) for t0, t1 in spans],
+                              drive.accuracy, solver.weak_node_interval_s)
     priors = [node_priors(drive.local, drive.accuracy, times, solver.default_position_sigma_m,
                           solver.default_attitude_sigma_deg) for times in group_times]
     runs = []

@@ -128,3 +128,32 @@ def test_weak_gnss_joint_beats_the_seeds_boresight_only(sims):
           "good", joint.good_rms_before_m, "->", joint.good_rms_after_m)
     assert joint.weak_rms_after_m <= 0.5 * joint.weak_rms_before_m
     assert joint.good_rms_after_m <= joint.good_rms_before_m
+
+
+def test_nodes_closer_together_where_gnss_is_weak(sims):
+    """With [solver] weak_node_interval_s = 0.25 the nodes are 0.25 s apart where the smrmsg is
+    raised (above 1.5x its median) and node_interval_s (1 s) elsewhere, and the weak stretches
+    come out closer to the truth than with the default 1 s nodes everywhere (measured 4.6
+    against 10.0 cm; not the default: see the option's description)."""
+    _, even = run("weak_gnss", sims)
+    data = sims / "weak_gnss"
+    calib = calibrate(load_project(data / "project.toml", {"solver": {"weak_node_interval_s": 0.25}}))
+    cmp = compare_to_truth(calib, data / "truth.json")
+    runs = calib.problem.runs
+
+    def horizontal(t):
+        return np.hypot(*calib.drive.accuracy.at(t)[0][:, :2].T)
+
+    limit = 1.5 * np.median(horizontal(np.concatenate([r.node_times for r in runs])))
+    for r in runs:
+        t = r.node_times
+        weak = horizontal(t) > limit
+        short = np.diff(t) < 0.3
+        assert np.all(short[weak[:-1] & weak[1:]]), r.name  # inside weak GNSS: short steps
+        if short.any():  # and short steps only within one node interval of weak GNSS
+            mid = 0.5 * (t[:-1] + t[1:])[short]
+            assert np.abs(mid[:, None] - t[weak][None, :]).min(axis=1).max() < 1.0, r.name
+    assert any(np.diff(r.node_times).min() < 0.3 for r in runs)
+    print("weak stretches: navigation", cmp.weak_rms_before_m, "with 0.25 s nodes there",
+          cmp.weak_rms_after_m, "with 1 s nodes", even.weak_rms_after_m)
+    assert cmp.weak_rms_after_m < 0.75 * even.weak_rms_after_m
