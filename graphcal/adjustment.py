@@ -133,6 +133,10 @@ MIN_TAU_NODE_INTERVALS = 2.5
 # Foerstner steps for each candidate correlation time (from the current components; the chosen
 # one then iterates to convergence).
 SELECTION_VCE_STEPS = 4
+# The block factors' robust weights are made again at each solution of an association until the
+# points move less than this (a bound over 30 m of range), at most IRLS_PASSES times more.
+IRLS_TOLERANCE_M = 1e-3
+IRLS_PASSES = 4
 
 # Variance components of the navigation prior: the whitened channels roll, pitch, heading,
 # along-track, cross-track, up map to five components per node group. Along- and cross-track
@@ -749,17 +753,15 @@ class Adjustment:
             self.progress(f"iteration {n} ({stage}): solving {len(corr)} observations",
                           min((n + 0.5) / (cfg.max_iterations + cfg.first_stage_iterations), 1.0))
             start = state.est
-            values = self._optimise(self._graph(priors, obs), start, order)
-            est = self.estimate_of(values, start)
+            values, est, obs = self._robust_solve(data, sigmas, priors, start, order, obs)
             res = self.residuals(data, est)
             spread = robust_std(res)
             inliers = np.abs(res) <= max(cfg.outlier_gate_k * spread, cfg.outlier_gate_min_m)
             if it == 0 and not inliers.all():
                 # The first association of a stage admits mismatches (its gate is wide): solve
                 # once more without the pairs the first solution leaves far out.
-                obs = obs_at(inliers)
-                values = self._optimise(self._graph(priors, obs), start, order)
-                est = self.estimate_of(values, start)
+                values, est, obs = self._robust_solve(data, sigmas, priors, start, order,
+                                                      obs_at(inliers), inliers)
                 res = self.residuals(data, est)
                 spread = robust_std(res[inliers])
                 inliers &= np.abs(res) <= max(cfg.outlier_gate_k * spread,
@@ -828,6 +830,33 @@ class Adjustment:
         return dict(zip(ITERATION_PARTS, (
             d["patches"] + d["matching"], d["factors"], d["solve"],
             d["covariance"] - d["correlation_time"], d["correlation_time"])))
+
+    def _robust_solve(self, data: PairSums, sigmas: Array, priors: gtsam.NonlinearFactorGraph,
+                      start: Estimate, order: gtsam.Ordering, obs: gtsam.NonlinearFactorGraph,
+                      mask: NDArray[np.bool_] | None = None
+                      ) -> tuple[gtsam.Values, Estimate, gtsam.NonlinearFactorGraph]:
+        """One association's solve from ``start``, with ``obs`` the correspondences (``mask``)
+        weighted at ``start``.
+
+        The reference's factors (``factor_core = "custom"``) carry the robust kernel and weigh
+        themselves again at every linearisation. The block factors carry it as IRLS weights,
+        fixed in a solve, so they are made again at each solution and the problem solved again
+        from ``start``, until the solution moves less than IRLS_TOLERANCE_M (at most
+        IRLS_PASSES more solves). With the start's weights alone, far from the data (the first
+        joint association where GNSS was weak) the pairs that carry the correction weigh
+        almost nothing: the solve moved the trajectory part of the way and the next gate took
+        the rest of those pairs for mismatches (the bench outage kept 50 cm of its 72, the
+        reference 16.6).
+        """
+        est = start
+        for _ in range(IRLS_PASSES + 1):
+            values = self._optimise(self._graph(priors, obs), start, order)
+            solved = self.estimate_of(values, start)
+            moved, est = self._moved(est, solved), solved
+            if self.cfg.solver.factor_core == "custom" or moved < IRLS_TOLERANCE_M:
+                break
+            obs = self.observations(data, sigmas, est)(mask)
+        return values, est, obs
 
     def _moved(self, a: Estimate, b: Estimate) -> float:
         """A bound on how far any point moved between two estimates, m (ranges up to 30 m)."""

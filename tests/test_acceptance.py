@@ -157,3 +157,15 @@ def test_nodes_closer_together_where_gnss_is_weak(sims):
     print("weak stretches: navigation", cmp.weak_rms_before_m, "with 0.25 s nodes there",
           cmp.weak_rms_after_m, "with 1 s nodes", even.weak_rms_after_m)
     assert cmp.weak_rms_after_m < 0.75 * even.weak_rms_after_m
+
+
+def test_an_outage_is_corrected_as_the_reference_factors_correct_it(sims):
+    """configs/bench_outage.toml: a 0.5 m smrmsg over most of one run. The block factors weigh
+    the pairs again at each solution of an association (IRLS), as the reference's robust
+    factors do at each linearisation: the outage comes out at most 0.3 of the navigation's
+    error (measured 0.14; with the start's weights alone 0.71, the reference 0.23 in strip)."""
+    calib, cmp = run("bench_outage", sims)
+    print("outage", cmp.weak_rms_before_m, "->", cmp.weak_rms_after_m, "good",
+          cmp.good_rms_before_m, "->", cmp.good_rms_after_m)
+    assert cmp.weak_rms_after_m <= 0.3 * cmp.weak_rms_before_m
+    assert cmp.good_rms_after_m <= cmp.good_rms_before_m
