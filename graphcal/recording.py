@@ -111,6 +111,13 @@ class Recorder:
         """A residual histogram."""
 
 
+class _Spilled(NamedTuple):
+    """An array argument a DeferredRecorder keeps in a file until the replay (not a Path any
+    recorder method might take)."""
+
+    path: Path
+
+
 class DeferredRecorder(Recorder):
     """A file recording made at the end: every call is kept and replayed on :meth:`close` into
     the recorder ``open_recorder()`` makes (e.g. a RerunRecorder.to_file).
@@ -149,7 +156,7 @@ class DeferredRecorder(Recorder):
             recorder = self._open()
             try:
                 for name, args, kwargs in calls:
-                    getattr(recorder, name)(*(np.load(a) if isinstance(a, Path) else a
+                    getattr(recorder, name)(*(np.load(a.path) if isinstance(a, _Spilled) else a
                                               for a in args), **kwargs)
             except BaseException:
                 recorder.abort()
@@ -174,7 +181,7 @@ class DeferredRecorder(Recorder):
         p = np.asarray(p_local)
         spilled = Path(self._spill.name) / f"cloud_{len(self._calls)}.npy"
         np.save(spilled, p[thin_evenly(len(p), max_points)].astype(np.float32))
-        self._keep("cloud", stage, run_name, run_index, spilled, max_points)
+        self._keep("cloud", stage, run_name, run_index, _Spilled(spilled), max_points)
 
     def world_axes(self, length_m: float = 5.0) -> None:
         self._keep("world_axes", length_m)
