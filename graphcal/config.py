@@ -102,7 +102,7 @@ class PatchConfig(_Section):
     max_rms_m: float = Field(0.02, gt=0, description="Largest RMS distance of the points from the patch plane, m")
     max_flatness: float = Field(0.05, gt=0, lt=1, description="Largest ratio of the smallest to the middle eigenvalue's square root")
     min_extent_ratio: float = Field(0.2, gt=0, le=1, description="Smallest ratio of the middle to the largest eigenvalue's square root (rejects lines)")
-    face_margin_m: float = Field(0.1, ge=0, description="Drop a patch whose plane lies closer than this to a parallel cell face (it would be cut in two)")
+    face_margin_m: float = Field(0.1, ge=0, description="A plane closer than this to a parallel cell face would be cut in two there: a level one is taken from the grid shifted half a cell up instead, a vertical one is dropped")
     sample_points: int = Field(48, ge=4, description="Points per patch carried into the factors (georeferenced each with its own time)")
     point_stride: int = Field(1, ge=1, description="Use every n-th point (thinning for very dense drives)")
 
