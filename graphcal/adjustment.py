@@ -753,12 +753,7 @@ class Adjustment:
             self.progress(f"iteration {n} ({stage}): solving {len(corr)} observations",
                           min((n + 0.5) / (cfg.max_iterations + cfg.first_stage_iterations), 1.0))
             start = state.est
-            # Reweighted solves are needed far from the data, at a stage's first association;
-            # afterwards each association's start is the previous solution, its weights the
-            # solution's weights to within a re-association, and one solve is enough (the city:
-            # the solve took 120 s of 411 with every association solved until it settled).
-            values, est, obs = self._robust_solve(data, sigmas, priors, start, order, obs,
-                                                  passes=IRLS_PASSES if it == 0 else 0)
+            values, est, obs = self._robust_solve(data, sigmas, priors, start, order, obs)
             res = self.residuals(data, est)
             spread = robust_std(res)
             inliers = np.abs(res) <= max(cfg.outlier_gate_k * spread, cfg.outlier_gate_min_m)
@@ -838,7 +833,7 @@ class Adjustment:
 
     def _robust_solve(self, data: PairSums, sigmas: Array, priors: gtsam.NonlinearFactorGraph,
                       start: Estimate, order: gtsam.Ordering, obs: gtsam.NonlinearFactorGraph,
-                      mask: NDArray[np.bool_] | None = None, passes: int = IRLS_PASSES
+                      mask: NDArray[np.bool_] | None = None
                       ) -> tuple[gtsam.Values, Estimate, gtsam.NonlinearFactorGraph]:
         """One association's solve from ``start``, with ``obs`` the correspondences (``mask``)
         weighted at ``start``.
@@ -846,15 +841,15 @@ class Adjustment:
         The reference's factors (``factor_core = "custom"``) carry the robust kernel and weigh
         themselves again at every linearisation. The block factors carry it as IRLS weights,
         fixed in a solve, so they are made again at each solution and the problem solved again
-        from ``start``, until the solution moves less than IRLS_TOLERANCE_M (at most ``passes``
-        more solves). With the start's weights alone, far from the data (the first
+        from ``start``, until the solution moves less than IRLS_TOLERANCE_M (at most
+        IRLS_PASSES more solves). With the start's weights alone, far from the data (the first
         joint association where GNSS was weak) the pairs that carry the correction weigh
         almost nothing: the solve moved the trajectory part of the way and the next gate took
         the rest of those pairs for mismatches (the bench outage kept 50 cm of its 72, the
         reference 16.6).
         """
         est = start
-        for _ in range(passes + 1):
+        for _ in range(IRLS_PASSES + 1):
             values = self._optimise(self._graph(priors, obs), start, order)
             solved = self.estimate_of(values, start)
             moved, est = self._moved(est, solved), solved
