@@ -103,6 +103,7 @@ class PatchConfig(_Section):
     max_flatness: float = Field(0.05, gt=0, lt=1, description="Largest ratio of the smallest to the middle eigenvalue's square root")
     min_extent_ratio: float = Field(0.2, gt=0, le=1, description="Smallest ratio of the middle to the largest eigenvalue's square root (rejects lines)")
     face_margin_m: float = Field(0.1, ge=0, description="Drop a patch whose plane lies closer than this to a parallel cell face (it would be cut in two)")
+    level_shifted_grid: bool = Field(False, description="Take a level plane that lies within face_margin_m of a horizontal cell face from a grid shifted half a cell up instead of dropping it: a flat street whose ground lies near a face otherwise loses all of it (simulated: 1 level patch of 701 kept, the runs' heights 0.9-2.3 cm off, 0.4-0.5 with it). Off by default: the bench outage kept 0.33 of its navigation error against 0.14, its along-track correction having come from the ground's grade; the 42-drive matrix 25 of 42 either way")
     sample_points: int = Field(48, ge=4, description="Points per patch carried into the factors (georeferenced each with its own time)")
     point_stride: int = Field(1, ge=1, description="Use every n-th point (thinning for very dense drives)")
 

@@ -19,6 +19,7 @@ Array = NDArray[np.float64]
 
 _KEY_BITS = 21  # 2**21 cells per axis: 2,097 km at 1 m cells; keys pack into one int64
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)
+_UP = 2  # the vertical axis of the local frame
 
 
 def cell_keys(p_local: Array, cell_size: float) -> NDArray[np.int64]:
@@ -88,6 +89,20 @@ PATCH_ARRAYS = tuple(f.name for f in fields(Patches) if f.name != "run")  # one 
 def extract_patches(p_local: Array, t: Array, cfg: PatchConfig, run: int = 0) -> Patches:
     """Plane patches of one run's points.
 
+    A horizontal plane that lies close to a cell face is cut in two there, each half's centroid
+    pulled into its cell (a bias of the very quantity the adjustment observes). It is dropped,
+    or with ``[patches] level_shifted_grid`` taken from a second grid instead, shifted half a
+    cell up, where it lies in the middle of a cell. Dropped, a flat street whose ground lies
+    near a face has no ground patches: simulated with no grade, the ground on a face, one run
+    kept 1 level patch of 701 at the final estimate; with weak-GNSS nodes of 0.25 s the runs
+    ended 0.9-2.3 cm off in height, 0.4-0.5 with the shifted grid. A patch's key is the primary
+    grid's cell of its centroid (for a primary patch the cell of its points), so patches of
+    both grids match each other. Vertical planes near a face are dropped either way: shifting
+    along x and y as well was measured worse on the 42-drive matrix (21 against 25 drives
+    passing, the yaw RMS 21.9 against 19.2 mdeg); the vertical shift alone 25 against 25. It
+    is off by default: it took the bench outage's along-track correction away (0.33 of the
+    navigation's error against 0.14), which the ground's grade had carried.
+
     Parameters
     ----------
     p_local : (N, 3) float64 points, local ENU metres (georeferenced with the current estimate).
@@ -96,7 +111,38 @@ def extract_patches(p_local: Array, t: Array, cfg: PatchConfig, run: int = 0) ->
     run : index of the run, stored in the result.
     """
     p_local = np.asarray(p_local, np.float64)
-    keys = cell_keys(p_local, cfg.cell_size_m)
+    t = np.asarray(t, np.float64)
+    primary, cut = _cell_patches(p_local, t, cfg, run, find_cut=cfg.level_shifted_grid)
+    if len(cut) == 0:
+        return primary
+    shifted, _ = _cell_patches(p_local[cut], t[cut], cfg, run, shift_up=True)
+    shifted.sample = cut[shifted.sample]
+    shifted.key = cell_keys(shifted.centroid, cfg.cell_size_m)
+    # only the planes the primary grid cut in two: the others it has, or rejected on merit
+    was_cut = ((np.argmax(np.abs(shifted.normal), axis=1) == _UP)
+               & (_face_distance(shifted.centroid, _UP, cfg.cell_size_m) < cfg.face_margin_m))
+    joined = Patches.concat([primary, shifted.subset(np.flatnonzero(was_cut))], run)
+    # one patch a cell and run (the tiles find patches by key), primary first, in key order
+    _, first = np.unique(joined.key, return_index=True)
+    return joined.subset(first)
+
+
+def _face_distance(centroid: Array, axis: NDArray[np.int64] | int, cell_size: float) -> Array:
+    """Distance of each centroid from the nearest primary cell face across ``axis``, m."""
+    x = np.take_along_axis(centroid, np.broadcast_to(np.asarray(axis), (len(centroid),))[:, None],
+                           1)[:, 0] / cell_size
+    return np.minimum(x - np.floor(x), np.ceil(x) - x) * cell_size
+
+
+def _cell_patches(p_local: Array, t: Array, cfg: PatchConfig, run: int, shift_up: bool = False,
+                  find_cut: bool = False) -> tuple[Patches, NDArray[np.int64]]:
+    """The patches of one grid (the primary, or shifted half a cell up) and, for the primary,
+    every point of the cells that a shifted cell around a cut one needs: of each cell whose
+    horizontal plane lies within the face margin of a face, and of the cells below and above
+    it, sparse ones included (a shifted cell missing the tail beyond the face would be biased
+    by the very truncation it is there to avoid)."""
+    shift = np.array([0.0, 0.0, 0.5 * cfg.cell_size_m if shift_up else 0.0])
+    keys = cell_keys(p_local - shift, cfg.cell_size_m)
     order = np.argsort(keys, kind="stable")
     keys_sorted = keys[order]
     starts = np.flatnonzero(np.r_[True, keys_sorted[1:] != keys_sorted[:-1]])
@@ -104,7 +150,7 @@ def extract_patches(p_local: Array, t: Array, cfg: PatchConfig, run: int = 0) ->
     enough = counts >= cfg.min_points
     starts, counts = starts[enough], counts[enough]
     if len(starts) == 0:
-        return empty_patches(run, cfg.sample_points)
+        return empty_patches(run, cfg.sample_points), np.zeros(0, np.int64)
 
     # Centre each cell's points on the cell's first point before summing, for precision.
     cell_of_sorted = np.repeat(np.arange(len(starts)), counts)
@@ -128,21 +174,27 @@ def extract_patches(p_local: Array, t: Array, cfg: PatchConfig, run: int = 0) ->
         flatness = np.sqrt(l0 / l1)
         extent_ratio = np.sqrt(l1 / l2)
     rms = np.sqrt(l0)
-    # A surface close to a cell face parallel to it is cut in two: each half's centroid is pulled
-    # into its cell along the normal, a bias of the very quantity the adjustment observes.
     centroid = anchor + mean
     dominant = np.argmax(np.abs(evecs[:, :, 0]), axis=1)
-    along = np.take_along_axis(centroid, dominant[:, None], 1)[:, 0] / cfg.cell_size_m
-    face_distance = np.minimum(along - np.floor(along), np.ceil(along) - along) * cfg.cell_size_m
+    face_distance = _face_distance(centroid - shift, dominant, cfg.cell_size_m)
     axis_aligned = np.abs(np.take_along_axis(evecs[:, :, 0], dominant[:, None], 1)[:, 0]) > 0.8
+    cut = axis_aligned & (face_distance < cfg.face_margin_m)
     keep = (
-        (~axis_aligned | (face_distance >= cfg.face_margin_m))
+        ~cut
         & (rms <= cfg.max_rms_m)
         & (flatness <= cfg.max_flatness)
         & (extent_ratio >= cfg.min_extent_ratio)
         & np.isfinite(flatness)
     )
-    t_sorted = np.asarray(t, np.float64)[idx_sorted]
+    cut_points = np.zeros(0, np.int64)
+    cut_keys = keys_sorted[starts][cut & (dominant == _UP)]
+    if find_cut and len(cut_keys):
+        # z is the key's lowest bits: the cells below and above are key -1 and +1
+        around = np.unique((cut_keys[:, None] + np.arange(-1, 2)).ravel())
+        lo = np.searchsorted(keys_sorted, around, side="left")
+        hi = np.searchsorted(keys_sorted, around, side="right")
+        cut_points = _members(order, lo, hi - lo)
+    t_sorted = t[idx_sorted]
     t_min = np.minimum.reduceat(t_sorted, seg)
     t_max = np.maximum.reduceat(t_sorted, seg)
 
@@ -168,7 +220,7 @@ def extract_patches(p_local: Array, t: Array, cfg: PatchConfig, run: int = 0) ->
         t_max=t_max[sel],
         sample=sample[sel],
         sample_mask=np.broadcast_to(mask, sample.shape)[sel].copy(),
-    )
+    ), cut_points
 
 
 def starts_in_members(counts: NDArray[np.int64]) -> NDArray[np.int64]:

@@ -102,6 +102,49 @@ def test_plane_near_a_parallel_cell_face_is_dropped(z0, noise):
     assert len(extract_patches(mid, np.zeros(len(pts)), PatchConfig())) == 9
 
 
+@pytest.mark.parametrize("z0, noise", [(1.03, 0.003), (1.005, 0.01)])
+def test_plane_near_a_parallel_cell_face_comes_from_the_shifted_grid(z0, noise):
+    """A plane at a cell face is cut in two there, each half's centroid pulled into its cell;
+    with [patches] level_shifted_grid it is taken whole from the grid shifted half a cell
+    instead: unbiased, keyed by the primary cell of its centroid, and its sample points are its
+    own."""
+    rng = np.random.default_rng(3)
+    pts = plane_points(rng, [0.0, 0.0, z0], [3, 0, 0], [0, 3, 0], 5000, noise)
+    shifted = PatchConfig(level_shifted_grid=True)
+    p = extract_patches(pts, np.zeros(len(pts)), shifted)
+    assert len(p) == 9
+    np.testing.assert_allclose(p.centroid[:, 2], z0, atol=0.002)
+    assert np.all(np.abs(p.normal[:, 2]) > 0.999)
+    assert np.array_equal(p.key, cell_keys(p.centroid, 1.0))
+    assert len(np.unique(p.key)) == 9
+    for i in range(len(p)):
+        idx = p.sample[i][p.sample_mask[i]]
+        assert np.all(np.floor(pts[idx, :2]) == np.floor(p.centroid[i, :2]))
+    # without the margin the cut halves are kept, their centroids biased along the normal
+    cut = extract_patches(pts, np.zeros(len(pts)), PatchConfig(face_margin_m=0.0))
+    assert len(cut) >= 9
+    if noise > 0.005:
+        assert np.max(np.abs(cut.centroid[:, 2] - z0)) > 0.004
+    # in the middle of the cells the primary grid keeps them
+    mid = pts + [0, 0, 0.5 - (z0 - 1.0)]
+    q = extract_patches(mid, np.zeros(len(pts)), shifted)
+    assert len(q) == 9 and np.array_equal(q.key, cell_keys(mid, 1.0)[q.sample[:, 0]])
+
+
+def test_patches_of_both_grids_match_each_other():
+    """Two runs of one floor, one 12 cm above a face (primary grid) and one 5 cm (shifted):
+    every cell pairs up, with the 7 cm between them as the residual."""
+    rng = np.random.default_rng(6)
+    runs = [plane_points(rng, [0.0, 0.0, z], [3, 0, 0], [0, 3, 0], 5000, 0.003)
+            for z in (1.12, 1.05)]
+    patches = [extract_patches(p, np.zeros(len(p)), PatchConfig(level_shifted_grid=True), run=i)
+               for i, p in enumerate(runs)]
+    assert [len(p) for p in patches] == [9, 9]
+    corr = match_patches(patches, MatchingConfig())
+    assert len(corr) == 9
+    np.testing.assert_allclose(np.abs(corr.residual), 0.07, atol=0.002)
+
+
 def test_oblique_plane_near_a_face_is_not_dropped():
     """The margin concerns planes parallel to a face; an oblique plane is not cut along it."""
     rng = np.random.default_rng(4)
