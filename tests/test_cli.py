@@ -238,9 +238,13 @@ def test_interrupt_leaves_no_half_written_file(drive, tmp_path):
     import time
 
     out = tmp_path / "interrupted"
+    # A shell starts a background job with SIGINT ignored, and the child would inherit that
+    # (the suite run with `make test &` saw the calibration finish, exit 0): a user's Ctrl-C
+    # meets the default handler, so the child gets it back.
     proc = subprocess.Popen([sys.executable, "-m", "graphcal.cli", "calibrate",
                              str(drive / "project.toml"), "--out", str(out), "--quiet"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     while not out.exists() and time.time() < deadline:  # wait until it is working
         time.sleep(0.1)
