@@ -4,6 +4,7 @@ streets that are not the estimator's own model, with PASS/FAIL per drive.
     .venv/bin/python scripts/bench_matrix.py              # 14 cases x 3 seeds -> bench/matrix.json, .md
     .venv/bin/python scripts/bench_matrix.py --only weak_sinusoids perfect_a  # merged in
     .venv/bin/python scripts/bench_matrix.py --quick      # two short drives -> bench/matrix_quick.*
+    .venv/bin/python scripts/bench_matrix.py --oracle     # told the truth -> bench/matrix_oracle.*
 
 Each case is :func:`graphcal.simulate.variety.random_drive_config` of its seed with the
 overrides that make the case (:data:`CASES`); everything not named by the case is drawn (street,
@@ -21,6 +22,13 @@ Targets per drive (all must hold for PASS):
   stretches (not for perfect navigation, where the ratio has no meaning);
 - perfect navigation: the corrected trajectory stays within 0.5 cm RMS of the truth;
 - the RMS of the last three iterations within 5 % of each other (converged, not oscillating).
+
+``--oracle`` asks whether a perfect noise model would meet the targets. Its twelve drives have
+first-order Gauss-Markov navigation errors with an honest smrmsg: the family of the estimator's
+own prior chain. Each is calibrated twice, as the matrix does and told the truth (the truth's
+correlation time, no variance components of the prior). Where both miss a target on the same
+drives, the noise model is not what is missing; the data (the street's geometry, what 1 s nodes
+can follow) are.
 """
 
 from __future__ import annotations
@@ -95,6 +103,14 @@ def replicated(cases: dict[str, dict], replicates: int) -> dict[str, dict]:
     return out
 
 
+# --oracle: first-order Gauss-Markov drives, calibrated as usual and told the truth's error model
+ORACLE_CASES = {
+    f"oracle_gm1_s{seed}": {**_case(seed, "first-order Gauss-Markov, honest smrmsg",
+                                    {"error_model": "gauss_markov_1"}), "oracle": True}
+    for seed in range(401, 413)
+}
+ORACLE_SOLVER = {"select_correlation_time": False, "estimate_prior_variance": False}
+
 # --quick: two short drives (a 50 m street, coarse scans), the smoke test
 _SHORT = {"world": {"street_length_m": 50.0}, "drive": {"lead_m": 10.0},
           "scanner": {"line_rate_hz": 40.0, "angular_step_deg": 0.6}}
@@ -123,12 +139,19 @@ def child_simulate(case: dict, out_dir: Path) -> dict:
             "simulate_s": time.perf_counter() - t0}
 
 
-def child_calibrate(out_dir: Path) -> dict:
+def told_the_truth(out_dir: Path) -> dict:
+    """Project overrides that give the estimator the truth's error model (``--oracle``)."""
+    tau = json.loads((out_dir / "truth.json").read_text())["navigation"]["correlation_time_s"]
+    return {"solver": {**ORACLE_SOLVER, "correlation_time_s": tau}}
+
+
+def child_calibrate(out_dir: Path, oracle: bool = False) -> dict:
     from graphcal.config import load_project
     from graphcal.evaluation import compare_to_truth
     from graphcal.pipeline import calibrate
 
-    project = load_project(out_dir / "project.toml", {"output": {"rerun": False}})
+    overrides: dict = {"output": {"rerun": False}, **(told_the_truth(out_dir) if oracle else {})}
+    project = load_project(out_dir / "project.toml", overrides)
     t0 = time.perf_counter()
     calib = calibrate(project, "joint")
     wall = time.perf_counter() - t0
@@ -143,6 +166,8 @@ def child_calibrate(out_dir: Path) -> dict:
         "boresight_true_deg": truth["scanner"]["true_boresight_rpy_deg"],
         "boresight_error_deg": cmp.boresight_error_deg[name],
         "boresight_sigma_deg": sc.boresight_sigma_deg,
+        "formal_sigma_deg": (sc.formal_sigma_deg if sc.formal_sigma_deg is not None
+                             else sc.boresight_sigma_deg),
         "error_over_sigma": cmp.sigma_ratio[name],
         "observability": [o.verdict for o in sc.observability],
         "good_rms_before_m": cmp.good_rms_before_m, "good_rms_after_m": cmp.good_rms_after_m,
@@ -164,7 +189,8 @@ def child(args) -> None:
         os.environ.setdefault(var, "2")
     case = json.loads(args.case_json)
     out_dir = Path(args.dir)
-    data = child_simulate(case, out_dir) if args.child == "simulate" else child_calibrate(out_dir)
+    data = (child_simulate(case, out_dir) if args.child == "simulate"
+            else child_calibrate(out_dir, case.get("oracle", False)))
     (out_dir / f"{args.child}.json").write_text(json.dumps(clean(data), indent=1))
 
 
@@ -213,8 +239,11 @@ def run_case(name: str, case: dict, work: Path, calibrate: bool = True) -> dict:
               f"{entry['simulate']['wall_s']:.0f} s", flush=True)
     if not calibrate:
         return entry
-    entry["calibrate"] = spawn("calibrate", case, out_dir)
     entry["config"] = describe_config(json.loads(cfg_text))
+    if case.get("oracle"):  # the matrix's calibration first, then the one told the truth
+        default = spawn("calibrate", {**case, "oracle": False}, out_dir)
+        entry["default"] = {"calibrate": default, **judge(default, entry["config"])}
+    entry["calibrate"] = spawn("calibrate", case, out_dir)
     entry.update(judge(entry["calibrate"], entry["config"]))
     c = entry["calibrate"]
     print(f"  {name}: calibrated in {c.get('wall_s', 0):.0f} s -> "
@@ -307,6 +336,51 @@ def summary(drives: dict) -> list[str]:
     ]
 
 
+def oracle_markdown(doc: dict) -> str:
+    """--oracle: per drive, the matrix's calibration against the one told the truth."""
+    drives = {k: d for k, d in doc["drives"].items()
+              if "boresight_error_deg" in (d.get("calibrate") or {})
+              and "boresight_error_deg" in (d.get("default", {}).get("calibrate") or {})}
+
+    def stats(key):
+        cs = [d["calibrate"] if key == "told" else d["default"]["calibrate"] for d in drives.values()]
+        js = [d if key == "told" else d["default"] for d in drives.values()]
+        err = 1000 * np.abs([c["boresight_error_deg"] for c in cs])
+        return (np.sqrt(np.mean(err ** 2, axis=0)),
+                (err > 1000 * np.asarray(BORESIGHT_TOLERANCE_DEG)).sum(axis=0),
+                sum(not j["checks"].get("good runs", True) for j in js),
+                sum(j["pass"] for j in js))
+
+    L = [f"# graphcal drive matrix told the truth (--oracle; {doc['meta']['date']}, "
+         f"{doc['meta']['machine']}, commit {doc['meta']['commit']})", "",
+         "Twelve drives with first-order Gauss-Markov navigation errors and an honest smrmsg (the "
+         "family of the estimator's own prior chain), each calibrated twice: as the matrix does "
+         "(the correlation times and the prior's variance components from the data), and told "
+         "the truth (the truth's correlation time, no variance components). Targets as in "
+         "matrix.md. Script: scripts/bench_matrix.py --oracle.", ""]
+    for key, label in (("default", "As the matrix"), ("told", "Told the truth")):
+        rms, beyond, good, n_pass = stats(key)
+        L.append(f"- **{label}:** {n_pass} of {len(drives)} pass; RMS error roll / pitch / yaw "
+                 + " / ".join(f"{x:.1f}" for x in rms) + " mdeg; beyond the tolerance "
+                 + " / ".join(str(int(b)) for b in beyond)
+                 + f"; a good run worse than the navigation on {good}.")
+    L += ["", "| drive | yaw error [mdeg] (sigma): as the matrix | told the truth (formal sigma) "
+          "| roll / pitch told [mdeg] | worst good run after / before: matrix / told "
+          "| verdict: matrix / told |", "|---|---|---|---|---|---|"]
+    for name, d in drives.items():
+        c, dc = d["calibrate"], d["default"]["calibrate"]
+        L.append(
+            f"| {name} | {1000 * dc['boresight_error_deg'][2]:+.1f} "
+            f"({1000 * dc['boresight_sigma_deg'][2]:.1f}) | "
+            f"{1000 * c['boresight_error_deg'][2]:+.1f} ({1000 * c['boresight_sigma_deg'][2]:.1f}; "
+            f"{1000 * c['formal_sigma_deg'][2]:.1f}) | "
+            + " / ".join(f"{1000 * e:+.1f}" for e in c["boresight_error_deg"][:2]) + " | "
+            f"{_f(d['default']['good_run_ratio_max'])} / {_f(d['good_run_ratio_max'])} | "
+            + " / ".join("PASS" if j["pass"] else "FAIL: " + ", ".join(j["failed"])
+                         for j in (d["default"], d)) + " |")
+    return "\n".join(L) + "\n"
+
+
 def markdown(doc: dict) -> str:
     drives = doc["drives"]
     n_pass = sum(d.get("pass", False) for d in drives.values())
@@ -371,6 +445,8 @@ def markdown(doc: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="two short drives, the smoke test")
+    ap.add_argument("--oracle", action="store_true",
+                    help="twelve drives calibrated as usual and told the truth's error model")
     ap.add_argument("--only", nargs="+", metavar="NAME", help="run only these cases "
                     f"(merged into an existing matrix.json): {', '.join(CASES)}")
     ap.add_argument("--replicates", type=int, default=3,
@@ -388,14 +464,17 @@ def main() -> None:
         child(args)
         return
 
-    cases = QUICK_CASES if args.quick else replicated(CASES, max(1, args.replicates))
+    if args.oracle:
+        cases = ORACLE_CASES
+    else:
+        cases = QUICK_CASES if args.quick else replicated(CASES, max(1, args.replicates))
     unknown = sorted(set(args.only or []) - set(cases))
     if unknown:
         ap.error(f"unknown case(s) {', '.join(unknown)}; cases: {', '.join(cases)}")
     selected = {k: v for k, v in cases.items() if not args.only or k in args.only}
     out = Path(args.out)
     work = out / "out" / "matrix"
-    stem = "matrix_quick" if args.quick else "matrix"
+    stem = "matrix_oracle" if args.oracle else "matrix_quick" if args.quick else "matrix"
     t0 = time.perf_counter()
     print(f"graphcal drive matrix: {len(selected)} drives -> {work}", flush=True)
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
@@ -412,6 +491,7 @@ def main() -> None:
     drives = {k: drives[k] for k in cases if k in drives}
     doc = clean({
         "meta": {"date": time.strftime("%Y-%m-%d %H:%M"), "quick": args.quick,
+                 "oracle": args.oracle,
                  "machine": f"{os.uname().machine}, {os.cpu_count()} cores",
                  "commit": code_identity()["commit"], "total_s": time.perf_counter() - t0,
                  "targets": {"boresight_deg": BORESIGHT_TOLERANCE_DEG,
@@ -423,7 +503,7 @@ def main() -> None:
     })
     out.mkdir(parents=True, exist_ok=True)
     previous.write_text(json.dumps(doc, indent=1))
-    md = markdown(doc)
+    md = oracle_markdown(doc) if args.oracle else markdown(doc)
     (out / f"{stem}.md").write_text(md)
     n_pass = sum(d.get("pass", False) for d in drives.values())
     print(md)

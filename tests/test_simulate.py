@@ -512,3 +512,39 @@ def bench_matrix():
     if scripts not in sys.path:
         sys.path.insert(0, scripts)
     return importlib.import_module("bench_matrix")
+
+
+def test_bench_matrix_oracle_tells_the_estimator_the_truth(survey):
+    """--oracle's second calibration runs with the truth's correlation time and no variance
+    components of the prior, and its table sets the two calibrations side by side."""
+    bm = bench_matrix()
+    truth = json.loads((survey.out_dir / "truth.json").read_text())
+    project = load_project(survey.out_dir / "project.toml", bm.told_the_truth(survey.out_dir))
+    solver = project.config.solver
+    assert solver.correlation_time_s == truth["navigation"]["correlation_time_s"]
+    assert solver.select_correlation_time is False and solver.estimate_prior_variance is False
+    assert all(case["oracle"] for case in bm.ORACLE_CASES.values())
+    assert len(bm.ORACLE_CASES) == 12
+
+    config = {"zero_errors": False}
+
+    def calibration(yaw_deg, good_ratio):
+        runs = [{"kind": "good", "rms_before_m": 0.02, "rms_after_m": 0.02 * good_ratio}]
+        return {"boresight_error_deg": [0.001, -0.001, yaw_deg],
+                "boresight_sigma_deg": [0.002, 0.002, 0.01],
+                "formal_sigma_deg": [0.002, 0.002, 0.008], "error_over_sigma": [0.5, 0.5, 1.0],
+                "runs": runs, "good_rms_before_m": 0.02, "good_rms_after_m": 0.02 * good_ratio,
+                "weak_rms_before_m": None, "rms_history_m": [0.002] * 3}
+
+    drives = {}
+    for name, (default, told) in {"a": ((0.03, 1.2), (0.01, 0.8)),
+                                  "b": ((0.005, 0.9), (0.025, 0.9))}.items():
+        d, t = calibration(*default), calibration(*told)
+        drives[name] = {"calibrate": t, **bm.judge(t, config),
+                        "default": {"calibrate": d, **bm.judge(d, config)}}
+    md = bm.oracle_markdown({"meta": {"date": "today", "machine": "here", "commit": "abc"},
+                             "drives": drives})
+    assert "**As the matrix:** 1 of 2 pass" in md and "**Told the truth:** 1 of 2 pass" in md
+    assert "a good run worse than the navigation on 1." in md
+    assert "| a | +30.0 (10.0) | +10.0 (10.0; 8.0) |" in md
+    assert "| FAIL: boresight, good runs / PASS |" in md and "| PASS / FAIL: boresight |" in md
