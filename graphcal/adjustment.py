@@ -114,6 +114,7 @@ class Problem:
     stored_paths: dict[int, str] | None = None  # the files of those runs, by run index
     # a spinning lidar's odometry between consecutive nodes of group 0 (relative-pose factors)
     motions: RelativeMotions | None = None
+    start: Estimate | None = None  # where the solve starts, when not at initial (finer nodes)
 
     @property
     def node_times(self) -> list[Array]:
@@ -678,6 +679,8 @@ class Adjustment:
             return ["boresight"]
         if not estimates_mounting:
             return ["strip"]
+        if self.p.start is not None:  # started from a solution: the boresight is there already
+            return ["joint"]
         return ["boresight", "joint"] if self.cfg.solver.coarse_to_fine else ["joint"]
 
     def solve(self) -> Solution:
@@ -686,7 +689,8 @@ class Adjustment:
                 and not self.p.estimate_trajectory:
             raise SolverError("nothing to estimate: every boresight is held and the trajectory too")
         start = time.perf_counter()
-        state = _SolveState(est=self.initial_estimate(), obs_variance=1.0,
+        state = _SolveState(est=self.p.start.copy() if self.p.start is not None
+                            else self.initial_estimate(), obs_variance=1.0,
                             prior_variance=np.ones((len(self.node_times), len(PRIOR_COMPONENTS))))
         stages = self.stages()
         for stage in stages:
@@ -743,7 +747,7 @@ class Adjustment:
             t0 = time.perf_counter()
             sigmas = base * np.sqrt(state.obs_variance)
             if state.residuals_before is None:
-                state.residuals_before = self.residuals(data, state.est)
+                state.residuals_before = self.residuals(data, self.initial_estimate())
             obs_at = self.observations(data, sigmas, state.est)
             obs = obs_at(None)
             priors = self.prior_factors(state.prior_variance, at=state.est)

@@ -20,9 +20,9 @@ return dataclasses; they never print or exit.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,6 +32,7 @@ from graphcal.config import Project
 from graphcal.drive import Drive, Progress, load_drive, no_progress
 from graphcal.incremental import Added, build_added_problem
 from graphcal.jackknife import Jackknife, jackknife_boresight, linear_jackknife, with_blocks
+from graphcal.model import Estimate
 from graphcal.problem import build_problem
 from graphcal.recording import Recorder, record_after, record_before
 from graphcal.result import CalibrationResult
@@ -81,18 +82,26 @@ def calibrate(project: Project, mode: str | None = None, *, recorder: Recorder |
                                                      boresight_deg, lever_arm, start),
                         "the two stages against a reference scanner")
     problem = build_problem(drive, mode, boresight_deg, lever_arm)
-    return _solve(project, drive, problem, mode, recorder, progress, start)
+    return _solve(project, drive, problem, mode, recorder, progress, start,
+                  rebuild=lambda finer: build_problem(finer, mode, boresight_deg, lever_arm))
 
 
 def _solve(project: Project, drive: Drive, problem: Problem, mode: str, recorder: Recorder,
-           progress: Progress, start: float) -> Calibration:
-    """Adjust a problem, with the recording before and after and the leave-one-run-out sigmas."""
+           progress: Progress, start: float,
+           rebuild: Callable[[Drive], Problem] | None = None) -> Calibration:
+    """Adjust a problem, with the recording before and after and the leave-one-run-out sigmas.
+
+    With ``rebuild`` (the problem of a drive whose project has other node spacing) a solve
+    whose residual is far above the patch noise's prediction is made again with finer nodes
+    (``[solver] refine_nodes_ratio``).
+    """
     output = project.config.output
     initial = Adjustment(problem).initial_estimate()
     before = record_before(recorder, problem, initial, drive, output.max_points_per_run)
+    done = 0  # iterations of the solves before this one (the recording's timeline goes on)
 
     def on_iteration(rec, corr, patches) -> None:
-        recorder.iteration(rec.iteration, rec.rms_m,
+        recorder.iteration(done + rec.iteration, rec.rms_m,
                            {sc.name: np.degrees(rec.boresight_rpy[s])
                             for s, sc in enumerate(problem.scanners)},
                            rec.n_correspondences, rec.sigma0)
@@ -102,6 +111,22 @@ def _solve(project: Project, drive: Drive, problem: Problem, mode: str, recorder
                                 tiles=tiles)
         solution = adjustment.solve()
         tiling = tiles.summary() if tiles is not None else None
+    finer = _finer_nodes(drive, problem, solution) if rebuild is not None else None
+    if finer is not None:
+        drive, note = finer
+        coarse, problem, done = problem, rebuild(drive), solution.iterations
+        problem.start = Estimate(solution.estimate.boresight_rpy.copy(),
+                                 solution.estimate.lever_arm.copy(),
+                                 _nodes_at(solution.estimate.nodes, coarse.node_times,
+                                           problem.node_times))
+        progress(f"solving again with nodes {problem.config.solver.node_interval_s:g} s apart",
+                 0.0)
+        with _tile_engine(project, problem) as tiles:
+            adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration,
+                                    tiles=tiles)
+            solution = adjustment.solve()
+            tiling = tiles.summary() if tiles is not None else None
+        solution.warnings.insert(0, note + f" ({1000 * _inlier_rms(solution):.1f} mm then)")
     spread = _jackknife(adjustment, drive, problem, solution, mode, progress)
     result = to_result(drive, problem, solution, time.perf_counter() - start, spread)
     if tiling:
@@ -109,6 +134,46 @@ def _solve(project: Project, drive: Drive, problem: Problem, mode: str, recorder
     record_after(recorder, problem, solution, before, output.cross_section_width_m,
                  output.max_points_per_run, drive)
     return Calibration(result, drive, problem, solution)
+
+
+def _nodes_at(nodes: list[Array], times: list[Array], at: list[Array]) -> list[Array]:
+    """Node corrections (per group, (K, 6)) at ``times``, linearly interpolated to ``at``."""
+    t, v = np.concatenate(times), np.concatenate(nodes)
+    return [np.stack([np.interp(ts, t, v[:, k]) for k in range(6)], -1) for ts in at]
+
+
+def _inlier_rms(sol: Solution) -> float:
+    res = sol.residuals_after if sol.inliers is None else sol.residuals_after[sol.inliers]
+    return float(np.sqrt(np.mean(res ** 2)))
+
+
+def _finer_nodes(drive: Drive, problem: Problem, sol: Solution) -> tuple[Drive, str] | None:
+    """The drive with finer trajectory nodes, and why, when the solve's residual says its nodes
+    cannot follow the navigation's errors ([solver] refine_nodes_ratio); else None.
+
+    Linear nodes a second apart follow a smooth navigation error to well below the patch
+    noise; an error that is rough at short times (a first-order Gauss-Markov process, a random
+    walk) leaves millimetres between them, correlated along the run, which the adjustment
+    then explains with the directions the patches barely see: the yaw, the along-track.
+    """
+    solver = problem.config.solver
+    fine = solver.refine_node_interval_s
+    if (not problem.estimate_trajectory or solver.refine_nodes_ratio <= 0
+            or solver.node_interval_s <= fine or sol.predicted_std_m <= 0):
+        return None
+    rms = _inlier_rms(sol)
+    if rms <= solver.refine_nodes_ratio * sol.predicted_std_m:
+        return None
+    config = drive.project.config.model_copy(deep=True)
+    config.solver.node_interval_s = fine
+    finer = replace(drive, project=drive.project.model_copy(update={"config": config}))
+    note = (f"trajectory nodes {fine:g} s apart instead of {solver.node_interval_s:g}: at "
+            f"{solver.node_interval_s:g} s the residual std was {1000 * rms:.1f} mm, "
+            f"{rms / sol.predicted_std_m:.1f}x what the patch noise predicts "
+            f"({1000 * sol.predicted_std_m:.1f} mm; [solver] refine_nodes_ratio "
+            f"{solver.refine_nodes_ratio:g}), so the nodes could not follow the navigation's "
+            "errors")
+    return finer, note
 
 
 def _untiled(calib: Calibration, what: str) -> Calibration:
@@ -176,10 +241,7 @@ def _calibrate_against_reference(project: Project, drive: Drive, mode: str, reco
             stage2.scanners[s].lever_arm = sol1.estimate.lever_arm[s].copy()
             est.boresight_rpy[s] = sol1.estimate.boresight_rpy[s]
             est.lever_arm[s] = sol1.estimate.lever_arm[s]
-    t1 = np.concatenate(stage1.node_times)
-    v1 = np.concatenate(sol1.estimate.nodes)
-    est.nodes = [np.stack([np.interp(times, t1, v1[:, k]) for k in range(6)], -1)
-                 for times in stage2.node_times]
+    est.nodes = _nodes_at(sol1.estimate.nodes, stage1.node_times, stage2.node_times)
     stage2.initial = est
     sol2 = Adjustment(stage2, progress=progress).solve()
     result = to_result(drive, stage2, sol2, time.perf_counter() - start)

@@ -1,10 +1,17 @@
-"""Trajectory nodes closer together where GNSS is weak (graphcal.problem.refine_weak)."""
+"""Trajectory nodes closer together where GNSS is weak (graphcal.problem.refine_weak), and
+everywhere when the residual says the nodes cannot follow the navigation's errors
+([solver] refine_nodes_ratio)."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from graphcal.api import calibrate
+from graphcal.config import load_project
+from graphcal.evaluation import compare_to_truth
 from graphcal.problem import WEAK_GNSS_FACTOR, refine_weak
+from sims import simulate_small, small_street
 
 
 class Accuracy:
@@ -40,3 +47,49 @@ def test_kept_without_an_accuracy_or_a_fine_interval_or_a_raised_smrmsg():
     for accuracy, fine_s in ((None, 0.25), (Accuracy(3.5, 5.5), 0.0),
                              (Accuracy(3.5, 5.5, weak_m=0.9 * WEAK_GNSS_FACTOR * 0.02), 0.25)):
         np.testing.assert_array_equal(refine_weak(coarse, accuracy, fine_s)[0], coarse[0])
+
+
+def _calibrated(sim, **solver):
+    """The joint calibration of a simulated drive, its residual / prediction and its truth."""
+    project = load_project(sim.out_dir / "project.toml",
+                           {"output": {"rerun": False}, "solver": solver})
+    calib = calibrate(project, "joint")
+    noise = calib.result.noise_model
+    return calib, compare_to_truth(calib, sim.out_dir / "truth.json"), noise
+
+
+@pytest.fixture(scope="module")
+def rough(tmp_path_factory):
+    """Good GNSS with first-order Gauss-Markov errors: rough at short times."""
+    return simulate_small(tmp_path_factory, "rough", small_street(
+        31, (0.3, -0.2, 0.4), 'error_model = "gauss_markov_1"\ncorrelation_time_s = 15.0'))
+
+
+@pytest.fixture(scope="module")
+def smooth(tmp_path_factory):
+    """The same street with the default, smooth (second-order) errors."""
+    return simulate_small(tmp_path_factory, "smooth", small_street(31, (0.3, -0.2, 0.4)))
+
+
+def test_a_rough_navigation_error_is_solved_again_with_finer_nodes(rough):
+    coarse, coarse_truth, _ = _calibrated(rough, refine_nodes_ratio=0.0)
+    fine, fine_truth, noise = _calibrated(rough)
+    # the premise: at 1 s nodes the residual is far above what the patch noise predicts
+    ratio = coarse.result.residual_std_after_m / noise.predicted_residual_std_m
+    assert ratio > 2.0, ratio
+    assert coarse.result.settings["node_interval_s"] == 1.0
+    assert not any(w.startswith("trajectory nodes") for w in coarse.result.warnings)
+    assert fine.result.settings["node_interval_s"] == 0.25
+    note = [w for w in fine.result.warnings if w.startswith("trajectory nodes 0.25 s apart")]
+    assert len(note) == 1 and "instead of 1: at 1 s the residual std was" in note[0], note
+    assert len(fine.problem.runs[0].node_times) > 3 * len(coarse.problem.runs[0].node_times)
+    # finer nodes follow the error: a smaller residual, and the trajectory nearer the truth
+    assert fine.result.residual_std_after_m < 0.7 * coarse.result.residual_std_after_m
+    assert fine_truth.trajectory_rms_after_m < coarse_truth.trajectory_rms_after_m
+
+
+def test_a_smooth_navigation_error_keeps_its_nodes(smooth):
+    calib, _, noise = _calibrated(smooth)
+    assert calib.result.residual_std_after_m < 2.0 * noise.predicted_residual_std_m
+    assert calib.result.settings["node_interval_s"] == 1.0
+    assert not any(w.startswith("trajectory nodes") for w in calib.result.warnings)
