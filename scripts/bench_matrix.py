@@ -343,8 +343,8 @@ def oracle_markdown(doc: dict) -> str:
               and "boresight_error_deg" in (d.get("default", {}).get("calibrate") or {})}
 
     def stats(key):
-        cs = [d["calibrate"] if key == "told" else d["default"]["calibrate"] for d in drives.values()]
         js = [d if key == "told" else d["default"] for d in drives.values()]
+        cs = [j["calibrate"] for j in js]
         err = 1000 * np.abs([c["boresight_error_deg"] for c in cs])
         return (np.sqrt(np.mean(err ** 2, axis=0)),
                 (err > 1000 * np.asarray(BORESIGHT_TOLERANCE_DEG)).sum(axis=0),
