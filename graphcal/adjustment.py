@@ -193,6 +193,7 @@ class Solution:
     prior_variance: Array | None = None  # (G, 5) final components of the navigation prior
     correlation_time_s: Array | None = None  # (5,) the prior chain's, per component
     predicted_std_m: float = 0.0  # residual std the patch noise alone predicts
+    residual_std_m: float = 0.0  # RMS of the final residuals within the gate (the inliers)
     inliers: NDArray[np.bool_] | None = None  # (M,) final correspondences within the gate
     converged: bool = True
     warnings: list[str] = field(default_factory=list)
@@ -1217,7 +1218,8 @@ class Adjustment:
             initial_values=self.values_of(self.initial_estimate()),
             prior_variance=state.prior_variance if self.trajectory_free else None,
             correlation_time_s=self.tau.copy() if self.trajectory_free else None,
-            predicted_std_m=predicted, inliers=last.inliers, converged=state.converged,
+            predicted_std_m=predicted, residual_std_m=rms_inliers, inliers=last.inliers,
+            converged=state.converged,
             warnings=warnings,
         )
 

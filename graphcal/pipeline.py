@@ -126,7 +126,7 @@ def _solve(project: Project, drive: Drive, problem: Problem, mode: str, recorder
                                     tiles=tiles)
             solution = adjustment.solve()
             tiling = tiles.summary() if tiles is not None else None
-        solution.warnings.insert(0, note + f" ({1000 * _inlier_rms(solution):.1f} mm then)")
+        solution.warnings.insert(0, note + f" ({1000 * solution.residual_std_m:.1f} mm then)")
     spread = _jackknife(adjustment, drive, problem, solution, mode, progress)
     result = to_result(drive, problem, solution, time.perf_counter() - start, spread)
     if tiling:
@@ -140,11 +140,6 @@ def _nodes_at(nodes: list[Array], times: list[Array], at: list[Array]) -> list[A
     """Node corrections (per group, (K, 6)) at ``times``, linearly interpolated to ``at``."""
     t, v = np.concatenate(times), np.concatenate(nodes)
     return [np.stack([np.interp(ts, t, v[:, k]) for k in range(6)], -1) for ts in at]
-
-
-def _inlier_rms(sol: Solution) -> float:
-    res = sol.residuals_after if sol.inliers is None else sol.residuals_after[sol.inliers]
-    return float(np.sqrt(np.mean(res ** 2)))
 
 
 def _finer_nodes(drive: Drive, problem: Problem, sol: Solution) -> tuple[Drive, str] | None:
@@ -161,7 +156,7 @@ def _finer_nodes(drive: Drive, problem: Problem, sol: Solution) -> tuple[Drive, 
     if (not problem.estimate_trajectory or solver.refine_nodes_ratio <= 0
             or solver.node_interval_s <= fine or sol.predicted_std_m <= 0):
         return None
-    rms = _inlier_rms(sol)
+    rms = sol.residual_std_m
     if rms <= solver.refine_nodes_ratio * sol.predicted_std_m:
         return None
     config = drive.project.config.model_copy(deep=True)
