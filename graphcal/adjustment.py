@@ -125,9 +125,14 @@ class Problem:
         return [groups[g] for g in range(len(groups))]
 
 
-# Nodes per window of a block factor: the correspondences whose first and last nodes share windows
-# form one factor (graphcal.factors.make_block_factor).
-BLOCK_NODES = 2
+# Seconds of trajectory per window of a block factor: the correspondences whose first and last
+# nodes share windows form one factor (graphcal.factors.make_block_factor), at least two nodes a
+# window. A window of a fixed number of nodes makes four times the factors at nodes 0.25 s apart,
+# and each factor's linearisation copies every value of the graph for its Python call (gtsam's
+# CustomFactor): on a drive of 889 nodes 2,855 factors spent 31 % of iSAM2's update copying
+# Values, and its solves took 56 s (15 s with windows of 2 s). At 1 s nodes larger windows slow
+# the variance components' cliques more than they speed the solve.
+BLOCK_SECONDS = 2.0
 
 # The shortest correlation time the evidence may choose, in node intervals.
 MIN_TAU_NODE_INTERVALS = 2.5
@@ -287,6 +292,10 @@ class Adjustment:
         self.node_times = problem.node_times
         self.node_offset = np.cumsum([0] + [len(t) for t in self.node_times])
         self.run_node_offset = self.node_offset[[r.group for r in problem.runs]]
+        steps = np.concatenate([np.diff(t) for t in self.node_times]) if self.node_times else []
+        # Nodes per window of a block factor (BLOCK_SECONDS at the nodes' usual spacing).
+        self.block_nodes = max(2, round(BLOCK_SECONDS / float(np.median(steps))) if len(steps)
+                               else 2)
         # Whether the trajectory is a variable in the current stage (held in the first stage of
         # a joint solve).
         self.trajectory_free = problem.estimate_trajectory
@@ -536,7 +545,7 @@ class Adjustment:
         from them (the solve, the one without the mismatches, the variance components').
         """
         sums = self.pair_sums(patches, corr)
-        order = np.lexsort(block_keys(sums.nodes, sums.scanners).T[::-1])
+        order = np.lexsort(block_keys(sums.nodes, sums.scanners, self.block_nodes).T[::-1])
         if np.array_equal(order, np.arange(len(order))):
             return sums, corr
         return sums.subset(order), corr.subset(order)
@@ -604,7 +613,7 @@ class Adjustment:
         """The correspondences (those where ``mask`` is set) as block factors.
 
         A block holds the correspondences whose first and last nodes fall in the same windows
-        of ``BLOCK_NODES`` nodes (and that see the same scanners): one Python call per block
+        of :attr:`block_nodes` nodes (and that see the same scanners): one Python call per block
         and linearisation instead of one per correspondence, and only a few nodes more in a
         block than in its correspondences. The robust kernel becomes IRLS weights of the
         residuals at ``est`` (the linearisation point of the solve they enter), folded into
@@ -617,7 +626,8 @@ class Adjustment:
         u = self.residuals(sums, est)[index] / sigmas[index]
         row_sigma = sigmas[index] / np.sqrt(robust_weights(u, kernel, self.cfg.solver.robust_k))
         nodes, scanners = sums.nodes[index], sums.scanners[index]
-        key = block_keys(nodes, scanners) if self.trajectory_free else scanners
+        key = (block_keys(nodes, scanners, self.block_nodes) if self.trajectory_free
+               else scanners)
         _, block_of = np.unique(key, axis=0, return_inverse=True)
         block_of = block_of.ravel()
         order = np.argsort(block_of, kind="stable")
@@ -1338,11 +1348,12 @@ class _SolveState:
     warnings: list[str] = field(default_factory=list)
 
 
-def block_keys(nodes: NDArray[np.int64], scanners: NDArray[np.int64]) -> NDArray[np.int64]:
-    """(M, 2 + S) what puts correspondences into one block factor: the windows of
-    ``BLOCK_NODES`` nodes of their first and last node, and their scanners."""
+def block_keys(nodes: NDArray[np.int64], scanners: NDArray[np.int64], window: int
+               ) -> NDArray[np.int64]:
+    """(M, 2 + S) what puts correspondences into one block factor: the windows of ``window``
+    nodes of their first and last node, and their scanners."""
     first = np.where(nodes >= 0, nodes, np.iinfo(np.int64).max).min(axis=1)
-    return np.column_stack([first // BLOCK_NODES, nodes.max(axis=1) // BLOCK_NODES, scanners])
+    return np.column_stack([first // window, nodes.max(axis=1) // window, scanners])
 
 
 def _joint_block(cov: CliqueCovariance, keys: list[int]) -> Array:

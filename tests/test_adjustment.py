@@ -125,6 +125,25 @@ def test_sparse_covariance_agrees_with_the_dense_inverse(joint, joint_dense):
         [h.sigma0 for h in joint_dense.history], rel=1e-8)
 
 
+def test_block_windows_group_rows_without_changing_the_solution(drive, joint):
+    """How many nodes a block factor's window spans changes only how the rows are grouped
+    into factors (fewer, larger ones at fine node spacing: Adjustment.block_nodes), not the
+    least-squares problem: the same boresight to 1e-9 deg, nodes to a micrometre, sigmas to
+    1e-6, in the same iterations."""
+    prob = Problem(drive.runs, [ScannerSetup("s", np.zeros(3), LEVER.copy())], _priors(drive.runs),
+                   _config(), estimate_trajectory=True)
+    adj = Adjustment(prob)
+    assert adj.block_nodes == 2  # the fewest, at the scene's 2 s nodes
+    adj.block_nodes = 6
+    wide = adj.solve()
+    np.testing.assert_allclose(np.degrees(wide.estimate.boresight_rpy),
+                               np.degrees(joint.estimate.boresight_rpy), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.concatenate(wide.estimate.nodes),
+                               np.concatenate(joint.estimate.nodes), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(wide.boresight_cov[0], joint.boresight_cov[0], rtol=1e-6)
+    assert wide.iterations == joint.iterations
+
+
 def test_joint_recovers_the_boresight(drive, joint):
     err = np.degrees(joint.estimate.boresight_rpy[0] - drive.true_rpy)
     sigma = _sigma_deg(joint)
