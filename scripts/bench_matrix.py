@@ -475,6 +475,11 @@ def main() -> None:
     out = Path(args.out)
     work = out / "out" / "matrix"
     stem = "matrix_oracle" if args.oracle else "matrix_quick" if args.quick else "matrix"
+    # The children share the cores: two drives at a time with two BLAS threads each took twice
+    # as long (weak_random_walk_s207: 206 s against 96 with one thread each).
+    threads = str(max(1, (os.cpu_count() or 1) // max(1, args.jobs)))
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, threads)
     t0 = time.perf_counter()
     print(f"graphcal drive matrix: {len(selected)} drives -> {work}", flush=True)
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
