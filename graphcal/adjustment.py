@@ -139,10 +139,9 @@ MIN_TAU_NODE_INTERVALS = 2.5
 # Foerstner steps for each candidate correlation time (from the current components; the chosen
 # one then iterates to convergence).
 SELECTION_VCE_STEPS = 4
-# The block factors' robust weights are made again at each solution of an association until no
-# residual moves by more than this many of its sigmas (then no weight changes by more than a few
-# per cent: the weights' fixed point), at most IRLS_PASSES times more.
-IRLS_TOLERANCE = 0.1
+# The block factors' robust weights are made again at each solution of an association until the
+# points move less than this (a bound over 30 m of range), at most IRLS_PASSES times more.
+IRLS_TOLERANCE_M = 1e-3
 IRLS_PASSES = 4
 
 # Variance components of the navigation prior: the whitened channels roll, pitch, heading,
@@ -857,25 +856,19 @@ class Adjustment:
         The reference's factors (``factor_core = "custom"``) carry the robust kernel and weigh
         themselves again at every linearisation. The block factors carry it as IRLS weights,
         fixed in a solve, so they are made again at each solution and the problem solved again
-        from ``start``, until no residual of ``mask`` moves by more than IRLS_TOLERANCE of its
-        sigma (at most IRLS_PASSES more solves). A bound on how far the points move (the test
-        before) waited for nodes the patches barely see: with nodes 0.25 s apart it asked for
-        five solves where the residuals' RMS changed by a micrometre after the second. With the
-        start's weights alone, far from the data (the first
+        from ``start``, until the solution moves less than IRLS_TOLERANCE_M (at most
+        IRLS_PASSES more solves). With the start's weights alone, far from the data (the first
         joint association where GNSS was weak) the pairs that carry the correction weigh
         almost nothing: the solve moved the trajectory part of the way and the next gate took
         the rest of those pairs for mismatches (the bench outage kept 50 cm of its 72, the
         reference 16.6).
         """
-        keep = slice(None) if mask is None else mask
-        est, res = start, self.residuals(data, start)[keep]
+        est = start
         for _ in range(IRLS_PASSES + 1):
             values = self._optimise(self._graph(priors, obs), start, order)
-            est = self.estimate_of(values, start)
-            if self.cfg.solver.factor_core == "custom":
-                break
-            res, prev = self.residuals(data, est)[keep], res
-            if np.max(np.abs(res - prev) / sigmas[keep], initial=0.0) < IRLS_TOLERANCE:
+            solved = self.estimate_of(values, start)
+            moved, est = self._moved(est, solved), solved
+            if self.cfg.solver.factor_core == "custom" or moved < IRLS_TOLERANCE_M:
                 break
             obs = self.observations(data, sigmas, est)(mask)
         return values, est, obs
