@@ -608,6 +608,35 @@ class Adjustment:
             factors.append(make_custom_factor(data, keys, self.noise(float(sigma))))
         return factors
 
+    def _blocks(self, sums: PairSums, sigmas: Array, est: Estimate,
+                mask: NDArray[np.bool_] | None) -> tuple[Array, list[tuple[NDArray[np.int64],
+                                                                        Array, list[int]]]]:
+        """How :meth:`observation_blocks` groups the correspondences ``mask``: the rows' sigmas
+        with the robust weights at ``est`` folded in, and per block its rows (into ``sums``),
+        its nodes (global indices) and its scanners."""
+        index = np.arange(len(sums)) if mask is None else np.flatnonzero(mask)
+        if len(index) == 0:
+            return np.zeros(0), []
+        kernel = self.cfg.solver.robust_kernel
+        u = self.residuals(sums, est)[index] / sigmas[index]
+        row_sigma = np.full(len(sums), np.inf)
+        row_sigma[index] = sigmas[index] / np.sqrt(robust_weights(u, kernel,
+                                                                  self.cfg.solver.robust_k))
+        nodes, scanners = sums.nodes[index], sums.scanners[index]
+        key = (block_keys(nodes, scanners, self.block_nodes) if self.trajectory_free
+               else scanners)
+        _, block_of = np.unique(key, axis=0, return_inverse=True)
+        block_of = block_of.ravel()
+        order = np.argsort(block_of, kind="stable")
+        bounds = np.r_[0, np.flatnonzero(np.diff(block_of[order])) + 1, len(order)]
+        blocks = []
+        for b0, b1 in itertools.pairwise(bounds):
+            rows = index[order[b0:b1]]
+            block_nodes = np.unique(sums.nodes[rows][sums.nodes[rows] >= 0])
+            used = np.unique(sums.scanners[rows][sums.scanners[rows] >= 0]).tolist()
+            blocks.append((rows, block_nodes, used))
+        return row_sigma, blocks
+
     def observation_blocks(self, sums: PairSums, sigmas: Array, est: Estimate,
                            mask: NDArray[np.bool_] | None = None) -> list[gtsam.CustomFactor]:
         """The correspondences (those where ``mask`` is set) as block factors.
@@ -619,33 +648,17 @@ class Adjustment:
         residuals at ``est`` (the linearisation point of the solve they enter), folded into
         the rows' sigmas: at ``est`` the linearised system is the kernel's.
         """
-        index = np.arange(len(sums)) if mask is None else np.flatnonzero(mask)
-        if len(index) == 0:
-            return []
-        kernel = self.cfg.solver.robust_kernel
-        u = self.residuals(sums, est)[index] / sigmas[index]
-        row_sigma = sigmas[index] / np.sqrt(robust_weights(u, kernel, self.cfg.solver.robust_k))
-        nodes, scanners = sums.nodes[index], sums.scanners[index]
-        key = (block_keys(nodes, scanners, self.block_nodes) if self.trajectory_free
-               else scanners)
-        _, block_of = np.unique(key, axis=0, return_inverse=True)
-        block_of = block_of.ravel()
-        order = np.argsort(block_of, kind="stable")
-        bounds = np.r_[0, np.flatnonzero(np.diff(block_of[order])) + 1, len(order)]
+        row_sigma, blocks = self._blocks(sums, sigmas, est, mask)
         all_nodes = np.concatenate(est.nodes)
         sc = self.p.scanners
         factors = []
-        for b0, b1 in itertools.pairwise(bounds):
-            rows = order[b0:b1]
-            global_nodes = nodes[rows]
-            valid = global_nodes >= 0
-            block_nodes = np.unique(global_nodes[valid])
-            picked = index[rows]
-            if picked[-1] - picked[0] + 1 == len(picked):  # a run of rows (sums in block order)
-                picked = slice(int(picked[0]), int(picked[-1]) + 1)  # views, not copies
-            sub = sums.subset(picked, np.where(valid, np.searchsorted(block_nodes,
-                                                                      global_nodes), -1))
-            used = set(np.unique(sub.scanners[sub.scanners >= 0]).tolist())
+        for rows, block_nodes, used in blocks:
+            global_nodes = sums.nodes[rows]
+            picked = rows
+            if rows[-1] - rows[0] + 1 == len(rows):  # a run of rows (sums in block order)
+                picked = slice(int(rows[0]), int(rows[-1]) + 1)  # views, not copies
+            sub = sums.subset(picked, np.where(global_nodes >= 0,
+                                               np.searchsorted(block_nodes, global_nodes), -1))
             keys = FactorKeys(
                 node_keys=[node_key(int(g)) for g in block_nodes] if self.trajectory_free
                 else None,
@@ -661,6 +674,85 @@ class Adjustment:
                 raise SolverError("a correspondence without unknowns: nothing to estimate")
             factors.append(make_block_factor(sub, keys, row_sigma[rows]))
         return factors
+
+    def linear_observation_blocks(self, sums: PairSums, sigmas: Array, est: Estimate,
+                                  mask: NDArray[np.bool_] | None
+                                  ) -> Callable[[Estimate], list[gtsam.LinearContainerFactor]]:
+        """The block factors of :meth:`observation_blocks` (weights at ``est``) as a function
+        of the point they are linearised at: linear factors in the unknowns themselves, what
+        gtsam's linearisation of the block factors gives there, every row formed at once.
+
+        A block factor's linearisation is one Python call from gtsam, and each call copies
+        every value of the graph (pybind11 hands the CustomFactor a copy of the Values): time
+        in factors x variables. These factors make no call: each block is a gtsam.JacobianFactor
+        of all its keys (built through a GaussianConditional, the one binding that takes any
+        number of terms), held at the zero point (LinearContainerFactor), exact at any values
+        as the navigation priors are.
+        """
+        row_sigma, blocks = self._blocks(sums, sigmas, est, mask)
+        if not blocks:
+            return lambda at: []
+        rows = np.concatenate([r for r, _, _ in blocks])
+        sizes = np.array([len(r) for r, _, _ in blocks])
+        starts = np.r_[0, np.cumsum(sizes)]
+        n_keys = np.array([len(g) for _, g, _ in blocks])
+        k_max = int(n_keys.max()) if self.trajectory_free else 0
+        block_of = np.repeat(np.arange(len(blocks)), sizes)
+        # each row's block nodes (padded with node 0) and each slot's place among them
+        row_keys = np.zeros((len(rows), max(k_max, 1)), np.int64)
+        slot_place = np.full(sums.nodes[rows].shape, -1)
+        if self.trajectory_free:
+            for i, (r, g, _) in enumerate(blocks):
+                row_keys[starts[i]:starts[i + 1], :len(g)] = g
+                slot = sums.nodes[r]
+                slot_place[starts[i]:starts[i + 1]] = np.where(slot >= 0,
+                                                               np.searchsorted(g, slot), -1)
+        w = 1.0 / row_sigma[rows]
+        on = sums.scanners[rows]
+        sc = self.p.scanners
+        variables = [(s, kind) for s in range(len(sc)) for kind in ("rpy", "lever")
+                     if (sc[s].estimate_boresight if kind == "rpy" else sc[s].estimate_lever_arm)]
+        keyed = [[node_key(int(n)) for n in g] if self.trajectory_free else []
+                 for _, g, _ in blocks]
+        unit = [gtsam.noiseModel.Unit.Create(int(n)) for n in sizes]
+        zero6, zero3 = np.zeros(6), np.zeros(3)
+        index = np.arange(len(rows))
+
+        def at(x: Estimate) -> list[gtsam.LinearContainerFactor]:
+            all_nodes = np.concatenate(x.nodes)
+            r, J_nodes, J_rpy, J_lever = sums.rows(all_nodes, x.boresight_rpy, x.lever_arm)
+            b = -r[rows] * w
+            A_nodes = np.zeros((len(rows), max(k_max, 1), 6))
+            if self.trajectory_free:
+                J = J_nodes[rows]
+                for j in range(J.shape[1]):  # a slot is one place of its row: no repeats
+                    ok = slot_place[:, j] >= 0
+                    A_nodes[index[ok], slot_place[ok, j]] += J[ok, j]
+                A_nodes *= w[:, None, None]
+                b += np.einsum("nkq,nkq->n", A_nodes, all_nodes[row_keys])
+            mounting = {}
+            for s, kind in variables:
+                Jm, value = (J_rpy, x.boresight_rpy[s]) if kind == "rpy" else (J_lever,
+                                                                              x.lever_arm[s])
+                A = np.einsum("ns,nsq->nq", on == s, Jm[rows]) * w[:, None]
+                b += A @ value
+                mounting[s, kind] = A
+            factors = []
+            for i, (_, _, used) in enumerate(blocks):
+                sl = slice(starts[i], starts[i + 1])
+                terms = [(k, A_nodes[sl, j]) for j, k in enumerate(keyed[i])]
+                terms += [(rpy_key(s) if kind == "rpy" else lever_key(s), mounting[s, kind][sl])
+                          for s, kind in variables if s in used]
+                if not terms:
+                    raise SolverError("a correspondence without unknowns: nothing to estimate")
+                zero = gtsam.Values()
+                for k, A in terms:
+                    zero.insert(k, zero6 if A.shape[1] == 6 else zero3)
+                factors.append(gtsam.LinearContainerFactor(gtsam.JacobianFactor(
+                    gtsam.GaussianConditional(terms, 1, b[sl], unit[i])), zero))
+            return factors
+
+        return at
 
     def observations(self, sums: PairSums, sigmas: Array, est: Estimate
                      ) -> Callable[[NDArray[np.bool_] | None], gtsam.NonlinearFactorGraph]:
@@ -863,15 +955,29 @@ class Adjustment:
         the rest of those pairs for mismatches (the bench outage kept 50 cm of its 72, the
         reference 16.6).
         """
-        est = start
+        est, weighted_at = start, start
         for _ in range(IRLS_PASSES + 1):
-            values = self._optimise(self._graph(priors, obs), start, order)
+            if self._linear_core:  # the block factors linearised in numpy (no gtsam callback)
+                values = self._optimise(priors, start, order, linear=(
+                    self.linear_observation_blocks(data, sigmas, weighted_at, mask)))
+            else:
+                values = self._optimise(self._graph(priors, obs), start, order)
             solved = self.estimate_of(values, start)
             moved, est = self._moved(est, solved), solved
             if self.cfg.solver.factor_core == "custom" or moved < IRLS_TOLERANCE_M:
                 break
-            obs = self.observations(data, sigmas, est)(mask)
+            weighted_at = est
+            if not self._linear_core:
+                obs = self.observations(data, sigmas, est)(mask)
+        if self._linear_core and weighted_at is not start:
+            obs = self.observations(data, sigmas, weighted_at)(mask)
         return values, est, obs
+
+    @property
+    def _linear_core(self) -> bool:
+        """Whether the solves take the block factors linearised in numpy (iSAM2 and the block
+        core; the reference's factors and batch LM linearise themselves)."""
+        return self.cfg.solver.factor_core == "blocks" and self.cfg.solver.optimizer == "isam2"
 
     def _moved(self, a: Estimate, b: Estimate) -> float:
         """A bound on how far any point moved between two estimates, m (ranges up to 30 m)."""
@@ -884,11 +990,47 @@ class Adjustment:
         return move
 
     def _optimise(self, graph: gtsam.NonlinearFactorGraph, est: Estimate, order: gtsam.Ordering,
-                  polish: bool = False) -> gtsam.Values:
-        """One iteration's solution: iSAM2 (one relinearisation) or batch LM."""
+                  polish: bool = False,
+                  linear: Callable[[Estimate], list[gtsam.LinearContainerFactor]] | None = None
+                  ) -> gtsam.Values:
+        """One iteration's solution: iSAM2 (one relinearisation) or batch LM.
+
+        With ``linear`` (the block factors linearised at an estimate,
+        :meth:`linear_observation_blocks`; iSAM2 only), ``graph`` holds the rest and each
+        relinearisation forms the observations again at the new estimate: the same Gauss-Newton
+        steps as iSAM2's relinearisation of the block factors, without gtsam's Python calls.
+        """
+        if linear is not None:
+            return self._optimise_linear(graph, linear, est, order, 5 if polish else 1)
         if self.cfg.solver.optimizer == "lm":
             return gtsam.LevenbergMarquardtOptimizer(graph, self.values_of(est),
                                                      self._lm_params(graph)).optimize()
+        params = self._isam_params()
+        isam = gtsam.ISAM2(params)
+        isam.update(graph, self.values_of(est))
+        values = isam.calculateEstimate()
+        return self._relinearise(isam, values, order, max_updates=5 if polish else 1)
+
+    def _optimise_linear(self, priors: gtsam.NonlinearFactorGraph,
+                         linear: Callable[[Estimate], list[gtsam.LinearContainerFactor]],
+                         est: Estimate, order: gtsam.Ordering, max_updates: int,
+                         tolerance: float = 1e-7) -> gtsam.Values:
+        """iSAM2 on the priors and the observations linearised at ``est``, then relinearised
+        at each solution, at most ``max_updates`` times, until the estimate moves less than
+        ``tolerance`` (rad, m): as :meth:`_relinearise`."""
+        values = self.values_of(est)
+        for update in range(max_updates + 1):
+            isam = gtsam.ISAM2(self._isam_params())
+            isam.update(self._graph(priors, linear(est)), values)
+            solved = isam.calculateEstimate()
+            step = self._max_change(values, solved, order)
+            values, est = solved, self.estimate_of(solved, est)
+            if update > 0 and step < tolerance:
+                break
+        return values
+
+    @staticmethod
+    def _isam_params() -> gtsam.ISAM2Params:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(1e-6)  # rad and m: 6e-5 deg, 1 micrometre
         params.relinearizeSkip = 1
@@ -897,10 +1039,7 @@ class Adjustment:
         gauss_newton = gtsam.ISAM2GaussNewtonParams()
         gauss_newton.setWildfireThreshold(0.0)
         params.setOptimizationParams(gauss_newton)
-        isam = gtsam.ISAM2(params)
-        isam.update(graph, self.values_of(est))
-        values = isam.calculateEstimate()
-        return self._relinearise(isam, values, order, max_updates=5 if polish else 1)
+        return params
 
     def _polish(self, state: _SolveState, order: gtsam.Ordering) -> None:
         """The final solve: the last correspondences less their outliers, weighted with the
@@ -910,7 +1049,13 @@ class Adjustment:
         last.sigmas = last.base * np.sqrt(state.obs_variance)
         last.priors = self.prior_factors(state.prior_variance, at=state.est)
         last.obs = self.observations(last.data, last.sigmas, state.est)(last.inliers)
-        values = self._optimise(self._graph(last.priors, last.obs), state.est, order, polish=True)
+        if not self._linear_core:
+            values = self._optimise(self._graph(last.priors, last.obs), state.est, order,
+                                    polish=True)
+        else:
+            at = state.est
+            values = self._optimise(last.priors, at, order, polish=True, linear=(
+                self.linear_observation_blocks(last.data, last.sigmas, at, last.inliers)))
         state.est = self.estimate_of(values, state.est)
         last.values = values
         last.residuals = self.residuals(last.data, state.est)

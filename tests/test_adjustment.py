@@ -144,6 +144,37 @@ def test_block_windows_group_rows_without_changing_the_solution(drive, joint):
     assert wide.iterations == joint.iterations
 
 
+def test_linear_blocks_are_the_block_factors_linearised(drive):
+    """The solves take the block factors linearised in numpy (no gtsam callback, which
+    copies every value of the graph at each call): at a point away from where the robust
+    weights were made, their information matrix, information vector and error are the
+    block factors' own to 1e-9, relative."""
+    prob = Problem(drive.runs, [ScannerSetup("s", np.zeros(3), LEVER.copy())], _priors(drive.runs),
+                   _config(), estimate_trajectory=True)
+    adj = Adjustment(prob)
+    est = adj.initial_estimate()
+    patches, corr = adj.associate(est)
+    data, corr = adj.sums_in_block_order(patches, corr)
+    sigmas = adj.base_sigmas(patches, corr)
+    rng = np.random.default_rng(3)
+    at = est.copy()
+    at.boresight_rpy += np.radians([0.02, -0.01, 0.05])
+    for nodes in at.nodes:
+        nodes += rng.normal(0.0, [2e-4, 2e-4, 2e-4, 0.01, 0.01, 0.01], nodes.shape)
+    mask = np.arange(len(corr)) % 7 != 0
+    values = adj.values_of(at)
+    order, _ = adj.ordering()
+    custom = adj._graph(adj.observation_blocks(data, sigmas, est, mask))
+    linear = adj._graph(adj.linear_observation_blocks(data, sigmas, est, mask)(at))
+    assert linear.size() == custom.size()
+    info_c, eta_c = custom.linearize(values).hessian(order)
+    info_l, eta_l = linear.linearize(values).hessian(order)
+    scale = np.abs(info_c).max()
+    np.testing.assert_allclose(info_l, info_c, rtol=0, atol=1e-9 * scale)
+    np.testing.assert_allclose(eta_l, eta_c, rtol=0, atol=1e-9 * np.abs(eta_c).max())
+    assert linear.error(values) == pytest.approx(custom.error(values), rel=1e-9)
+
+
 def test_joint_recovers_the_boresight(drive, joint):
     err = np.degrees(joint.estimate.boresight_rpy[0] - drive.true_rpy)
     sigma = _sigma_deg(joint)
