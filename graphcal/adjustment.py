@@ -130,7 +130,7 @@ class Problem:
 # window. A window of a fixed number of nodes makes four times the factors at nodes 0.25 s apart,
 # and each factor's linearisation copies every value of the graph for its Python call (gtsam's
 # CustomFactor): on a drive of 889 nodes 2,855 factors spent 31 % of iSAM2's update copying
-# Values, and its solves took 56 s (15 s with windows of 2 s). At 1 s nodes larger windows slow
+# Values, and its solves took 76 s (23 s with windows of 2 s). At 1 s nodes larger windows slow
 # the variance components' cliques more than they speed the solve.
 BLOCK_SECONDS = 2.0
 
