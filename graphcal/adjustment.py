@@ -697,7 +697,6 @@ class Adjustment:
         starts = np.r_[0, np.cumsum(sizes)]
         n_keys = np.array([len(g) for _, g, _ in blocks])
         k_max = int(n_keys.max()) if self.trajectory_free else 0
-        block_of = np.repeat(np.arange(len(blocks)), sizes)
         # each row's block nodes (padded with node 0) and each slot's place among them
         row_keys = np.zeros((len(rows), max(k_max, 1)), np.int64)
         slot_place = np.full(sums.nodes[rows].shape, -1)
