@@ -106,11 +106,13 @@ def _solve(project: Project, drive: Drive, problem: Problem, mode: str, recorder
                             for s, sc in enumerate(problem.scanners)},
                            rec.n_correspondences, rec.sigma0)
 
-    with _tile_engine(project, problem) as tiles:
-        adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration,
-                                tiles=tiles)
-        solution = adjustment.solve()
-        tiling = tiles.summary() if tiles is not None else None
+    def adjust(problem: Problem) -> tuple[Adjustment, Solution, str | None]:
+        with _tile_engine(project, problem) as tiles:
+            adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration,
+                                    tiles=tiles)
+            return adjustment, adjustment.solve(), tiles.summary() if tiles is not None else None
+
+    adjustment, solution, tiling = adjust(problem)
     finer = _finer_nodes(drive, problem, solution) if rebuild is not None else None
     if finer is not None:
         drive, note = finer
@@ -121,11 +123,7 @@ def _solve(project: Project, drive: Drive, problem: Problem, mode: str, recorder
                                            problem.node_times))
         progress(f"solving again with nodes {problem.config.solver.node_interval_s:g} s apart",
                  0.0)
-        with _tile_engine(project, problem) as tiles:
-            adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration,
-                                    tiles=tiles)
-            solution = adjustment.solve()
-            tiling = tiles.summary() if tiles is not None else None
+        adjustment, solution, tiling = adjust(problem)
         solution.warnings.insert(0, note + f" ({1000 * solution.residual_std_m:.1f} mm then)")
     spread = _jackknife(adjustment, drive, problem, solution, mode, progress)
     result = to_result(drive, problem, solution, time.perf_counter() - start, spread)
