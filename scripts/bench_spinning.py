@@ -3,8 +3,10 @@
     .venv/bin/python scripts/bench_spinning.py            # -> bench/spinning.json, bench/spinning.md
     .venv/bin/python scripts/bench_spinning.py --jobs 2   # two calibrations at a time
 
-Drives: configs/spinning_demo.toml (good GNSS) and configs/spinning_outage.toml (the smrmsg and
-the navigation errors raised to 0.3 m over half of each pass) on seeds 10, 11 and 12. Each drive
+Drives: configs/spinning_demo.toml (good GNSS), the same with perfect navigation (demo_perfect:
+no navigation error, the smrmsg unchanged, so what is left is the estimator's own bias) and
+configs/spinning_outage.toml (the smrmsg and the navigation errors raised to 0.3 m over half of
+each pass) on seeds 10, 11 and 12. Each drive
 is simulated into bench/out/spinning/<drive>/ (reused while its config and graphcal/simulate/*.py
 are unchanged) and calibrated in a child process (its peak RSS from ``os.wait4``), with kiss-icp's
 odometry factors as by default (``"weak"``: on the outage's node steps) and, on the outage
@@ -41,14 +43,19 @@ LEVER_TOLERANCE_M = 0.005
 CLOCK_TOLERANCE_S = 0.0005
 WEAK_SIGMA_M = 0.05  # a node whose smrmsg is above this is inside the outage
 
-DRIVES = {"demo": ("configs/spinning_demo.toml", 10)}
-DRIVES.update({f"outage_s{seed}": ("configs/spinning_outage.toml", seed) for seed in (10, 11, 12)})
+# name: (config, seed, [navigation] overrides). demo_perfect is the demo without navigation
+# errors (the smrmsg still says 2 cm): what is left there is the estimator's own bias.
+DRIVES = {"demo": ("configs/spinning_demo.toml", 10, {}),
+          "demo_perfect": ("configs/spinning_demo.toml", 10, {"zero_errors": True})}
+DRIVES.update({f"outage_s{seed}": ("configs/spinning_outage.toml", seed, {})
+               for seed in (10, 11, 12)})
 
 
 def drive_config(name: str) -> dict:
-    path, seed = DRIVES[name]
+    path, seed, navigation = DRIVES[name]
     cfg = tomllib.loads((ROOT / path).read_text())
     cfg["seed"] = seed
+    cfg.setdefault("navigation", {}).update(navigation)
     return cfg
 
 
@@ -190,7 +197,8 @@ def markdown(doc: dict) -> str:
     meta = doc["meta"]
     L = [f"# Spinning lidars against the simulator's truth ({meta['date']}, {meta['machine']}, "
          f"commit {meta['commit']})", "",
-         "Drives: configs/spinning_demo.toml and configs/spinning_outage.toml (seeds 10-12). "
+         "Drives: configs/spinning_demo.toml (demo_perfect: the same without navigation errors, "
+         "the smrmsg unchanged) and configs/spinning_outage.toml (seeds 10-12). "
          "Mode: `[spinning] odometry_factors` (weak: kiss-icp's motion over the outage's node "
          "steps, the default; off: none). Targets (issue 10): rotation within 10 mdeg per angle "
          "and 3 sigma, yaw 10x closer than the hand-eye alone, horizontal lever arm within 5 mm, "
@@ -236,6 +244,10 @@ def main() -> None:
         child(args)
         return
     t0 = time.perf_counter()
+    # The children share the cores (as scripts/bench_matrix.py): BLAS threads = cores / jobs.
+    threads = str(max(1, (os.cpu_count() or 1) // max(1, args.jobs)))
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, threads)
     sims = {name: simulated(name) for name in DRIVES}
     tasks = [(name, mode) for name in DRIVES
              for mode in (("weak", "off") if name.startswith("outage") else ("weak",))]

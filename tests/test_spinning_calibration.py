@@ -133,6 +133,30 @@ def test_writes_the_spinning_outputs(simulated, tmp_path: Path) -> None:
     assert len(np.unique(cloud.point_source_id)) == len(calib.problem.runs)
 
 
+def test_the_clock_offset_ends_at_a_step_of_the_final_solves_own_pairs(simulated) -> None:
+    """The steps on fresh associations end once one is below time_offset_coarse_s; after them
+    each step comes from a solve's own pairs, and the reported offset is the last solve's: its
+    own step there is below the tolerance or half its sigma (or the rounds ran out)."""
+    _, project, calib, _, _ = simulated
+    spin = project.config.spinning
+    s = calib.result.scanners["VLP-16"]
+    rounds = s.time_offset_rounds
+    coarse = [i for i, r in enumerate(rounds)
+              if abs(r["step_s"]) < max(spin.time_offset_coarse_s, 0.5 * r["sigma_s"])]
+    assert coarse, rounds  # the fresh-association steps came below the coarse threshold
+    refine = rounds[coarse[0] + 1:]
+    assert 1 <= len(refine) <= spin.time_offset_refine_rounds + 1
+    # each refining step was applied before the next solve, the last one is not
+    for r, after in zip(refine, refine[1:]):
+        assert after["time_offset_s"] == pytest.approx(r["time_offset_s"] + r["step_s"],
+                                                       abs=1e-12)
+    last = refine[-1]
+    assert s.time_offset_s == pytest.approx(last["time_offset_s"], abs=1e-12)
+    assert (abs(last["step_s"]) < max(spin.time_offset_tolerance_s, 0.5 * last["sigma_s"])
+            or len(refine) == spin.time_offset_refine_rounds + 1)
+    assert s.time_offset_sigma_s == pytest.approx(last["sigma_s"])
+
+
 def test_the_sigmas_are_bounded_by_bands_of_the_drive_left_out(simulated, tmp_path: Path
                                                                 ) -> None:
     """The rotation and lever-arm sigmas are the larger of the joint (graph and clock) formal one

@@ -9,9 +9,15 @@
    and trajectory, starting from the hand-eye.
 3. With [solver] estimate_time_offset, the clock offset and the graph's unknowns take joint
    Gauss-Newton steps from the solution, each on a fresh association without the residual gate
-   (graphcal.spinning.timing), until the offset moves less than ``time_offset_tolerance_s`` or
-   half its sigma; then the graph solves again at that offset (its joint stage alone, from the
-   steps' estimate). The reported covariance of the boresight and lever arm is the joint one
+   (graphcal.spinning.timing), until a step moves the offset less than
+   ``time_offset_coarse_s``: far from the offset, the gate would leave out the pairs a wrong
+   offset moves apart. Those steps settle off the solve's own optimum (Cauchy weights, pairs
+   the gate rejects: -0.53 ms at 3.5 sigma on the spinning demo with perfect navigation, the
+   lever arm's x -4.0 mm with it), so the rest of the way the graph solves at the offset (its
+   joint stage alone, from the steps' estimate) and the step comes from that solve's own pairs
+   and weights, solved again while a step moves the offset by more than
+   ``time_offset_tolerance_s`` or half its sigma (at most ``time_offset_refine_rounds``
+   times). The reported covariance of the boresight and lever arm is the joint one
    with the offset (the final graph's information, bordered by the offset's column), bounded
    from below per angle and axis by the block jackknife ([solver] jackknife_blocks bands of the
    drive left out in turn, graphcal.jackknife): on the outage drive of seed 11 the formal yaw
@@ -88,39 +94,50 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
     if cfg.solver.estimate_time_offset:
         spin = cfg.spinning
         est = sol.estimate
+        lo, hi = (lidar.time_offset_init_s - OFFSET_MARGIN_S,
+                  lidar.time_offset_init_s + OFFSET_MARGIN_S)
+        # 1. Steps on fresh associations (the gate would leave out what a wrong offset moves
+        #    apart) until one is below time_offset_coarse_s or the offset reaches its margin.
         for _ in range(spin.time_offset_rounds):
             ts = time.perf_counter()
             step = offset_step(with_time_offset(problem, drive, offset), drive, sol, offset,
                                spin.time_offset_step_s, reassociate=True, est=est)
             step.seconds = time.perf_counter() - ts
             steps.append(step)
-            lo, hi = lidar.time_offset_init_s - OFFSET_MARGIN_S, lidar.time_offset_init_s + \
-                OFFSET_MARGIN_S
             if not lo <= offset + step.delta_s <= hi:
-                result_note = (f"the clock offset left the +/- {OFFSET_MARGIN_S} s its chunks "
-                               "were cut for around the hand-eye's; held at the edge")
-                lidar.notes.append(result_note)
+                lidar.notes.append(f"the clock offset left the +/- {OFFSET_MARGIN_S} s its "
+                                   "chunks were cut for around the hand-eye's; held at the edge")
                 step.delta_s = float(np.clip(offset + step.delta_s, lo, hi) - offset)
                 offset += step.delta_s
                 break
             offset += step.delta_s
             est = apply_step(est, step)
-            if abs(step.delta_s) < max(spin.time_offset_tolerance_s, 0.5 * step.sigma_s):
+            if abs(step.delta_s) < max(spin.time_offset_coarse_s, 0.5 * step.sigma_s):
                 break
-        # The graph again at the settled offset, from the steps' estimate (the joint stage alone).
-        problem = with_time_offset(problem, drive, offset)
-        problem.config = problem.config.model_copy(deep=True)
-        problem.config.solver.coarse_to_fine = False
-        problem.config.solver.max_iterations = min(problem.config.solver.max_iterations,
-                                                   spin.round_iterations)
-        problem.initial = est
-        adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration)
-        sol = adjustment.solve()
-        history += sol.history
+        # 2. The graph at the offset (its joint stage alone, from the steps' estimate), and a
+        #    step from its own pairs and weights: applied and solved again while it moves the
+        #    offset by more than the tolerance or half its sigma. The last step's sigma and
+        #    joint covariance are the ones reported.
+        config = problem.config.model_copy(deep=True)
+        config.solver.coarse_to_fine = False
+        config.solver.max_iterations = min(config.solver.max_iterations, spin.round_iterations)
+        for refine in range(spin.time_offset_refine_rounds + 1):
+            ts = time.perf_counter()
+            problem = with_time_offset(problem, drive, offset)
+            problem.config, problem.initial = config, est
+            adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration)
+            sol = adjustment.solve()
+            history += sol.history
+            step = offset_step(problem, drive, sol, offset, spin.time_offset_step_s)
+            step.seconds = time.perf_counter() - ts
+            steps.append(step)
+            settled = abs(step.delta_s) < max(spin.time_offset_tolerance_s, 0.5 * step.sigma_s)
+            if settled or refine == spin.time_offset_refine_rounds \
+                    or not lo <= offset + step.delta_s <= hi:
+                break
+            offset += step.delta_s
+            est = apply_step(sol.estimate, step)
         sol.residuals_before = first.residuals_before
-        # The sigma and joint covariance from the final solve's own pairs and weights.
-        final = offset_step(problem, drive, sol, offset, spin.time_offset_step_s)
-        steps.append(final)
     for i, h in enumerate(history):
         h.iteration = i + 1
     sol.history, sol.iterations = history, len(history)
@@ -239,8 +256,9 @@ def _spinning_result(result: CalibrationResult, drive: Drive, problem: Problem, 
                                                   sr.lever_arm_block_jackknife_sigma_m)
         result.warnings.append(
             f"{name}: the clock offset is estimated beside the factor graph (Gauss-Newton steps "
-            "of the offset with the graph's unknowns on fresh associations, then the graph "
-            "solved again at the settled offset), not as a graph variable; its sigma and its "
+            "of the offset with the graph's unknowns on fresh associations, then steps from "
+            "the graph's own pairs, the graph solved again after each), not as a graph "
+            "variable; its sigma and its "
             "correlations with the boresight and lever arm come from the final graph's "
             "information bordered by the offset's column")
     odo = lidar.odometry
