@@ -42,7 +42,7 @@ from numpy.typing import NDArray
 
 from graphcal.config import ProjectConfig
 from graphcal.covariance import CliqueCovariance, fill_reducing_ordering, information_diagonal
-from graphcal.errors import SolverError
+from graphcal.errors import ConfigError, SolverError
 from graphcal.factors import (
     FactorKeys,
     PairFactorData,
@@ -75,6 +75,10 @@ class ScannerSetup:
     lever_arm: Array  # (3,) metres
     estimate_boresight: bool = True
     estimate_lever_arm: bool = False
+    # The clock offset as a variable: its change from the offset the runs' geometry was built
+    # at, which needs their navigation rates (graphcal.model.RunGeometry v_nav, w_nav).
+    estimate_time_offset: bool = False
+    time_offset_prior_sigma_s: float = 0.01
 
 
 @dataclass
@@ -203,6 +207,11 @@ class Solution:
     converged: bool = True
     warnings: list[str] = field(default_factory=list)
     associated_at: Estimate | None = None  # the estimate the patches and pairs were made under
+    # per scanner whose clock offset is a variable (else None): its variance (s^2), its sigma
+    # were every other unknown known (s), and its covariance with the lever arm (3,) (s m)
+    time_offset_var: list[float | None] = field(default_factory=list)
+    time_offset_cond_sigma: list[float | None] = field(default_factory=list)
+    time_offset_lever_cov: list[Array | None] = field(default_factory=list)
 
 
 def node_key(offset: int) -> int:
@@ -215,6 +224,10 @@ def rpy_key(s: int) -> int:
 
 def lever_key(s: int) -> int:
     return gtsam.symbol("l", s)
+
+
+def offset_key(s: int) -> int:
+    return gtsam.symbol("t", s)
 
 
 def robust_std(x: Array) -> float:
@@ -304,6 +317,18 @@ class Adjustment:
         self.timings: dict[str, float] = {"patches": 0.0, "matching": 0.0, "factors": 0.0,
                                           "solve": 0.0, "covariance": 0.0,
                                           "correlation_time": 0.0, "jackknife": 0.0}
+        for s, sc in enumerate(problem.scanners):
+            if not sc.estimate_time_offset:
+                continue
+            if any(r.scanner == s and r.v_nav is None for r in problem.runs):
+                raise SolverError(f"{sc.name}: the clock offset is a variable, but a run of it "
+                                  "carries no navigation rates (RunGeometry rates)")
+            if self.cfg.solver.factor_core == "custom" or tiles is not None \
+                    or problem.frozen is not None:
+                raise ConfigError(f"{sc.name}: the clock offset as a variable needs the block "
+                                  "factors in one process: [solver] factor_core = \"blocks\", "
+                                  "[tiles] enabled = false, no runs added to a stored "
+                                  "adjustment")
 
     # ----------------------------------------------------------------------------- variables
     def initial_estimate(self) -> Estimate:
@@ -326,6 +351,8 @@ class Adjustment:
                 v.insert(rpy_key(s), est.boresight_rpy[s])
             if sc.estimate_lever_arm:
                 v.insert(lever_key(s), est.lever_arm[s])
+            if sc.estimate_time_offset:
+                v.insert(offset_key(s), est.time_offset[s:s + 1].copy())
         return v
 
     def estimate_of(self, values: gtsam.Values, previous: Estimate) -> Estimate:
@@ -339,6 +366,8 @@ class Adjustment:
                 est.boresight_rpy[s] = values.atVector(rpy_key(s))
             if sc.estimate_lever_arm:
                 est.lever_arm[s] = values.atVector(lever_key(s))
+            if sc.estimate_time_offset:
+                est.time_offset[s] = values.atVector(offset_key(s))[0]
         return est
 
     def ordering(self) -> tuple[gtsam.Ordering, list[tuple[str, int, int, int]]]:
@@ -360,6 +389,10 @@ class Adjustment:
                 order.push_back(lever_key(s))
                 blocks.append(("lever", s, col, 3))
                 col += 3
+            if sc.estimate_time_offset:
+                order.push_back(offset_key(s))
+                blocks.append(("offset", s, col, 1))
+                col += 1
         return order, blocks
 
     # ------------------------------------------------------------------------------- priors
@@ -394,6 +427,10 @@ class Adjustment:
                 graph.add(gtsam.PriorFactorVector(
                     lever_key(s), sc.lever_arm,
                     gtsam.noiseModel.Isotropic.Sigma(3, solver.lever_arm_prior_sigma_m)))
+            if sc.estimate_time_offset:  # weak, around the offset the geometry was built at
+                graph.add(gtsam.PriorFactorVector(
+                    offset_key(s), np.zeros(1),
+                    gtsam.noiseModel.Isotropic.Sigma(1, sc.time_offset_prior_sigma_s)))
         if at is not None:
             for lin in self.motion_factors(at):
                 zero = gtsam.Values()
@@ -669,6 +706,9 @@ class Adjustment:
                 lever_keys=[lever_key(s) if s in used and sc[s].estimate_lever_arm else None
                             for s in range(len(sc))],
                 lever_values=est.lever_arm.copy(),
+                offset_keys=[offset_key(s) if s in used and sc[s].estimate_time_offset else None
+                             for s in range(len(sc))],
+                offset_values=est.time_offset.copy(),
             )
             if not keys.ordered():
                 raise SolverError("a correspondence without unknowns: nothing to estimate")
@@ -709,17 +749,20 @@ class Adjustment:
         w = 1.0 / row_sigma[rows]
         on = sums.scanners[rows]
         sc = self.p.scanners
-        variables = [(s, kind) for s in range(len(sc)) for kind in ("rpy", "lever")
-                     if (sc[s].estimate_boresight if kind == "rpy" else sc[s].estimate_lever_arm)]
+        estimated = {"rpy": lambda c: c.estimate_boresight, "lever": lambda c: c.estimate_lever_arm,
+                     "offset": lambda c: c.estimate_time_offset}
+        variables = [(s, kind) for s in range(len(sc)) for kind in ("rpy", "lever", "offset")
+                     if estimated[kind](sc[s])]
         keyed = [[node_key(int(n)) for n in g] if self.trajectory_free else []
                  for _, g, _ in blocks]
         unit = [gtsam.noiseModel.Unit.Create(int(n)) for n in sizes]
-        zero6, zero3 = np.zeros(6), np.zeros(3)
+        zeros = {d: np.zeros(d) for d in (1, 3, 6)}
         index = np.arange(len(rows))
 
         def at(x: Estimate) -> list[gtsam.LinearContainerFactor]:
             all_nodes = np.concatenate(x.nodes)
-            r, J_nodes, J_rpy, J_lever = sums.rows(all_nodes, x.boresight_rpy, x.lever_arm)
+            r, J_nodes, J_rpy, J_lever, J_offset = sums.rows(all_nodes, x.boresight_rpy,
+                                                             x.lever_arm, offset=x.time_offset)
             b = -r[rows] * w
             A_nodes = np.zeros((len(rows), max(k_max, 1), 6))
             if self.trajectory_free:
@@ -731,8 +774,10 @@ class Adjustment:
                 b += np.einsum("nkq,nkq->n", A_nodes, all_nodes[row_keys])
             mounting = {}
             for s, kind in variables:
-                Jm, value = (J_rpy, x.boresight_rpy[s]) if kind == "rpy" else (J_lever,
-                                                                              x.lever_arm[s])
+                Jm, value = {"rpy": (J_rpy, x.boresight_rpy[s]),
+                             "lever": (J_lever, x.lever_arm[s]),
+                             "offset": (None if J_offset is None else J_offset[..., None],
+                                        x.time_offset[s:s + 1])}[kind]
                 A = np.einsum("ns,nsq->nq", on == s, Jm[rows]) * w[:, None]
                 b += A @ value
                 mounting[s, kind] = A
@@ -740,13 +785,13 @@ class Adjustment:
             for i, (_, _, used) in enumerate(blocks):
                 sl = slice(starts[i], starts[i + 1])
                 terms = [(k, A_nodes[sl, j]) for j, k in enumerate(keyed[i])]
-                terms += [(rpy_key(s) if kind == "rpy" else lever_key(s), mounting[s, kind][sl])
+                terms += [(_block_key(kind, s), mounting[s, kind][sl])
                           for s, kind in variables if s in used]
                 if not terms:
                     raise SolverError("a correspondence without unknowns: nothing to estimate")
                 zero = gtsam.Values()
                 for k, A in terms:
-                    zero.insert(k, zero6 if A.shape[1] == 6 else zero3)
+                    zero.insert(k, zeros[A.shape[1]])
                 factors.append(gtsam.LinearContainerFactor(gtsam.JacobianFactor(
                     gtsam.GaussianConditional(terms, 1, b[sl], unit[i])), zero))
             return factors
@@ -763,7 +808,8 @@ class Adjustment:
         return lambda mask: self._graph(self.observation_blocks(sums, sigmas, est, mask))
 
     def residuals(self, sums: PairSums, est: Estimate) -> Array:
-        return sums.residuals(np.concatenate(est.nodes), est.boresight_rpy, est.lever_arm)
+        return sums.residuals(np.concatenate(est.nodes), est.boresight_rpy, est.lever_arm,
+                              est.time_offset)
 
     # --------------------------------------------------------------------------- covariance
     def information(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
@@ -1294,6 +1340,8 @@ class Adjustment:
                 parts.append(est.boresight_rpy[s])
             if sc.estimate_lever_arm:
                 parts.append(est.lever_arm[s])
+            if sc.estimate_time_offset:
+                parts.append(est.time_offset[s:s + 1])
         return np.concatenate(parts)
 
     def _from_vector(self, x: Array, previous: Estimate) -> Estimate:
@@ -1310,6 +1358,9 @@ class Adjustment:
             if sc.estimate_lever_arm:
                 est.lever_arm[s] = x[col:col + 3]
                 col += 3
+            if sc.estimate_time_offset:
+                est.time_offset[s] = x[col]
+                col += 1
         return est
 
     @staticmethod
@@ -1331,6 +1382,7 @@ class Adjustment:
         # Sigmas of the observations as estimated, the prior components as estimated: the
         # covariance is the a-posteriori one of the final weights.
         bore_cov, bore_cond, lever_cov = [], [], []
+        offset_var, offset_cond, offset_lever = [], [], []
         for s, sc in enumerate(self.p.scanners):
             if sc.estimate_boresight:
                 bore_cov.append(block(rpy_key(s)).copy())
@@ -1339,6 +1391,15 @@ class Adjustment:
                 bore_cov.append(np.zeros((3, 3)))
                 bore_cond.append(np.zeros(3))
             lever_cov.append(block(lever_key(s)).copy() if sc.estimate_lever_arm else None)
+            if sc.estimate_time_offset:
+                offset_var.append(float(block(offset_key(s))[0, 0]))
+                offset_cond.append(float(1.0 / np.sqrt(info_diagonal(offset_key(s))[0])))
+                offset_lever.append(block(offset_key(s), lever_key(s))[0].copy()
+                                    if sc.estimate_lever_arm else None)
+            else:
+                offset_var.append(None)
+                offset_cond.append(None)
+                offset_lever.append(None)
         node_sigma = []
         for g, times in enumerate(self.node_times):
             if self.trajectory_free:
@@ -1374,7 +1435,8 @@ class Adjustment:
             correlation_time_s=self.tau.copy() if self.trajectory_free else None,
             predicted_std_m=predicted, residual_std_m=rms_inliers, inliers=last.inliers,
             converged=state.converged,
-            warnings=warnings,
+            warnings=warnings, time_offset_var=offset_var, time_offset_cond_sigma=offset_cond,
+            time_offset_lever_cov=offset_lever,
         )
 
     def _relinearise(self, isam: gtsam.ISAM2, values: gtsam.Values, order: gtsam.Ordering,
@@ -1510,7 +1572,7 @@ def _joint_block(cov: CliqueCovariance, keys: list[int]) -> Array:
 
 
 def _block_key(kind: str, index: int) -> int:
-    return {"node": node_key, "rpy": rpy_key, "lever": lever_key}[kind](index)
+    return {"node": node_key, "rpy": rpy_key, "lever": lever_key, "offset": offset_key}[kind](index)
 
 
 class _DenseVariances:

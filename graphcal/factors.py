@@ -49,6 +49,11 @@ class PairSums:
     p0 : (M,) m . sum_i c_i p_nav_i.  normal : (M, 3).  W : (M, J).  T0 : (M, S, 3, 3, 3),
     b0 : (M, S, 3, 3).  Tj : (M, J, S, 3, 3, 3), bj : (M, J, S, 3, 3).
     nodes : (M, J) global node index or -1.  scanners : (M, S) scanner index or -1.
+    V0 : (M, S, 3), Tw0 : (M, S, 3, 3, 3), bw0 : (M, S, 3, 3), or None: the sums of c_i v_i,
+    c_i [w_i]x R_nav_i (x) u_i and c_i [w_i]x R_nav_i over the points of runs that carry the
+    navigation's rates (graphcal.model.RunGeometry). With them a scanner's clock offset dt is
+    a variable: a point moves by -dt (v_i + w_i x y_i), y_i = R_nav_i (R u_i + a), so the
+    residual gains -dt m . (V0 + Tw0 : R + bw0 a).
     The value-free products :meth:`rows` uses are formed on first use and kept (the arrays are
     not to be changed afterwards; :meth:`subset` makes new sums).
     """
@@ -62,22 +67,34 @@ class PairSums:
     bj: Array
     nodes: NDArray[np.int64]
     scanners: NDArray[np.int64]
+    V0: Array | None = None
+    Tw0: Array | None = None
+    bw0: Array | None = None
     _cache: dict | None = field(default=None, init=False, repr=False, compare=False)
 
     def __len__(self) -> int:
         return len(self.p0)
 
-    def residuals(self, all_nodes: Array, rpy: Array, lever: Array) -> Array:
-        """(M,) residuals, vectorised; all_nodes (G, 6), rpy and lever (n_scanners, 3)."""
-        return self.rows(all_nodes, rpy, lever, jacobians=False)[0]
+    def residuals(self, all_nodes: Array, rpy: Array, lever: Array,
+                  offset: Array | None = None) -> Array:
+        """(M,) residuals, vectorised; all_nodes (G, 6), rpy and lever (n_scanners, 3),
+        offset (n_scanners,) the clock offsets' changes (used with the rate sums only)."""
+        return self.rows(all_nodes, rpy, lever, jacobians=False, offset=offset)[0]
 
-    def rows(self, all_nodes: Array, rpy: Array, lever: Array, jacobians: bool = True
-             ) -> tuple[Array, Array | None, Array | None, Array | None]:
+    @property
+    def has_rates(self) -> bool:
+        """Whether the sums carry the navigation's rates (a clock offset can be a variable)."""
+        return self.V0 is not None
+
+    def rows(self, all_nodes: Array, rpy: Array, lever: Array, jacobians: bool = True,
+             offset: Array | None = None
+             ) -> tuple[Array, Array | None, Array | None, Array | None, Array | None]:
         """Residuals and Jacobians of every correspondence at once (the vectorised evaluate).
 
-        all_nodes (G, 6) indexed by ``nodes``; rpy and lever (n_scanners, 3) indexed by
-        ``scanners``. Returns r (M,) and, with ``jacobians``, J_nodes (M, J, 6) per node slot,
-        J_rpy (M, S, 3) and J_lever (M, S, 3) per scanner slot (zero in unused slots).
+        all_nodes (G, 6) indexed by ``nodes``; rpy and lever (n_scanners, 3) and offset
+        (n_scanners,) indexed by ``scanners``. Returns r (M,) and, with ``jacobians``, J_nodes
+        (M, J, 6) per node slot, J_rpy (M, S, 3), J_lever (M, S, 3) and J_offset (M, S) (None
+        without the rate sums) per scanner slot (zero in unused slots).
         With m the normal, the parts that do not depend on the values are formed once
         (:meth:`_constants`); the rest are matrix products with each scanner's R and lever.
         """
@@ -89,6 +106,8 @@ class PairSums:
         Ym = np.zeros((M, 3 * J))  # Yj x m, node slots flattened
         J_rpy = np.zeros((M, self.scanners.shape[1], 3)) if jacobians else None
         J_lever = np.zeros_like(J_rpy) if jacobians else None
+        J_offset = (np.zeros((M, self.scanners.shape[1])) if jacobians and self.has_rates
+                    else None)
         for s, k, on in c["slots"]:
             v = np.concatenate((_rpy_matrix(rpy[k]).ravel(), lever[k]))  # R flattened, lever
             TX = c["TX"][:, s]
@@ -97,22 +116,36 @@ class PairSums:
             if jacobians:
                 # d/dv of theta . (Yj x m) + m . Y0: theta . (TX) + m0
                 G = c["m0"][:, s] + (theta @ TX)[:, 0]
+            if self.has_rates:
+                # -dt m . (V0 + Tw0 : R + bw0 a): the residual's rate of change with the offset
+                dt = 0.0 if offset is None else float(offset[k])
+                a = c["mv"][:, s] + c["mw0"][:, s] @ v
+                part_mY0 -= dt * a
+                if jacobians:
+                    G = G - dt * c["mw0"][:, s]
+                    part_offset = -a
+            if jacobians:
                 part_rpy = G[:, :9] @ _rpy_matrix_derivatives(rpy[k]).reshape(3, 9).T
                 part_lever = G[:, 9:]
             if on is not None:
                 part_Ym, part_mY0 = part_Ym * on[:, None], part_mY0 * on
                 if jacobians:
                     part_rpy, part_lever = part_rpy * on[:, None], part_lever * on[:, None]
+                    if self.has_rates:
+                        part_offset = part_offset * on
             Ym += part_Ym
             mY0 += part_mY0
             if jacobians:
                 J_rpy[:, s] += part_rpy
                 J_lever[:, s] += part_lever
+                if self.has_rates:
+                    J_offset[:, s] += part_offset
         r = (mY0 + np.einsum("mja,mja->m", c["Wm"], V[..., 3:])
              + np.einsum("mk,mk->m", theta[:, 0], Ym))
         if not jacobians:
-            return r, None, None, None
-        return r, np.concatenate([Ym.reshape(M, J, 3), c["Wm"]], axis=-1), J_rpy, J_lever
+            return r, None, None, None, None
+        return (r, np.concatenate([Ym.reshape(M, J, 3), c["Wm"]], axis=-1), J_rpy, J_lever,
+                J_offset)
 
     def _constants(self) -> dict:
         """What :meth:`rows` needs that depends on the sums alone (made once per PairSums).
@@ -154,22 +187,31 @@ class PairSums:
                 np.multiply(T[..., b, :], mj[..., c, None], out=out)
                 out -= T[..., c, :] * mj[..., b, None]
         T0 = np.concatenate([self.T0.reshape(M, S, 3, 9), self.b0], axis=-1)  # (M, S, 3, 12)
-        return {
+        out = {
             "TX": TX.reshape(M, S, 3 * J, 12),
             "m0": np.einsum("ma,msak->msk", m, T0),
             "Wm": self.W[..., None] * m[:, None, :],
         }
+        if self.has_rates:
+            Tw = np.concatenate([self.Tw0.reshape(M, S, 3, 9), self.bw0], axis=-1)
+            out["mw0"] = np.einsum("ma,msak->msk", m, Tw)
+            out["mv"] = np.einsum("ma,msa->ms", m, self.V0)
+        return out
 
     def subset(self, index: NDArray[np.int64] | slice, nodes: NDArray[np.int64] | None = None
                ) -> PairSums:
         """The sums of the correspondences ``index`` (rows of every array), with their node
         slots renumbered to ``nodes`` (len(index), J) when given (e.g. a block's own nodes).
         A slice gives views of these sums' arrays (and of their products), not copies."""
+        rates = ((None,) * 3 if not self.has_rates
+                 else (self.V0[index], self.Tw0[index], self.bw0[index]))
         out = PairSums(self.p0[index], self.normal[index], self.W[index], self.T0[index],
                        self.b0[index], self.Tj[index], self.bj[index],
-                       self.nodes[index] if nodes is None else nodes, self.scanners[index])
+                       self.nodes[index] if nodes is None else nodes, self.scanners[index],
+                       *rates)
         if self._cache is not None:
-            out._cache = {k: self._cache[k][index] for k in ("TX", "m0", "Wm")}
+            out._cache = {k: self._cache[k][index] for k in ("TX", "m0", "Wm", "mw0", "mv")
+                          if k in self._cache}
         return out
 
     def factor(self, c: int) -> PairFactorData:
@@ -342,10 +384,42 @@ def _patch_sums(runs: list[RunGeometry], patch_run: NDArray[np.int64],
             for m in range(3):
                 Tp[:, a, k, m] = per_slot(Rak * u[:, m])
     Wp = per_slot(np.ones(len(seg)))
+    rates = _rate_sums(runs, bounds, point_index, patch_of, U, R_nav, u)
     del R_nav, u
     p_nav = _gather(runs, bounds, point_index, lambda run, i: run.p_nav_at(i))
     pn = np.stack([np.bincount(patch_of, p_nav[:, k], U) for k in range(3)], -1)
-    return Tp, bp, Wp, pn, seg_min, n_slots, first_slot
+    return Tp, bp, Wp, pn, seg_min, n_slots, first_slot, rates
+
+
+def _rate_sums(runs: list[RunGeometry], bounds: NDArray[np.int64], point_index: NDArray[np.int64],
+               patch_of: NDArray[np.int64], U: int, R_nav: Array, u: Array
+               ) -> tuple[Array, Array, Array] | None:
+    """Per patch the sums of v (U, 3), [w]x R_nav (x) u (U, 3, 3, 3) and [w]x R_nav (U, 3, 3)
+    over its points (see :class:`PairSums`); None when no run carries the navigation's rates
+    (a run without them adds zeros)."""
+    if all(run.v_nav is None for run in runs):
+        return None
+
+    def rate(name: str):
+        def get(run: RunGeometry, i: NDArray[np.int64]) -> Array:
+            a = getattr(run, name)
+            return np.zeros((len(i), 3)) if a is None else a[i].astype(np.float64)
+        return get
+
+    v = _gather(runs, bounds, point_index, rate("v_nav"))
+    w = _gather(runs, bounds, point_index, rate("w_nav"))
+    WR = np.empty(R_nav.shape)
+    for k in range(3):  # column k of [w]x R_nav is w x (column k of R_nav)
+        WR[:, :, k] = np.cross(w, R_nav[:, :, k])
+    V = np.stack([np.bincount(patch_of, v[:, a], U) for a in range(3)], -1)
+    Tw = np.empty((U, 3, 3, 3))
+    bw = np.empty((U, 3, 3))
+    for a in range(3):
+        for k in range(3):
+            bw[:, a, k] = np.bincount(patch_of, WR[:, a, k], U)
+            for m in range(3):
+                Tw[:, a, k, m] = np.bincount(patch_of, WR[:, a, k] * u[:, m], U)
+    return V, Tw, bw
 
 
 def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64],
@@ -363,8 +437,8 @@ def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64],
     interpolation weight of the node), then per correspondence their signed, scaled sum.
     """
     M = len(normal)
-    Tp, bp, Wp, pn, seg_min, n_slots, first_slot = _patch_sums(runs, patch_run, patch_count,
-                                                              point_index)
+    Tp, bp, Wp, pn, seg_min, n_slots, first_slot, rates = _patch_sums(
+        runs, patch_run, patch_count, point_index)
 
     # Per correspondence: both patches' node entries, ranked into the correspondence's slots.
     sides = []
@@ -402,7 +476,16 @@ def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64],
         W[c, sl] += coef[c] * Wp[flat]
     coef_a, coef_b = sides[0][3], sides[1][3]
     p0 = np.einsum("ma,ma->m", coef_a[:, None] * pn[side_a] + coef_b[:, None] * pn[side_b], normal)
-    return PairSums(p0, normal, W, Tj.sum(axis=1), bj.sum(axis=1), Tj, bj, nodes, scanners)
+    per_slot = (None,) * 3
+    if rates is not None:  # per correspondence and scanner slot: both patches, signed, scaled
+        per_slot = tuple(np.zeros((M, S) + part.shape[1:]) for part in rates)
+        rows = np.arange(M)
+        for h, (side, coef) in enumerate(((side_a, coef_a), (side_b, coef_b))):
+            for out, part in zip(per_slot, rates):
+                out[rows, scanner_slot[h]] += coef.reshape((M,) + (1,) * (part.ndim - 1)) \
+                    * part[side]
+    return PairSums(p0, normal, W, Tj.sum(axis=1), bj.sum(axis=1), Tj, bj, nodes, scanners,
+                    *per_slot)
 
 
 @dataclass
@@ -415,17 +498,24 @@ class FactorKeys:
     rpy_values: Array  # (S, 3)
     lever_keys: list[int | None]
     lever_values: Array  # (S, 3)
+    offset_keys: list[int | None] | None = None  # per scanner; None: clock offsets held
+    offset_values: Array | None = None  # (S,) the held changes of the clock offsets
 
     def ordered(self) -> list[int]:
         keys = list(self.node_keys or [])
         keys += [k for k in self.rpy_keys if k is not None]
         keys += [k for k in self.lever_keys if k is not None]
+        keys += [k for k in self.offset_keys or [] if k is not None]
         return keys
 
 
 def make_custom_factor(data: PairFactorData, keys: FactorKeys, noise: gtsam.noiseModel.Base
                        ) -> gtsam.CustomFactor:
-    """A gtsam.CustomFactor for one correspondence, Jacobians in the order of ``keys.ordered()``."""
+    """A gtsam.CustomFactor for one correspondence, Jacobians in the order of ``keys.ordered()``.
+    The reference of the block factors, without the clock offset (a variable only there)."""
+    if any(k is not None for k in keys.offset_keys or []):
+        raise ValueError("the per-correspondence reference factor has no clock offset: "
+                         "[solver] factor_core = \"blocks\" estimates it")
     ordered = keys.ordered()
     rpy_var = [(s, k) for s, k in enumerate(keys.rpy_keys) if k is not None]
     lever_var = [(s, k) for s, k in enumerate(keys.lever_keys) if k is not None]
@@ -474,7 +564,9 @@ def make_block_factor(sums: PairSums, keys: FactorKeys, sigmas: Array) -> gtsam.
     ordered = keys.ordered()
     rpy_var = [(s, k) for s, k in enumerate(keys.rpy_keys) if k is not None]
     lever_var = [(s, k) for s, k in enumerate(keys.lever_keys) if k is not None]
-    on_scanner = {s: (sums.scanners == s).astype(np.float64) for s, _ in rpy_var + lever_var}
+    offset_var = [(s, k) for s, k in enumerate(keys.offset_keys or []) if k is not None]
+    on_scanner = {s: (sums.scanners == s).astype(np.float64)
+                  for s, _ in rpy_var + lever_var + offset_var}
     rows, slots = np.nonzero(sums.nodes >= 0)
     local = sums.nodes[rows, slots]
     n_keys = len(keys.node_keys) if keys.node_keys is not None else 0
@@ -489,7 +581,11 @@ def make_block_factor(sums: PairSums, keys: FactorKeys, sigmas: Array) -> gtsam.
         lever = keys.lever_values.copy()
         for s, k in lever_var:
             lever[s] = values.atVector(k)
-        r, J_nodes, J_rpy, J_lever = sums.rows(nodes, rpy, lever, jacobians=H is not None)
+        offset = None if keys.offset_values is None else keys.offset_values.copy()
+        for s, k in offset_var:
+            offset[s] = values.atVector(k)[0]
+        r, J_nodes, J_rpy, J_lever, J_offset = sums.rows(nodes, rpy, lever,
+                                                         jacobians=H is not None, offset=offset)
         if H is not None:
             i = 0
             if n_keys:
@@ -503,6 +599,9 @@ def make_block_factor(sums: PairSums, keys: FactorKeys, sigmas: Array) -> gtsam.
                 i += 1
             for s, _k in lever_var:
                 H[i] = np.einsum("bs,bsq->bq", on_scanner[s], J_lever)
+                i += 1
+            for s, _k in offset_var:
+                H[i] = np.einsum("bs,bs->b", on_scanner[s], J_offset)[:, None]
                 i += 1
         return r
 

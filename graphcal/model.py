@@ -86,6 +86,13 @@ class RunGeometry:
     node_times : (K,) times of the correction nodes.  seg : (N,) index k of the node before each
     shot (int32).  alpha : (N,) fraction of the way from node k to node k + 1.
 
+    v_nav, w_nav : (N, 3) float32 or None: the navigation's velocity (m/s) and angular rate
+    (rad/s, dR_nav/dt = [w_nav]x R_nav), both local ENU, at each shot. A run whose scanner's
+    clock offset is a variable carries them: the offset's estimate ``Estimate.time_offset`` is
+    the change dt from the offset this geometry was built at, and a shot stamped t then sits at
+    the navigation of t - dt earlier, p_nav - dt v_nav and (I - dt [w_nav]x) R_nav to first
+    order (dt below a few ms: the second-order terms stay below 0.01 mm).
+
     Given the nominal ``C``, ``u`` is taken as the scanner points themselves: the run keeps that
     array (the drive's, not a copy) and forms C x where it is used. The navigation positions are
     kept as float32 offsets from the run's mean position (within 0.03 mm for a run 1 km long);
@@ -93,7 +100,8 @@ class RunGeometry:
     """
 
     def __init__(self, name: str, group: int, scanner: int, t: Array, u: Array, p_nav: Array,
-                 R_nav: Array, node_times: Array, C: Array | None = None) -> None:
+                 R_nav: Array, node_times: Array, C: Array | None = None,
+                 rates: tuple[Array, Array] | None = None) -> None:
         self.name, self.group, self.scanner = name, group, scanner
         self.t = t
         self.x = np.asarray(u, np.float64)
@@ -108,6 +116,9 @@ class RunGeometry:
         self.node_times = node_times
         seg, self.alpha = node_segments(self.node_times, self.t)
         self.seg = seg.astype(np.int32)
+        self.v_nav = self.w_nav = None
+        if rates is not None:
+            self.v_nav, self.w_nav = (np.asarray(a, np.float32) for a in rates)
 
     def __len__(self) -> int:
         return len(self.t)
@@ -139,6 +150,8 @@ class RunGeometry:
         out.t, out.x, out.C, out.p_origin = self.t[index], self.x[index], self.C, self.p_origin
         out.p_offset, out.R_nav = self.p_offset[index], self.R_nav[index]
         out.node_times, out.seg, out.alpha = self.node_times, self.seg[index], self.alpha[index]
+        out.v_nav = None if self.v_nav is None else self.v_nav[index]
+        out.w_nav = None if self.w_nav is None else self.w_nav[index]
         return out
 
 
@@ -147,16 +160,23 @@ class Estimate:
     """The current values of every unknown.
 
     boresight_rpy : (S, 3) radians per scanner; lever_arm : (S, 3) metres per scanner;
-    nodes : per node group, (K, 6) node corrections [theta (rad), d (m)], local ENU.
+    nodes : per node group, (K, 6) node corrections [theta (rad), d (m)], local ENU;
+    time_offset : (S,) per scanner, the change of its clock offset (s) from the one its runs'
+    geometry was built at (zero unless the offset is a variable; see :class:`RunGeometry`).
     """
 
     boresight_rpy: Array
     lever_arm: Array
     nodes: list[Array]
+    time_offset: Array | None = None
+
+    def __post_init__(self) -> None:
+        if self.time_offset is None:
+            self.time_offset = np.zeros(len(self.boresight_rpy))
 
     def copy(self) -> Estimate:
         return Estimate(self.boresight_rpy.copy(), self.lever_arm.copy(),
-                        [n.copy() for n in self.nodes])
+                        [n.copy() for n in self.nodes], self.time_offset.copy())
 
 
 def node_segments(node_times: Array, t: Array) -> tuple[NDArray[np.int64], Array]:
@@ -203,4 +223,8 @@ def _georeference(geom: RunGeometry, est: Estimate, sl: slice | NDArray[np.int64
     x_body = geom.body_points(R_bore, sl) + est.lever_arm[geom.scanner]
     y = rotate_by(geom.R_nav[sl], x_body)
     theta, d = interpolate_nodes(est.nodes[geom.group], geom.seg[sl], geom.alpha[sl])
-    return geom.p_nav_at(sl) + d + rotate_vectors(theta, y)
+    out = geom.p_nav_at(sl) + d + rotate_vectors(theta, y)
+    dt = float(est.time_offset[geom.scanner])
+    if dt != 0.0 and geom.v_nav is not None:  # the navigation dt earlier (first order)
+        out -= dt * (geom.v_nav[sl] + _cross(geom.w_nav[sl].astype(np.float64), y))
+    return out

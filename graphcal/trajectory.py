@@ -22,6 +22,7 @@ from graphcal.rotations import (
     quaternion_slerp,
     quaternion_to_matrix,
     rpy_to_matrix,
+    so3_log,
 )
 
 Array = NDArray[np.float64]
@@ -312,6 +313,19 @@ class LocalTrajectory:
         p = self.p_local[seg] + alpha[:, None] * (self.p_local[seg + 1] - self.p_local[seg])
         q = quaternion_slerp(self.q_local_body[seg], self.q_local_body[seg + 1], alpha)
         return p, quaternion_to_matrix(q)
+
+    def rates(self, t: Array, *, source: str = "points") -> tuple[Array, Array]:
+        """Velocity (N, 3, m/s) and angular rate (N, 3, rad/s, local frame: dR/dt = [w]x R) of
+        the interpolation at times t (N,): the derivatives of :meth:`interpolate`, constant
+        over each epoch step (linear positions, slerp between the attitudes)."""
+        t = np.asarray(t, np.float64)
+        self.check_coverage(t, source=source)
+        seg = np.clip(np.searchsorted(self.time, t, side="right") - 1, 0, len(self.time) - 2)
+        step = np.diff(self.time)[:, None]
+        R = self.R_local_body
+        v = np.diff(self.p_local, axis=0) / step
+        w = so3_log(R[1:] @ np.swapaxes(R[:-1], -1, -2)) / step
+        return v[seg], w[seg]
 
     def to_trajectory(self, frame: LocalFrame, template: Trajectory) -> Trajectory:
         """Back to geodetic/NED form at the same epochs, keeping ``template``'s other columns."""

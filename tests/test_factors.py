@@ -238,7 +238,7 @@ def test_vectorised_jacobians_equal_per_factor_evaluate(assoc):
     adj, _, _, sums = assoc
     est = _random_estimate(adj, seed=13)
     all_nodes = np.concatenate(est.nodes)
-    r, J_nodes, J_rpy, J_lever = sums.rows(all_nodes, est.boresight_rpy, est.lever_arm)
+    r, J_nodes, J_rpy, J_lever, _ = sums.rows(all_nodes, est.boresight_rpy, est.lever_arm)
     for c in range(0, len(sums), 7):
         data = sums.factor(c)
         J = len(data.nodes)

@@ -133,28 +133,32 @@ def test_writes_the_spinning_outputs(simulated, tmp_path: Path) -> None:
     assert len(np.unique(cloud.point_source_id)) == len(calib.problem.runs)
 
 
-def test_the_clock_offset_ends_at_a_step_of_the_final_solves_own_pairs(simulated) -> None:
-    """The steps on fresh associations end once one is below time_offset_coarse_s; after them
-    each step comes from a solve's own pairs, and the reported offset is the last solve's: its
-    own step there is below the tolerance or half its sigma (or the rounds ran out)."""
+def test_the_clock_offset_is_a_variable_of_the_final_graph(simulated) -> None:
+    """The steps on fresh associations end once one is below time_offset_coarse_s; then the
+    offset is a variable of the graph (its change from the geometry's offset), the geometry
+    rebuilt at the graph's offset while a solve moves it further than that. The reported
+    offset and sigma are the last solve's: the geometry's offset plus its change."""
     _, project, calib, _, _ = simulated
     spin = project.config.spinning
     s = calib.result.scanners["VLP-16"]
     rounds = s.time_offset_rounds
-    coarse = [i for i, r in enumerate(rounds)
-              if abs(r["step_s"]) < max(spin.time_offset_coarse_s, 0.5 * r["sigma_s"])]
-    assert coarse, rounds  # the fresh-association steps came below the coarse threshold
-    refine = rounds[coarse[0] + 1:]
-    assert 1 <= len(refine) <= spin.time_offset_refine_rounds + 1
-    # each refining step was applied before the next solve, the last one is not
-    for r, after in zip(refine, refine[1:]):
+    kinds = [r["kind"] for r in rounds]
+    fresh, graph = kinds.count("fresh association"), kinds.count("graph")
+    assert kinds == ["fresh association"] * fresh + ["graph"] * graph
+    assert 1 <= fresh <= spin.time_offset_rounds
+    assert 1 <= graph <= spin.time_offset_refine_rounds + 1
+    assert abs(rounds[fresh - 1]["step_s"]) < spin.time_offset_coarse_s
+    for r, after in zip(rounds, rounds[1:]):  # each round starts where the last one ended
         assert after["time_offset_s"] == pytest.approx(r["time_offset_s"] + r["step_s"],
                                                        abs=1e-12)
-    last = refine[-1]
-    assert s.time_offset_s == pytest.approx(last["time_offset_s"], abs=1e-12)
-    assert (abs(last["step_s"]) < max(spin.time_offset_tolerance_s, 0.5 * last["sigma_s"])
-            or len(refine) == spin.time_offset_refine_rounds + 1)
-    assert s.time_offset_sigma_s == pytest.approx(last["sigma_s"])
+    last = rounds[-1]
+    assert (abs(last["step_s"]) < spin.time_offset_coarse_s
+            or graph == spin.time_offset_refine_rounds + 1)
+    assert calib.problem.scanners[0].estimate_time_offset
+    assert calib.solution.estimate.time_offset[0] == pytest.approx(last["step_s"], abs=1e-15)
+    assert s.time_offset_s == pytest.approx(last["time_offset_s"] + last["step_s"], abs=1e-12)
+    assert s.time_offset_sigma_s == pytest.approx(np.sqrt(calib.solution.time_offset_var[0]))
+    assert 0 < calib.solution.time_offset_cond_sigma[0] <= s.time_offset_sigma_s
 
 
 def test_the_sigmas_are_bounded_by_bands_of_the_drive_left_out(simulated, tmp_path: Path
@@ -310,9 +314,9 @@ def test_calibrates_the_real_leo_drive(tmp_path: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def outage_problem(tmp_path_factory):
+def outage_drive(tmp_path_factory):
     """The short drive with a GNSS outage on the way out, set up with odometry factors on every
-    node step."""
+    node step: the drive and its problem at the hand-eye's clock offset."""
     from graphcal.drive import load_drive
     from graphcal.model import Estimate
     from graphcal.spinning.problem import spinning_problem
@@ -329,7 +333,59 @@ def outage_problem(tmp_path_factory):
     problem.initial = Estimate(lidar.boresight_rpy_init[None].copy(),
                                lidar.lever_arm_init[None].copy(),
                                [np.zeros((len(problem.node_times[0]), 6))])
-    return problem
+    return drive, problem
+
+
+@pytest.fixture(scope="module")
+def outage_problem(outage_drive):
+    return outage_drive[1]
+
+
+def test_the_clock_offset_variable_is_the_geometry_rebuilt_to_first_order(outage_drive) -> None:
+    """With the clock offset a variable, a change dt of it moves every point by -dt (v + w x y)
+    from the navigation's rates (graphcal.model) and every residual by J_offset dt
+    (graphcal.factors): both match the geometry rebuilt with the navigation interpolated dt
+    earlier, the same points and pairs, to second order (within 2 % of what dt moves, and
+    1e-5 m: the rates are the interpolation's, constant over each 5 ms epoch step, and a
+    turn's angular acceleration bends them by 1 % over 2 ms); J_offset matches the rebuilt
+    residuals' central difference."""
+    from graphcal.adjustment import Adjustment
+    from graphcal.model import georeference_run
+    from graphcal.spinning.problem import with_time_offset
+
+    drive, problem = outage_drive
+    offset = drive.spinning.time_offset_init_s
+    variable = with_time_offset(problem, drive, offset, variable=True)
+    adj = Adjustment(variable)
+    est = adj.initial_estimate()
+    patches, corr = adj.associate(est)
+    sums = adj.pair_sums(patches, corr)
+    assert sums.has_rates and len(corr) > 200
+    r0, _, _, _, J_offset = sums.rows(np.concatenate(est.nodes), est.boresight_rpy,
+                                      est.lever_arm, offset=est.time_offset)
+
+    def rebuilt(dt: float):
+        p = with_time_offset(problem, drive, offset + dt, variable=False)
+        return p, Adjustment(p).pair_sums(patches, corr).residuals(
+            np.concatenate(est.nodes), est.boresight_rpy, est.lever_arm)
+
+    h = 2e-4
+    numeric = (rebuilt(h)[1] - rebuilt(-h)[1]) / (2 * h)
+    np.testing.assert_allclose(J_offset[:, 0], numeric, rtol=0,
+                               atol=0.01 * np.max(np.abs(numeric)))
+    for dt in (-0.002, 0.002):
+        moved = est.copy()
+        moved.time_offset[0] = dt
+        linear = adj.residuals(sums, moved)
+        p_dt, exact = rebuilt(dt)
+        change = np.abs(exact - r0)
+        assert np.max(change) > 1e-3  # 2 ms moves some residuals by millimetres
+        assert np.all(np.abs(linear - exact) <= 0.02 * change + 1e-5)
+        k = int(np.argmax([len(r) for r in variable.runs]))
+        at_dt = georeference_run(p_dt.runs[k], est)
+        moved_by = np.linalg.norm(at_dt - georeference_run(variable.runs[k], est), axis=1)
+        error = np.linalg.norm(georeference_run(variable.runs[k], moved) - at_dt, axis=1)
+        assert np.all(error <= 0.02 * moved_by + 1e-5)
 
 
 def test_odometry_factors_enter_the_solve_and_the_variance_components_alike(outage_problem):
@@ -363,3 +419,57 @@ def test_odometry_factors_enter_the_solve_and_the_variance_components_alike(outa
     without = solve("sparse", None)
     moved = np.abs(sparse.estimate.nodes[0][:, 3:] - without.estimate.nodes[0][:, 3:]).max()
     assert moved > 1e-3  # m
+
+
+def test_the_clock_offset_jacobians_and_the_linear_blocks(outage_drive) -> None:
+    """At a point with the clock offset changed by 1 ms (and the mounting and trajectory moved),
+    the residuals' analytic Jacobians by rpy, lever arm and offset match central differences of
+    the residuals, and the numpy-linearised blocks the solves take are the block factors'
+    own linearisation (information, vector and error to 1e-9) with the offset among the keys."""
+    from graphcal.adjustment import Adjustment, offset_key
+    from graphcal.spinning.problem import with_time_offset
+
+    drive, problem = outage_drive
+    adj = Adjustment(with_time_offset(problem, drive, drive.spinning.time_offset_init_s,
+                                      variable=True))
+    est = adj.initial_estimate()
+    patches, corr = adj.associate(est)
+    data, corr = adj.sums_in_block_order(patches, corr)
+    sigmas = adj.base_sigmas(patches, corr)
+    rng = np.random.default_rng(5)
+    at = est.copy()
+    at.boresight_rpy += np.radians([0.02, -0.01, 0.05])
+    at.lever_arm += [0.01, -0.02, 0.005]
+    at.time_offset[0] = 0.001
+    for nodes in at.nodes:
+        nodes += rng.normal(0.0, [2e-4, 2e-4, 2e-4, 0.01, 0.01, 0.01], nodes.shape)
+    all_nodes = np.concatenate(at.nodes)
+    _, _, J_rpy, J_lever, J_offset = data.rows(all_nodes, at.boresight_rpy, at.lever_arm,
+                                               offset=at.time_offset)
+
+    def numeric(field: str, h: float) -> np.ndarray:
+        value = getattr(at, field)
+        out = []
+        for k in range(value.shape[-1]):
+            plus, minus = at.copy(), at.copy()
+            getattr(plus, field).reshape(-1)[k] += h
+            getattr(minus, field).reshape(-1)[k] -= h
+            out.append((adj.residuals(data, plus) - adj.residuals(data, minus)) / (2 * h))
+        return np.stack(out, -1)
+
+    for J, N in ((J_rpy[:, 0], numeric("boresight_rpy", 1e-6)),
+                 (J_lever[:, 0], numeric("lever_arm", 1e-4)),
+                 (J_offset[:, :1], numeric("time_offset", 1e-5))):
+        np.testing.assert_allclose(J, N, rtol=0, atol=1e-6 * np.abs(N).max())
+    mask = np.arange(len(corr)) % 7 != 0
+    values = adj.values_of(at)
+    order, blocks = adj.ordering()
+    assert ("offset", 0) in [(kind, i) for kind, i, _, _ in blocks]
+    custom = adj._graph(adj.observation_blocks(data, sigmas, est, mask))
+    linear = adj._graph(adj.linear_observation_blocks(data, sigmas, est, mask)(at))
+    assert any(offset_key(0) in linear.at(i).keys() for i in range(linear.size()))
+    info_c, eta_c = custom.linearize(values).hessian(order)
+    info_l, eta_l = linear.linearize(values).hessian(order)
+    np.testing.assert_allclose(info_l, info_c, rtol=0, atol=1e-9 * np.abs(info_c).max())
+    np.testing.assert_allclose(eta_l, eta_c, rtol=0, atol=1e-9 * np.abs(eta_c).max())
+    assert linear.error(values) == pytest.approx(custom.error(values), rel=1e-9)

@@ -10,8 +10,8 @@
 - :mod:`graphcal.spinning.problem`: every chunk on one trajectory, pairs far apart in time.
 - :mod:`graphcal.spinning.relative`: kiss-icp's motion over each node step as a relative-pose
   factor where GNSS is weak, weighted by its spread against the navigation.
-- :mod:`graphcal.spinning.timing`: the clock offset beside the factor graph (profile
-  Gauss-Newton steps, its sigma and correlations from the bordered information).
+- :mod:`graphcal.spinning.timing`: the clock offset's first steps beside the factor graph
+  (profile Gauss-Newton steps on fresh associations); from there it is a variable of the graph.
 - :mod:`graphcal.spinning.calibrate`: the whole calibration and its result (R_bs, lever-arm
   sigma, clock offset, the hand-eye peer, what is weak and which manoeuvre fixes it).
 """

@@ -7,21 +7,26 @@
    trajectory, pairs only between chunks far apart in time.
 2. graphcal.adjustment solves boresight (against C), lever arm (with [solver] estimate_lever_arm)
    and trajectory, starting from the hand-eye.
-3. With [solver] estimate_time_offset, the clock offset and the graph's unknowns take joint
-   Gauss-Newton steps from the solution, each on a fresh association without the residual gate
-   (graphcal.spinning.timing), until a step moves the offset less than
-   ``time_offset_coarse_s``: far from the offset, the gate would leave out the pairs a wrong
-   offset moves apart. Those steps settle off the solve's own optimum (Cauchy weights, pairs
-   the gate rejects: -0.53 ms at 3.5 sigma on the spinning demo with perfect navigation, the
-   lever arm's x -4.0 mm with it), so the rest of the way the graph solves at the offset (its
-   joint stage alone, from the steps' estimate) and the step comes from that solve's own pairs
-   and weights, solved again while a step moves the offset by more than
-   ``time_offset_tolerance_s`` or half its sigma (at most ``time_offset_refine_rounds``
-   times). The reported covariance of the boresight and lever arm is the joint one
-   with the offset (the final graph's information, bordered by the offset's column), bounded
-   from below per angle and axis by the block jackknife ([solver] jackknife_blocks bands of the
-   drive left out in turn, graphcal.jackknife): on the outage drive of seed 11 the formal yaw
-   sigma was 5.6 mdeg against a -17.2 mdeg error; the bands give 7.8.
+3. With [solver] estimate_time_offset, the clock offset is found in two phases.
+   a. Far from it (the hand-eye's offset can be 10 ms off), the residual gate would leave out
+      exactly the pairs a wrong offset moves apart (cross walls seen going out and coming
+      back). So the offset and the graph's unknowns first take joint Gauss-Newton steps from
+      the solution, each on a fresh association without the gate and with Cauchy weights
+      (graphcal.spinning.timing), until a step moves the offset less than
+      ``time_offset_coarse_s``.
+   b. Those steps settle off the solve's own optimum (on the spinning demo with perfect
+      navigation -0.53 ms at 3.5 sigma, and the lever arm's x -4.0 mm with it). From there the
+      offset is a variable of the factor graph: its change from the offset the geometry was
+      built at, its Jacobian from the navigation's velocity and angular rate at every point
+      (graphcal.model, graphcal.factors), solved with the boresight, lever arm and trajectory
+      in the joint stage from the steps' estimate. A solve that moves it further than
+      ``time_offset_coarse_s`` has the geometry rebuilt at its offset and solves again (at
+      most ``time_offset_refine_rounds`` times).
+   The boresight's and lever arm's covariances are then the graph's own, with the offset among
+   its unknowns, bounded from below per angle and axis by the block jackknife ([solver]
+   jackknife_blocks bands of the drive left out in turn, graphcal.jackknife): on the outage
+   drive of seed 11 the formal yaw sigma was 5.6 mdeg against a -17.2 mdeg error; the bands
+   gave 7.8.
 4. The result carries R_bs, the lever-arm sigma, the offset and its sigma, the hand-eye beside
    them, and what the drive could not determine, why, and which manoeuvre would.
 5. The recording shows kiss-icp's odometry against the INS (:func:`record_odometry`).
@@ -30,6 +35,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -47,7 +53,7 @@ from graphcal.spinning.drive import OFFSET_MARGIN_S
 from graphcal.spinning.handeye import HandEyeResult
 from graphcal.spinning.odometry import odometry_in_local, pose_matrix
 from graphcal.spinning.problem import spinning_problem, with_time_offset
-from graphcal.spinning.timing import OffsetStep, apply_step, offset_step
+from graphcal.spinning.timing import apply_step, offset_step
 from graphcal.summary import to_result
 
 if TYPE_CHECKING:
@@ -90,7 +96,8 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
     adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration)
     first = sol = adjustment.solve()
     history = list(sol.history)
-    steps: list[OffsetStep] = []
+    rounds: list[dict] = []  # the clock offset's steps and solves (calibration.json)
+    clock: ClockOffset | None = None
     if cfg.solver.estimate_time_offset:
         spin = cfg.spinning
         est = sol.estimate
@@ -101,42 +108,47 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
         for _ in range(spin.time_offset_rounds):
             ts = time.perf_counter()
             step = offset_step(with_time_offset(problem, drive, offset), drive, sol, offset,
-                               spin.time_offset_step_s, reassociate=True, est=est)
-            step.seconds = time.perf_counter() - ts
-            steps.append(step)
+                               est, spin.time_offset_step_s)
+            rounds.append({"kind": "fresh association", "time_offset_s": offset,
+                           "step_s": step.delta_s, "sigma_s": step.sigma_s,
+                           "seconds": time.perf_counter() - ts, "left_out": step.n_mismatched})
             if not lo <= offset + step.delta_s <= hi:
                 lidar.notes.append(f"the clock offset left the +/- {OFFSET_MARGIN_S} s its "
                                    "chunks were cut for around the hand-eye's; held at the edge")
                 step.delta_s = float(np.clip(offset + step.delta_s, lo, hi) - offset)
+                rounds[-1]["step_s"] = step.delta_s
                 offset += step.delta_s
                 break
             offset += step.delta_s
             est = apply_step(est, step)
             if abs(step.delta_s) < max(spin.time_offset_coarse_s, 0.5 * step.sigma_s):
                 break
-        # 2. The graph at the offset (its joint stage alone, from the steps' estimate), and a
-        #    step from its own pairs and weights: applied and solved again while it moves the
-        #    offset by more than the tolerance or half its sigma. The last step's sigma and
-        #    joint covariance are the ones reported.
+        # 2. The offset as a variable of the graph, from the steps' estimate (the joint stage
+        #    alone): its change from ``offset``, the geometry's, one more unknown beside the
+        #    boresight, lever arm and trajectory, its Jacobian from the navigation's velocity
+        #    and angular rate at every point. A solve that moves it further than
+        #    time_offset_coarse_s has the geometry rebuilt there and solves again.
         config = problem.config.model_copy(deep=True)
         config.solver.coarse_to_fine = False
         config.solver.max_iterations = min(config.solver.max_iterations, spin.round_iterations)
-        for refine in range(spin.time_offset_refine_rounds + 1):
+        est = est.copy()
+        for rebuild in range(spin.time_offset_refine_rounds + 1):
             ts = time.perf_counter()
-            problem = with_time_offset(problem, drive, offset)
+            est.time_offset[:] = 0.0
+            problem = with_time_offset(problem, drive, offset, variable=True)
             problem.config, problem.initial = config, est
             adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration)
             sol = adjustment.solve()
             history += sol.history
-            step = offset_step(problem, drive, sol, offset, spin.time_offset_step_s)
-            step.seconds = time.perf_counter() - ts
-            steps.append(step)
-            settled = abs(step.delta_s) < max(spin.time_offset_tolerance_s, 0.5 * step.sigma_s)
-            if settled or refine == spin.time_offset_refine_rounds \
-                    or not lo <= offset + step.delta_s <= hi:
+            delta = float(sol.estimate.time_offset[0])
+            clock = ClockOffset.of(sol, offset)
+            rounds.append({"kind": "graph", "time_offset_s": offset, "step_s": delta,
+                           "sigma_s": clock.sigma_s, "seconds": time.perf_counter() - ts})
+            if abs(delta) < spin.time_offset_coarse_s or rebuild == spin.time_offset_refine_rounds:
                 break
-            offset += step.delta_s
-            est = apply_step(sol.estimate, step)
+            offset += delta
+            est = sol.estimate.copy()
+        offset = clock.time_offset_s
         sol.residuals_before = first.residuals_before
     for i, h in enumerate(history):
         h.iteration = i + 1
@@ -145,15 +157,41 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
     blocks = (with_blocks(None, adjustment, sol) if cfg.solver.jackknife != "off" else None)
     result = to_result(drive, problem, sol, time.perf_counter() - start, blocks)
     result.timings_s["graph_and_clock"] = solve_s
-    _spinning_result(result, drive, problem, sol, steps[-1] if steps else None, offset)
-    result.scanners[problem.scanners[0].name].time_offset_rounds = [
-        {"time_offset_s": st.time_offset_s, "step_s": st.delta_s, "sigma_s": st.sigma_s,
-         "seconds": st.seconds, "left_out": st.n_mismatched} for st in steps]
+    _spinning_result(result, drive, problem, sol, clock)
+    result.scanners[problem.scanners[0].name].time_offset_rounds = rounds
     record_after(recorder, problem, sol, before, output.cross_section_width_m,
                  output.max_points_per_run, drive)
     R_body_lidar = result.scanners[problem.scanners[0].name].rotation
     record_odometry(recorder, drive, problem, sol, R_body_lidar, offset)
     return Calibration(result, drive, problem, sol)
+
+
+@dataclass
+class ClockOffset:
+    """The clock offset as the graph estimated it (a variable around the geometry's offset).
+
+    time_offset_s : the geometry's offset plus the graph's change of it.  sigma_s : its sigma
+    (every other unknown free).  conditional_sigma_s : were everything else known.
+    lever_correlation : (3,) its correlations with the lever arm (NaN: lever arm held).
+    """
+
+    time_offset_s: float
+    sigma_s: float
+    conditional_sigma_s: float
+    lever_correlation: Array
+
+    @staticmethod
+    def of(sol: Solution, geometry_offset_s: float, scanner: int = 0) -> ClockOffset:
+        var = sol.time_offset_var[scanner]
+        cross = sol.time_offset_lever_cov[scanner]
+        lever_cov = sol.lever_cov[scanner]
+        rho = np.full(3, np.nan)
+        if cross is not None and lever_cov is not None:
+            sd = np.sqrt(np.clip(np.diag(lever_cov), 0, None) * var)
+            rho = cross / np.where(sd > 0, sd, np.inf)
+        return ClockOffset(geometry_offset_s + float(sol.estimate.time_offset[scanner]),
+                           float(np.sqrt(max(var, 0.0))),
+                           float(sol.time_offset_cond_sigma[scanner]), rho)
 
 
 def record_odometry(recorder: Recorder, drive: Drive, problem: Problem, sol: Solution,
@@ -229,43 +267,23 @@ def odometry_note(problem: Problem, has_accuracy: bool = True) -> str:
 
 
 def _spinning_result(result: CalibrationResult, drive: Drive, problem: Problem, sol: Solution,
-                     step: OffsetStep | None, offset: float) -> None:
-    """Add R_bs, the clock offset, the joint sigmas, the peer and the observability notes."""
+                     clock: ClockOffset | None) -> None:
+    """Add R_bs, the clock offset, the peer and the observability notes."""
     lidar = drive.spinning
     name = problem.scanners[0].name
     sr = result.scanners[name]
     C = drive.mountings[0].C
     sr.rotation = rpy_to_matrix(*sol.estimate.boresight_rpy[0]) @ C
     sr.nominal_rotation, sr.nominal_rotation_source = C, lidar.C_source
-    if step is not None:
-        sr.time_offset_s, sr.time_offset_sigma_s = offset, step.sigma_s
-        rpy_cov, lever_cov = step.block("rpy"), step.block("lever")
-        # The joint covariance with the offset is the formal one; the bands of the drive left
-        # out (the block jackknife, when it ran) bound it from below, as for a line scanner.
-        if rpy_cov is not None:
-            sr.boresight_sigma_deg = np.degrees(np.sqrt(np.diag(rpy_cov)))
-            if sr.block_jackknife_sigma_deg is not None:
-                sr.formal_sigma_deg = sr.boresight_sigma_deg
-                sr.boresight_sigma_deg = np.maximum(sr.formal_sigma_deg,
-                                                    sr.block_jackknife_sigma_deg)
-        if lever_cov is not None:
-            sr.lever_arm_sigma_m = np.sqrt(np.diag(lever_cov))
-            if sr.lever_arm_block_jackknife_sigma_m is not None:
-                sr.lever_arm_formal_sigma_m = sr.lever_arm_sigma_m
-                sr.lever_arm_sigma_m = np.maximum(sr.lever_arm_formal_sigma_m,
-                                                  sr.lever_arm_block_jackknife_sigma_m)
-        result.warnings.append(
-            f"{name}: the clock offset is estimated beside the factor graph (Gauss-Newton steps "
-            "of the offset with the graph's unknowns on fresh associations, then steps from "
-            "the graph's own pairs, the graph solved again after each), not as a graph "
-            "variable; its sigma and its "
-            "correlations with the boresight and lever arm come from the final graph's "
-            "information bordered by the offset's column")
+    if clock is not None:
+        # a variable of the final graph: the boresight's and lever arm's covariances (and so
+        # their sigmas in to_result) are already the joint ones with it
+        sr.time_offset_s, sr.time_offset_sigma_s = clock.time_offset_s, clock.sigma_s
     odo = lidar.odometry
     sr.hand_eye = hand_eye_peer(lidar.hand_eye, len(odo), odo.scans_per_second, int(odo.ok.sum()))
     sr.spinning_notes = list(lidar.notes) + observability_notes(
         lidar.hand_eye, sr.boresight_sigma_deg, sr.lever_arm_sigma_m,
-        problem.config.solver.lever_arm_prior_sigma_m, step)
+        problem.config.solver.lever_arm_prior_sigma_m, clock)
     sr.spinning_notes.append(odometry_note(problem, drive.accuracy is not None))
     if lidar.C_source == "hand-eye":
         result.warnings.append(f"{name}: rotation omitted in the project; the boresight is "
@@ -283,7 +301,7 @@ def _spinning_result(result: CalibrationResult, drive: Drive, problem: Problem, 
 
 def observability_notes(he: HandEyeResult, rotation_sigma_deg: Array,
                         lever_sigma_m: Array | None, lever_prior_m: float,
-                        step: OffsetStep | None) -> list[str]:
+                        clock: ClockOffset | None) -> list[str]:
     """What the drive left weak, why, and which manoeuvre would fix it (issue 10 item 5)."""
     notes = []
     s = he.rotation_singular_values
@@ -317,18 +335,18 @@ def observability_notes(he: HandEyeResult, rotation_sigma_deg: Array,
                 why = ("the lever arm shows across the rotation axes only when the body turns; "
                        "drive turns both ways (a figure-eight)")
             notes.append(f"lever arm {_AXES[k]} {verdict} (sigma {1000 * sigma:.1f} mm): {why}")
-    if step is not None and step.sigma_s > WEAK_TIME_OFFSET_S:
-        rho = step.correlation("lever")
+    if clock is not None and clock.sigma_s > WEAK_TIME_OFFSET_S:
+        rho = clock.lever_correlation
         k = int(np.nanargmax(np.abs(rho))) if np.any(np.isfinite(rho)) else 0
-        notes.append(f"clock offset weak (sigma {1000 * step.sigma_s:.2f} ms, conditional "
-                     f"{1000 * step.conditional_sigma_s:.2f} ms, correlation {rho[k]:+.2f} with "
+        notes.append(f"clock offset weak (sigma {1000 * clock.sigma_s:.2f} ms, conditional "
+                     f"{1000 * clock.conditional_sigma_s:.2f} ms, correlation {rho[k]:+.2f} with "
                      f"lever arm {_AXES[k]}): at a steady speed along a straight line a clock "
                      "offset moves points along the track like a lever arm; change speed and "
                      "turn (a figure-eight)")
-    elif step is not None:
-        rho = step.correlation("lever")
+    elif clock is not None:
+        rho = clock.lever_correlation
         if np.any(np.isfinite(rho)):
             k = int(np.nanargmax(np.abs(rho)))
-            notes.append(f"clock offset determined (sigma {1000 * step.sigma_s:.3f} ms; largest "
+            notes.append(f"clock offset determined (sigma {1000 * clock.sigma_s:.3f} ms; largest "
                          f"correlation {rho[k]:+.2f}, with lever arm {_AXES[k]})")
     return notes

@@ -9,9 +9,10 @@ going out and coming back, before and after a turn; consecutive overlapping chun
 the trajectory to itself.
 
 Each point's time is its stamp corrected by the clock offset (measured at t - offset); the
-navigation is interpolated there. The offset is not a graph variable (graphcal.spinning.timing
-estimates it between solves), so a new offset means new run geometry with the same points:
-:func:`with_time_offset`.
+navigation is interpolated there. A new offset means new run geometry with the same points
+(:func:`with_time_offset`). With ``variable``, the geometry also carries the navigation's
+velocity and angular rate at every point and the offset becomes a variable of the graph: its
+change from the offset the geometry was built at (graphcal.model.RunGeometry).
 
 With ``[spinning] odometry_factors`` ("weak", the default: the node steps where the smrmsg is
 raised; "all"; "off"), kiss-icp's lidar motion over a node step joins the graph as a
@@ -20,6 +21,8 @@ the trajectory's shape.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,18 +40,22 @@ Array = NDArray[np.float64]
 
 
 def lidar_geometry(drive: Drive, name: str, x_lidar: Array, t_stamp: Array, time_offset_s: float,
-                   node_times: Array) -> RunGeometry:
-    """RunGeometry of lidar points stamped ``t_stamp``, measured at ``t_stamp - time_offset_s``."""
+                   node_times: Array, rates: bool = False) -> RunGeometry:
+    """RunGeometry of lidar points stamped ``t_stamp``, measured at ``t_stamp - time_offset_s``
+    (with ``rates``, the navigation's velocity and angular rate there too)."""
     t = t_stamp - time_offset_s
-    p_nav, R_nav = drive.local.interpolate(t, source=f"{drive.spinning.path} ({name})")
+    source = f"{drive.spinning.path} ({name})"
+    p_nav, R_nav = drive.local.interpolate(t, source=source)
     return RunGeometry(name, 0, drive.spinning.scanner, t, x_lidar @ drive.mountings[0].C.T,
-                       p_nav, R_nav, node_times)
+                       p_nav, R_nav, node_times,
+                       rates=drive.local.rates(t, source=source) if rates else None)
 
 
-def chunk_geometry(drive: Drive, time_offset_s: float, node_times: Array) -> list[RunGeometry]:
+def chunk_geometry(drive: Drive, time_offset_s: float, node_times: Array, rates: bool = False
+                   ) -> list[RunGeometry]:
     """RunGeometry of every chunk with its points' times corrected by ``time_offset_s``."""
-    return [lidar_geometry(drive, run.name, run.x_scanner, run.t, time_offset_s, node_times)
-            for run in drive.runs]
+    return [lidar_geometry(drive, run.name, run.x_scanner, run.t, time_offset_s, node_times,
+                           rates) for run in drive.runs]
 
 
 def pair_mask(runs: list[RunGeometry], min_separation_s: float) -> NDArray[np.bool_]:
@@ -120,17 +127,25 @@ def odometry_motions(drive: Drive, node_times: Array, time_offset_s: float,
     return motions
 
 
-def with_time_offset(problem: Problem, drive: Drive, time_offset_s: float) -> Problem:
+def with_time_offset(problem: Problem, drive: Drive, time_offset_s: float,
+                     variable: bool | None = None) -> Problem:
     """The same problem (pairs, priors, scanners, start, odometry weights) with the points'
-    times re-corrected."""
+    times re-corrected; with ``variable`` (default: as the problem had it) the clock offset is
+    a variable of the graph around ``time_offset_s``."""
     node_times = problem.runs[0].node_times
-    runs = chunk_geometry(drive, time_offset_s, node_times)
+    if variable is None:
+        variable = any(sc.estimate_time_offset for sc in problem.scanners)
+    runs = chunk_geometry(drive, time_offset_s, node_times, rates=variable)
+    scanners = [dataclasses.replace(sc, estimate_time_offset=variable,
+                                    time_offset_prior_sigma_s=problem.config.spinning
+                                    .time_offset_prior_sigma_s)
+                for sc in problem.scanners]
     motions = problem.motions
     if motions is not None:
         local = drive.local
         bridged = LocalTrajectory(local.time, local.p_local, local.R_local_body,
                                   source=local.source, gap_factor=np.inf)
         motions = odometry_motions(drive, node_times, time_offset_s, bridged, motions.sigma)
-    return Problem(runs, problem.scanners, problem.node_priors, problem.config,
+    return Problem(runs, scanners, problem.node_priors, problem.config,
                    problem.estimate_trajectory, problem.run_pairs, problem.initial,
                    motions=motions)

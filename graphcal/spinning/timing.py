@@ -1,4 +1,4 @@
-"""The lidar clock offset, estimated beside the factor graph (not yet one of its variables).
+"""The lidar clock offset's first steps, beside the factor graph, on fresh associations.
 
     step = offset_step(problem, drive, solution, time_offset_s)   # Gauss-Newton step and sigma
 
@@ -13,12 +13,11 @@ solution (the robust weights as the last solve had them):
     [N   c] [dx ]   [A'b]         N = the graph's information (observations + priors)
     [c'  d] [ddt] = [a'b]         c = A'a, d = a'a, a = whitened derivative, b = whitened residual
 
-so the step in the offset is the profile Gauss-Newton step (every other unknown free to follow)
-and the inverse of the bordered matrix is the joint covariance: the offset's sigma from the
-curvature of the weighted residual sum of squares at the a-posteriori observation sigmas, and
-its correlations with the boresight and lever arm (on straight driving at constant speed a
-clock offset is a lever arm along the track: ``v dt``). It is linear algebra around the graph's
-solution, not a graph variable: the graph itself solves with the offset held between rounds.
+so the step in the offset is the profile Gauss-Newton step (every other unknown free to follow).
+graphcal.spinning.calibrate takes these steps on fresh associations while the offset is far
+off (the solve's residual gate would leave out the pairs a wrong offset moves apart); once a
+step is small the offset becomes a variable of the graph itself (graphcal.model.RunGeometry's
+rates, graphcal.factors.PairSums' rate sums), which settles it on the solve's own optimum.
 """
 
 from __future__ import annotations
@@ -53,38 +52,17 @@ class OffsetStep:
     ----------
     time_offset_s : the offset the solve used.  delta_s : the profile step (offset + delta_s is
     the next).  sigma_s : the offset's sigma, every other unknown free (profile).
-    conditional_sigma_s : its sigma were everything else known (1 / sqrt(a'a)).
-    rms_derivative_m_per_ms : how much the residuals move per millisecond of offset (RMS).
-    covariance : (P + 1, P + 1) joint covariance of the graph's unknowns and the offset (the
-    offset last), in the adjustment's ordering; ``blocks`` as Adjustment.ordering gives them.
+    blocks : the graph's unknowns as Adjustment.ordering gives them; delta_x : (P,) their step
+    that goes with delta_s.  n_mismatched : observations left out (factor and recomputed
+    residual disagree).
     """
 
     time_offset_s: float
     delta_s: float
     sigma_s: float
-    conditional_sigma_s: float
-    rms_derivative_m_per_ms: float
-    covariance: Array
     blocks: list[tuple[str, int, int, int]]
-    delta_x: Array | None = None  # (P,) the step of the graph's unknowns that goes with delta_s
-    n_mismatched: int = 0  # observations left out (factor and recomputed residual disagree)
-    seconds: float = 0.0  # wall time of the round (this step and the solve after it)
-
-    def correlation(self, kind: str, scanner: int = 0) -> Array:
-        """(3,) correlations of the offset with a scanner's "rpy" or "lever" block."""
-        for k, s, c, d in self.blocks:
-            if k == kind and s == scanner:
-                cov = self.covariance
-                sd = np.sqrt(np.diag(cov)[c:c + d] * cov[-1, -1])
-                return cov[c:c + d, -1] / np.where(sd > 0, sd, np.inf)
-        return np.full(3, np.nan)
-
-    def block(self, kind: str, scanner: int = 0) -> Array | None:
-        """(3, 3) joint-covariance block of a scanner's "rpy" or "lever" unknowns, or None."""
-        for k, s, c, d in self.blocks:
-            if k == kind and s == scanner:
-                return self.covariance[c:c + d, c:c + d]
-        return None
+    delta_x: Array
+    n_mismatched: int = 0
 
 
 @dataclass
@@ -142,55 +120,37 @@ def residuals_at(problem: Problem, drive: Drive, est: Estimate, corr: Correspond
 
 
 def offset_step(problem: Problem, drive: Drive, sol: Solution, time_offset_s: float,
-                h_s: float = 0.001, max_step_s: float = 0.1, reassociate: bool = False,
-                est: Estimate | None = None) -> OffsetStep:
-    """The profile Gauss-Newton step of the clock offset around ``sol``, and its sigmas.
+                est: Estimate, h_s: float = 0.001, max_step_s: float = 0.1) -> OffsetStep:
+    """The profile Gauss-Newton step of the clock offset from ``est``, and its sigma.
 
-    With ``reassociate`` the pairs are found afresh under the solution without the residual
-    gate (the matching window alone) and weighted with a Cauchy kernel: the solve's gate, set
-    at the current offset, leaves out exactly the pairs a wrong offset moves apart (cross walls
-    seen going out and coming back), and the step from the solve's own pairs falls short by
-    half. Without it, the solve's pairs, sigmas and weights: the sigma and covariance reported.
-    ``est`` (with ``reassociate``) replaces the solution's estimate: the step is then one
-    Gauss-Newton step of offset and graph unknowns together from there, the solve's noise model
-    (variance components) held.
+    The pairs are found afresh under ``est`` without the residual gate (the matching window
+    alone) and weighted with a Cauchy kernel: the solve's gate, set at the current offset,
+    leaves out exactly the pairs a wrong offset moves apart (cross walls seen going out and
+    coming back), and a step from the solve's own pairs fell short by half. The step is one
+    Gauss-Newton step of the offset and the graph's unknowns together, the solve's noise model
+    (``sol``'s variance components) held.
     """
-    est = sol.estimate if est is None or not reassociate else est
-    if reassociate:
-        cfg = problem.config.model_copy(deep=True)
-        cfg.solver.robust_kernel = "cauchy"
-        adj = Adjustment(Problem(problem.runs, problem.scanners, problem.node_priors, cfg,
-                                                  problem.estimate_trajectory, problem.run_pairs,
-                                 problem.initial, motions=problem.motions))
-        patches, corr = adj.associate(est)
-        sigma = adj.base_sigmas(patches, corr) * np.sqrt(sol.variance_factor)
-        inliers = np.ones(len(corr), bool)
-        main = adj.prior_factors(sol.prior_variance, at=est)
-    else:
-        adj = Adjustment(problem)
-        patches, corr, sigma = sol.patches, sol.correspondences, sol.observation_sigma
-        inliers = sol.inliers if sol.inliers is not None else np.ones(len(corr), bool)
-        main = None
+    cfg = problem.config.model_copy(deep=True)
+    cfg.solver.robust_kernel = "cauchy"
+    adj = Adjustment(Problem(problem.runs, problem.scanners, problem.node_priors, cfg,
+                             problem.estimate_trajectory, problem.run_pairs, problem.initial,
+                             motions=problem.motions))
+    patches, corr = adj.associate(est)
+    sigma = adj.base_sigmas(patches, corr) * np.sqrt(sol.variance_factor)
+    main = adj.prior_factors(sol.prior_variance, at=est)
     solver = adj.cfg.solver
     samples = sample_points(patches, corr)
     r0 = residuals_at(problem, drive, est, corr, samples, time_offset_s)
     deriv = (residuals_at(problem, drive, est, corr, samples, time_offset_s + h_s)
              - residuals_at(problem, drive, est, corr, samples, time_offset_s - h_s)) / (2.0 * h_s)
     scale = np.sqrt(robust_weights(r0 / sigma, solver.robust_kernel, solver.robust_k)) / sigma
-    a = (scale * deriv)[inliers]
-    b = -(scale * r0)[inliers]  # gtsam's right-hand side: minus the whitened error
+    a = scale * deriv
+    b = -scale * r0  # gtsam's right-hand side: minus the whitened error
 
     order, blocks = adj.ordering()
     values = adj.values_of(est)
-    factors = adj.observation_factors(adj.pair_sums(patches, corr), sigma, est)
-    graph = gtsam.NonlinearFactorGraph()
-    for f, keep in zip(factors, inliers):
-        if keep:
-            graph.add(f)
-    if main is None:
-        main = sol.graph
-    else:
-        main.push_back(graph)
+    graph = adj._graph(adj.observation_factors(adj.pair_sums(patches, corr), sigma, est))
+    main.push_back(graph)
     n_obs = graph.size()
     # A negligible prior on every unknown after the observations, so that the dense Jacobian
     # has every column (a node no pair reaches included); only the observations' rows are used.
@@ -223,13 +183,9 @@ def offset_step(problem: Problem, drive: Drive, sol: Solution, time_offset_s: fl
     step = covariance @ rhs
     shrink = min(1.0, max_step_s / max(abs(step[-1]), 1e-300))
     delta = float(shrink * step[-1])
-    return OffsetStep(
-        time_offset_s=time_offset_s, delta_s=delta,
-        sigma_s=float(np.sqrt(max(covariance[-1, -1], 0.0))),
-        conditional_sigma_s=float(1.0 / np.sqrt(max(a @ a, 1e-300))),
-        rms_derivative_m_per_ms=float(np.sqrt(np.mean(deriv[inliers] ** 2)) * 1e-3),
-        covariance=covariance, blocks=blocks, delta_x=shrink * step[:-1],
-        n_mismatched=int(mismatched.sum()))
+    return OffsetStep(time_offset_s=time_offset_s, delta_s=delta,
+                      sigma_s=float(np.sqrt(max(covariance[-1, -1], 0.0))), blocks=blocks,
+                      delta_x=shrink * step[:-1], n_mismatched=int(mismatched.sum()))
 
 
 def apply_step(est: Estimate, step: OffsetStep) -> Estimate:
