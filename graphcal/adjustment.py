@@ -807,6 +807,19 @@ class Adjustment:
             return lambda mask: self._graph(factors, mask=mask)
         return lambda mask: self._graph(self.observation_blocks(sums, sigmas, est, mask))
 
+    def linearised_observations(self, sums: PairSums, sigmas: Array, est: Estimate
+                                ) -> Callable[[NDArray[np.bool_] | None],
+                                              gtsam.NonlinearFactorGraph]:
+        """The observation graph of :meth:`observations` for the uses that only linearise it
+        at ``est`` (the covariance, the variance components, the drop-outs): the block
+        factors' linearisation there formed in numpy (:meth:`linear_observation_blocks`, the
+        same system to 1e-9) instead of one gtsam callback per block, each of which copies
+        every value of the graph. The reference's factors as they are."""
+        if self.cfg.solver.factor_core == "custom":
+            return self.observations(sums, sigmas, est)
+        return lambda mask: self._graph(
+            self.linear_observation_blocks(sums, sigmas, est, mask)(est))
+
     def residuals(self, sums: PairSums, est: Estimate) -> Array:
         return sums.residuals(np.concatenate(est.nodes), est.boresight_rpy, est.lever_arm,
                               est.time_offset)
@@ -925,7 +938,7 @@ class Adjustment:
             t0 = time.perf_counter()
             # the kernel's weights at the solution (the reference's factors reweight themselves)
             vce_obs = (obs_at(inliers) if cfg.factor_core == "custom"
-                       else self.observations(data, sigmas, state.est)(inliers))
+                       else self.linearised_observations(data, sigmas, state.est)(inliers))
             sigma0 = self._estimate_variances(data, sigmas, inliers, priors, vce_obs, values,
                                               order, state, start)
             # Settled: the observations' component and each prior component's median over the
@@ -1287,22 +1300,22 @@ class Adjustment:
                   for left_out in sets])[0]
 
     def drop_out_correspondences(self, sol: Solution, drops: list[NDArray[np.bool_]]
-                                 ) -> tuple[Array, Array]:
-        """The boresight (n, S, 3, rad) and lever arm (n, S, 3, m) with each mask's
-        correspondences left out in turn (one Gauss-Newton step of the final linearised problem
-        each, as drop_out_boresights)."""
+                                 ) -> tuple[Array, Array, Array]:
+        """The boresight (n, S, 3, rad), lever arm (n, S, 3, m) and clock offsets' changes
+        (n, S, s) with each mask's correspondences left out in turn (one Gauss-Newton step of
+        the final linearised problem each, as drop_out_boresights)."""
         t0 = time.perf_counter()
         order, _ = self.ordering()
         est = sol.estimate
         data = self.pair_sums(sol.patches, sol.correspondences)
-        obs_at = self.observations(data, sol.observation_sigma, est)
+        obs_at = self.linearised_observations(data, sol.observation_sigma, est)
         values = self.values_of(est)
         priors = self.prior_factors(sol.prior_variance, at=est)
         x0 = self._vector(est)
         rows = self.prior_rows() if self.trajectory_free else []
         prior = (sol.prior_variance if sol.prior_variance is not None
                  else np.ones((len(self.node_times), len(PRIOR_COMPONENTS))))
-        rpy, lever = [], []
+        rpy, lever, offset = [], [], []
         for drop in drops:
             keep = sol.inliers & ~drop
             system = self._linear_system(rows, priors, obs_at(keep), values, order, x0, prior,
@@ -1310,8 +1323,9 @@ class Adjustment:
             step = self._from_vector(x0 + system.step(1.0, prior), est)
             rpy.append(step.boresight_rpy.copy())
             lever.append(step.lever_arm.copy())
+            offset.append(step.time_offset.copy())
         sol.timings["jackknife"] = sol.timings.get("jackknife", 0.0) + time.perf_counter() - t0
-        return np.array(rpy), np.array(lever)
+        return np.array(rpy), np.array(lever), np.array(offset)
 
     def _fixed_prior_system(self, fixed: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                             n_cols: int) -> tuple[Array, Array]:
@@ -1377,7 +1391,7 @@ class Adjustment:
         t0 = time.perf_counter()
         # the kernel's weights at the solution (the reference's factors reweight themselves)
         obs = (last.obs if self.cfg.solver.factor_core == "custom"
-               else self.observations(last.data, last.sigmas, state.est)(last.inliers))
+               else self.linearised_observations(last.data, last.sigmas, state.est)(last.inliers))
         block, info_diagonal = self._covariance(last.priors, obs, last.values, order)
         # Sigmas of the observations as estimated, the prior components as estimated: the
         # covariance is the a-posteriori one of the final weights.

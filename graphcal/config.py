@@ -182,7 +182,6 @@ class SpinningConfig(_Section):
     time_offset_coarse_s: float = Field(0.001, gt=0, description="The steps on fresh associations (Cauchy, no residual gate) end once one moves the clock offset less than this; from there the offset is a variable of the graph, and a solve that moves it further than this has the geometry rebuilt at its offset and solves again (the fresh-association steps settle off the solve's optimum: -0.53 ms at 3.5 sigma on the spinning demo with perfect navigation), s")
     time_offset_refine_rounds: int = Field(2, ge=0, description="Most rebuilds of the geometry at the offset the graph moved to (each followed by a solve)")
     time_offset_prior_sigma_s: float = Field(0.01, gt=0, description="Weak prior of the clock offset's variable around the offset its geometry was built at, s")
-    time_offset_step_s: float = Field(0.001, gt=0, description="Step of the numerical derivative of the residuals with respect to the clock offset, s")
     odometry_factors: Literal["weak", "all", "off"] = Field("weak", description="kiss-icp's lidar motion over a node step joins the graph as a relative-pose factor, weighted by its spread against the navigation where the smrmsg is low: 'weak' on the steps where the smrmsg is raised (a GNSS outage is bridged by the lidar itself), 'all' on every step, 'off' on none")
     odometry_gate: float = Field(5.0, gt=0, description="Odometry steps further than this many sigmas from the navigation at the starting mounting are left out (a registration that slipped)")
 

@@ -64,6 +64,7 @@ class Jackknife:
     groups : the number of sets; grouped : whether a set is a group of runs, not one run.
     block_sigma_deg : (S, 3) the block jackknife's sigma (bands of the drive left out), or None.
     block_lever_sigma_m : (S, 3) the block jackknife's lever-arm sigma, or None.
+    block_offset_sigma_s : (S,) the block jackknife's clock-offset sigma, or None.
     blocks : the number of bands.
     A block jackknife alone (a spinning lidar's chunks are not runs) has no drop-run estimates:
     ``sigma_deg`` None.
@@ -75,6 +76,7 @@ class Jackknife:
     grouped: bool = False
     block_sigma_deg: Array | None = None
     block_lever_sigma_m: Array | None = None
+    block_offset_sigma_s: Array | None = None  # (S,) of the clock offsets (zero when held)
     blocks: int = 0
 
     @property
@@ -123,11 +125,13 @@ def with_blocks(jackknife: Jackknife | None, adjustment: Adjustment, solution: S
     n = adjustment.cfg.solver.jackknife_blocks
     if n < 2 or len(solution.correspondences) < 10 * n:
         return jackknife
-    rpy, lever = adjustment.drop_out_correspondences(solution, spatial_blocks(solution, n))
+    rpy, lever, offset = adjustment.drop_out_correspondences(solution,
+                                                             spatial_blocks(solution, n))
     if jackknife is None:
         jackknife = Jackknife(np.empty((0, *rpy.shape[1:])), None, [])
     jackknife.block_sigma_deg = _from_estimates(np.degrees(rpy), []).sigma_deg
     jackknife.block_lever_sigma_m = _from_estimates(lever, []).sigma_deg
+    jackknife.block_offset_sigma_s = _from_estimates(offset, []).sigma_deg
     jackknife.blocks = n
     return jackknife
 

@@ -176,6 +176,11 @@ def sigma_origin(s: Mapping[str, Any]) -> str | None:
         line += (f"; lever arm: the larger of the formal ("
                  f"{format_vector(s.get('lever_arm_sigma_formal_m'), '{:.4f}')}) and the bands' ("
                  f"{format_vector(s.get('lever_arm_sigma_block_jackknife_m'), '{:.4f}')}), m")
+    formal_dt = json_float(s.get("time_offset_sigma_formal_s"))
+    block_dt = json_float(s.get("time_offset_sigma_block_jackknife_s"))
+    if formal_dt is not None and block_dt is not None:
+        line += (f"; clock offset: the larger of the formal ({1e3 * formal_dt:.3f}) and the "
+                 f"bands' ({1e3 * block_dt:.3f}), ms")
     return line
 
 

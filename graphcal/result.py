@@ -55,6 +55,8 @@ class ScannerResult:
     nominal_rotation_source: str | None = None  # "project" or "hand-eye" (rotation omitted)
     time_offset_s: float | None = None  # a point stamped t was measured at t - time_offset_s
     time_offset_sigma_s: float | None = None
+    time_offset_formal_sigma_s: float | None = None  # the covariance's, when the blocks widened it
+    time_offset_block_jackknife_sigma_s: float | None = None
     time_offset_rounds: list[dict] = field(default_factory=list)  # offset, step, sigma per round
     hand_eye: dict | None = None  # the peer: kiss-icp odometry + hand-eye alone, plain values
     spinning_notes: list[str] = field(default_factory=list)  # what is weak, why, what fixes it

@@ -157,16 +157,19 @@ def test_the_clock_offset_is_a_variable_of_the_final_graph(simulated) -> None:
     assert calib.problem.scanners[0].estimate_time_offset
     assert calib.solution.estimate.time_offset[0] == pytest.approx(last["step_s"], abs=1e-15)
     assert s.time_offset_s == pytest.approx(last["time_offset_s"] + last["step_s"], abs=1e-12)
-    assert s.time_offset_sigma_s == pytest.approx(np.sqrt(calib.solution.time_offset_var[0]))
-    assert 0 < calib.solution.time_offset_cond_sigma[0] <= s.time_offset_sigma_s
+    formal = np.sqrt(calib.solution.time_offset_var[0])
+    assert s.time_offset_formal_sigma_s == pytest.approx(formal)
+    assert last["sigma_s"] == pytest.approx(formal)
+    assert 0 < calib.solution.time_offset_cond_sigma[0] <= formal
 
 
 def test_the_sigmas_are_bounded_by_bands_of_the_drive_left_out(simulated, tmp_path: Path
                                                                 ) -> None:
-    """The rotation and lever-arm sigmas are the larger of the joint (graph and clock) formal one
-    and the block jackknife's: the drive cut into 8 bands along its longest axis, each band's
-    correspondences left out in turn. The block sigma is recomputed here from the drop-outs;
-    calibration.json and the protocol say where each sigma comes from."""
+    """The rotation, lever-arm and clock-offset sigmas are the larger of the joint (graph with
+    the clock offset) formal one and the block jackknife's: the drive cut into 8 bands along its
+    longest axis, each band's correspondences left out in turn. The block sigma is recomputed
+    here from the drop-outs; calibration.json and the protocol say where each sigma comes
+    from."""
     _, _, calib, _, _ = simulated
     s = calib.result.scanners["VLP-16"]
     assert s.jackknife_blocks == 8 and s.jackknife_sigma_deg is None  # chunks are not runs
@@ -178,7 +181,7 @@ def test_the_sigmas_are_bounded_by_bands_of_the_drive_left_out(simulated, tmp_pa
     adj = Adjustment(calib.problem)
     adj.trajectory_free = True
     adj.tau = sol.correlation_time_s.copy()
-    rpy, lever = adj.drop_out_correspondences(sol, spatial_blocks(sol, 8))
+    rpy, lever, offset = adj.drop_out_correspondences(sol, spatial_blocks(sol, 8))
 
     def spread(b):
         return np.sqrt((len(b) - 1) / len(b) * ((b - b.mean(axis=0)) ** 2).sum(axis=0))
@@ -187,16 +190,23 @@ def test_the_sigmas_are_bounded_by_bands_of_the_drive_left_out(simulated, tmp_pa
                                rtol=1e-6)
     np.testing.assert_allclose(s.lever_arm_block_jackknife_sigma_m, spread(lever[:, 0]),
                                rtol=1e-6)
+    assert s.time_offset_block_jackknife_sigma_s == pytest.approx(spread(offset[:, 0]),
+                                                                  rel=1e-6)
+    assert s.time_offset_sigma_s == max(s.time_offset_formal_sigma_s,
+                                        s.time_offset_block_jackknife_sigma_s)
     write_outputs(calib, tmp_path)
     entry = load_result_json(tmp_path)["scanners"]["VLP-16"]
     for key in ("boresight_sigma_formal_deg", "boresight_sigma_block_jackknife_deg",
                 "lever_arm_sigma_formal_m", "lever_arm_sigma_block_jackknife_m"):
         assert len(entry[key]) == 3, key
+    assert entry["time_offset_sigma_block_jackknife_s"] > 0
+    assert entry["time_offset_sigma_formal_s"] > 0
     assert "boresight_sigma_jackknife_deg" not in entry
     protocol = (tmp_path / "protocol.txt").read_text()
     assert "1-sigma: the larger of the formal (" in protocol
     assert "the 8 bands of the drive left out in turn" in protocol
     assert "lever arm: the larger of the formal (" in protocol
+    assert "clock offset: the larger of the formal (" in protocol
 
 
 def test_records_the_odometry_against_the_ins(simulated) -> None:

@@ -113,6 +113,10 @@ def result_json(result: CalibrationResult) -> dict[str, Any]:
         if s.time_offset_s is not None:
             entry["time_offset_s"] = json_float(s.time_offset_s)
             entry["time_offset_sigma_s"] = json_float(s.time_offset_sigma_s)
+            if s.time_offset_block_jackknife_sigma_s is not None:
+                entry["time_offset_sigma_formal_s"] = json_float(s.time_offset_formal_sigma_s)
+                entry["time_offset_sigma_block_jackknife_s"] = json_float(
+                    s.time_offset_block_jackknife_sigma_s)
             entry["time_offset_rounds"] = _plain(s.time_offset_rounds)
         if s.hand_eye is not None:
             entry["hand_eye"] = _plain(s.hand_eye)

@@ -44,7 +44,7 @@ from numpy.typing import NDArray
 from graphcal.adjustment import Adjustment, Problem, Solution
 from graphcal.drive import Drive, Progress
 from graphcal.errors import ConfigError
-from graphcal.jackknife import with_blocks
+from graphcal.jackknife import Jackknife, with_blocks
 from graphcal.model import Estimate, interpolate_nodes, node_segments
 from graphcal.recording import Recorder, record_after, record_before
 from graphcal.result import ANGLES, CalibrationResult, RunCorrection
@@ -107,11 +107,11 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
         #    apart) until one is below time_offset_coarse_s or the offset reaches its margin.
         for _ in range(spin.time_offset_rounds):
             ts = time.perf_counter()
-            step = offset_step(with_time_offset(problem, drive, offset), drive, sol, offset,
-                               est, spin.time_offset_step_s)
+            step = offset_step(with_time_offset(problem, drive, offset, variable=True), sol,
+                               offset, est)
             rounds.append({"kind": "fresh association", "time_offset_s": offset,
                            "step_s": step.delta_s, "sigma_s": step.sigma_s,
-                           "seconds": time.perf_counter() - ts, "left_out": step.n_mismatched})
+                           "seconds": time.perf_counter() - ts})
             if not lo <= offset + step.delta_s <= hi:
                 lidar.notes.append(f"the clock offset left the +/- {OFFSET_MARGIN_S} s its "
                                    "chunks were cut for around the hand-eye's; held at the edge")
@@ -157,7 +157,7 @@ def calibrate_spinning(project: Project, drive: Drive, mode: str, recorder: Reco
     blocks = (with_blocks(None, adjustment, sol) if cfg.solver.jackknife != "off" else None)
     result = to_result(drive, problem, sol, time.perf_counter() - start, blocks)
     result.timings_s["graph_and_clock"] = solve_s
-    _spinning_result(result, drive, problem, sol, clock)
+    _spinning_result(result, drive, problem, sol, clock, blocks)
     result.scanners[problem.scanners[0].name].time_offset_rounds = rounds
     record_after(recorder, problem, sol, before, output.cross_section_width_m,
                  output.max_points_per_run, drive)
@@ -267,8 +267,10 @@ def odometry_note(problem: Problem, has_accuracy: bool = True) -> str:
 
 
 def _spinning_result(result: CalibrationResult, drive: Drive, problem: Problem, sol: Solution,
-                     clock: ClockOffset | None) -> None:
-    """Add R_bs, the clock offset, the peer and the observability notes."""
+                     clock: ClockOffset | None, blocks: Jackknife | None) -> None:
+    """Add R_bs, the clock offset, the peer and the observability notes. The clock offset's
+    sigma is bounded from below by the bands of the drive left out (``blocks``), as the
+    rotation's and the lever arm's are (graphcal.summary.to_result)."""
     lidar = drive.spinning
     name = problem.scanners[0].name
     sr = result.scanners[name]
@@ -279,6 +281,11 @@ def _spinning_result(result: CalibrationResult, drive: Drive, problem: Problem, 
         # a variable of the final graph: the boresight's and lever arm's covariances (and so
         # their sigmas in to_result) are already the joint ones with it
         sr.time_offset_s, sr.time_offset_sigma_s = clock.time_offset_s, clock.sigma_s
+        if blocks is not None and blocks.block_offset_sigma_s is not None:
+            block = float(blocks.block_offset_sigma_s[0])
+            sr.time_offset_formal_sigma_s, sr.time_offset_block_jackknife_sigma_s = \
+                clock.sigma_s, block
+            sr.time_offset_sigma_s = clock.sigma_s = max(clock.sigma_s, block)
     odo = lidar.odometry
     sr.hand_eye = hand_eye_peer(lidar.hand_eye, len(odo), odo.scans_per_second, int(odo.ok.sum()))
     sr.spinning_notes = list(lidar.notes) + observability_notes(
