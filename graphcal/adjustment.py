@@ -749,10 +749,10 @@ class Adjustment:
         w = 1.0 / row_sigma[rows]
         on = sums.scanners[rows]
         sc = self.p.scanners
-        estimated = {"rpy": lambda c: c.estimate_boresight, "lever": lambda c: c.estimate_lever_arm,
-                     "offset": lambda c: c.estimate_time_offset}
-        variables = [(s, kind) for s in range(len(sc)) for kind in ("rpy", "lever", "offset")
-                     if estimated[kind](sc[s])]
+        flag = {"rpy": "estimate_boresight", "lever": "estimate_lever_arm",
+                "offset": "estimate_time_offset"}
+        variables = [(s, kind) for s in range(len(sc)) for kind in flag
+                     if getattr(sc[s], flag[kind])]
         keyed = [[node_key(int(n)) for n in g] if self.trajectory_free else []
                  for _, g, _ in blocks]
         unit = [gtsam.noiseModel.Unit.Create(int(n)) for n in sizes]

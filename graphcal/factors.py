@@ -21,6 +21,10 @@ c_i w_ij R_nav_i (x) u_i and c_i w_ij R_nav_i over the points i (coefficient c_i
 +1/n_B, node weight w_ij). Each point still has its own pose: this is exact for the small-angle
 model, not a rigid-patch shortcut. Analytic Jacobians; tests compare them with numerical ones.
 
+Where the runs carry the navigation's velocity and angular rate (a spinning lidar whose clock
+offset is a variable), the sums also hold those of the points' motion, and the residual gains the
+clock offset's term, linear in it, with its Jacobian (:class:`PairSums`).
+
 Two ways into gtsam: :func:`make_custom_factor`, one CustomFactor per correspondence (the
 reference, one Python call per correspondence and linearisation), and :func:`make_block_factor`,
 one CustomFactor for a block of correspondences whose residuals and Jacobians

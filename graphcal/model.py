@@ -91,7 +91,10 @@ class RunGeometry:
     clock offset is a variable carries them: the offset's estimate ``Estimate.time_offset`` is
     the change dt from the offset this geometry was built at, and a shot stamped t then sits at
     the navigation of t - dt earlier, p_nav - dt v_nav and (I - dt [w_nav]x) R_nav to first
-    order (dt below a few ms: the second-order terms stay below 0.01 mm).
+    order: for dt = 2 ms in the spinning demo's U-turn, points land within 2 % of their move
+    from the geometry rebuilt at the new offset (the rates are constant over each epoch step of
+    the trajectory), so graphcal.spinning.calibrate rebuilds it once a solve moves dt beyond
+    1 ms.
 
     Given the nominal ``C``, ``u`` is taken as the scanner points themselves: the run keeps that
     array (the drive's, not a copy) and forms C x where it is used. The navigation positions are

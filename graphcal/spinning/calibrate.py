@@ -13,7 +13,7 @@
       back). So the offset and the graph's unknowns first take joint Gauss-Newton steps from
       the solution, each on a fresh association without the gate and with Cauchy weights
       (graphcal.spinning.timing), until a step moves the offset less than
-      ``time_offset_coarse_s``.
+      ``time_offset_coarse_s`` (or half its sigma).
    b. Those steps settle off the solve's own optimum (on the spinning demo with perfect
       navigation -0.53 ms at 3.5 sigma, and the lever arm's x -4.0 mm with it). From there the
       offset is a variable of the factor graph: its change from the offset the geometry was
