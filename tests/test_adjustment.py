@@ -13,6 +13,7 @@ from graphcal.model import RunGeometry
 from graphcal.observability import observability
 from graphcal.result import PRIOR_COMPONENTS
 
+from linear_blocks import assert_linear_blocks_match, moved_estimate
 from scene import LEVER, make_drive
 
 MAX_CORR = 1500  # observations per iteration: keeps each solve at a few seconds
@@ -156,23 +157,7 @@ def test_linear_blocks_are_the_block_factors_linearised(drive):
     patches, corr = adj.associate(est)
     data, corr = adj.sums_in_block_order(patches, corr)
     sigmas = adj.base_sigmas(patches, corr)
-    rng = np.random.default_rng(3)
-    at = est.copy()
-    at.boresight_rpy += np.radians([0.02, -0.01, 0.05])
-    for nodes in at.nodes:
-        nodes += rng.normal(0.0, [2e-4, 2e-4, 2e-4, 0.01, 0.01, 0.01], nodes.shape)
-    mask = np.arange(len(corr)) % 7 != 0
-    values = adj.values_of(at)
-    order, _ = adj.ordering()
-    custom = adj._graph(adj.observation_blocks(data, sigmas, est, mask))
-    linear = adj._graph(adj.linear_observation_blocks(data, sigmas, est, mask)(at))
-    assert linear.size() == custom.size()
-    info_c, eta_c = custom.linearize(values).hessian(order)
-    info_l, eta_l = linear.linearize(values).hessian(order)
-    scale = np.abs(info_c).max()
-    np.testing.assert_allclose(info_l, info_c, rtol=0, atol=1e-9 * scale)
-    np.testing.assert_allclose(eta_l, eta_c, rtol=0, atol=1e-9 * np.abs(eta_c).max())
-    assert linear.error(values) == pytest.approx(custom.error(values), rel=1e-9)
+    assert_linear_blocks_match(adj, data, sigmas, est, moved_estimate(est, seed=3))
 
 
 def test_joint_recovers_the_boresight(drive, joint):

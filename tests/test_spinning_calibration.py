@@ -29,6 +29,7 @@ from graphcal.simulate import parse_simulation_config, simulate
 from graphcal.spinning.handeye import axis_angle_deg
 from graphcal.spinning.relative import MIN_SIGMA
 from tests.data_paths import LEO_VLP16, require
+from tests.linear_blocks import assert_linear_blocks_match, moved_estimate
 
 
 def _sim_config(turned: bool) -> dict:
@@ -446,13 +447,9 @@ def test_the_clock_offset_jacobians_and_the_linear_blocks(outage_drive) -> None:
     patches, corr = adj.associate(est)
     data, corr = adj.sums_in_block_order(patches, corr)
     sigmas = adj.base_sigmas(patches, corr)
-    rng = np.random.default_rng(5)
-    at = est.copy()
-    at.boresight_rpy += np.radians([0.02, -0.01, 0.05])
+    at = moved_estimate(est, seed=5)
     at.lever_arm += [0.01, -0.02, 0.005]
     at.time_offset[0] = 0.001
-    for nodes in at.nodes:
-        nodes += rng.normal(0.0, [2e-4, 2e-4, 2e-4, 0.01, 0.01, 0.01], nodes.shape)
     all_nodes = np.concatenate(at.nodes)
     _, _, J_rpy, J_lever, J_offset = data.rows(all_nodes, at.boresight_rpy, at.lever_arm,
                                                offset=at.time_offset)
@@ -471,15 +468,8 @@ def test_the_clock_offset_jacobians_and_the_linear_blocks(outage_drive) -> None:
                  (J_lever[:, 0], numeric("lever_arm", 1e-4)),
                  (J_offset[:, :1], numeric("time_offset", 1e-5))):
         np.testing.assert_allclose(J, N, rtol=0, atol=1e-6 * np.abs(N).max())
-    mask = np.arange(len(corr)) % 7 != 0
-    values = adj.values_of(at)
-    order, blocks = adj.ordering()
+    _, blocks = adj.ordering()
     assert ("offset", 0) in [(kind, i) for kind, i, _, _ in blocks]
-    custom = adj._graph(adj.observation_blocks(data, sigmas, est, mask))
-    linear = adj._graph(adj.linear_observation_blocks(data, sigmas, est, mask)(at))
-    assert any(offset_key(0) in linear.at(i).keys() for i in range(linear.size()))
-    info_c, eta_c = custom.linearize(values).hessian(order)
-    info_l, eta_l = linear.linearize(values).hessian(order)
-    np.testing.assert_allclose(info_l, info_c, rtol=0, atol=1e-9 * np.abs(info_c).max())
-    np.testing.assert_allclose(eta_l, eta_c, rtol=0, atol=1e-9 * np.abs(eta_c).max())
-    assert linear.error(values) == pytest.approx(custom.error(values), rel=1e-9)
+    linear = adj.linear_observation_blocks(data, sigmas, est, None)(at)
+    assert any(offset_key(0) in f.keys() for f in linear)
+    assert_linear_blocks_match(adj, data, sigmas, est, at)
