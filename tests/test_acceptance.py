@@ -131,14 +131,15 @@ def test_weak_gnss_joint_beats_the_seeds_boresight_only(sims):
 
 
 def test_nodes_closer_together_where_gnss_is_weak(sims):
-    """With [solver] weak_node_interval_s = 0.25 the nodes are 0.25 s apart where the smrmsg is
-    raised (above 1.5x its median) and node_interval_s (1 s) elsewhere, and the weak stretches
-    come out closer to the truth than with the default 1 s nodes everywhere (measured 3.8
-    against 4.7 cm; not the default: see the option's description)."""
-    _, even = run("weak_gnss", sims)
+    """By default ([solver] weak_node_interval_s = 0.1) the nodes are 0.1 s apart where the
+    smrmsg is raised (above 1.5x its median) and node_interval_s (1 s) elsewhere, and the weak
+    stretches come out closer to the truth than with 1 s nodes everywhere."""
+    calib, cmp = run("weak_gnss", sims)
     data = sims / "weak_gnss"
-    calib = calibrate(load_project(data / "project.toml", {"solver": {"weak_node_interval_s": 0.25}}))
-    cmp = compare_to_truth(calib, data / "truth.json")
+    even_calib = calibrate(load_project(data / "project.toml",
+                                        {"solver": {"weak_node_interval_s": 0.0}}))
+    even = compare_to_truth(even_calib, data / "truth.json")
+    assert all(np.diff(r.node_times).min() > 0.5 for r in even_calib.problem.runs)
     runs = calib.problem.runs
 
     def horizontal(t):
