@@ -145,17 +145,20 @@ def test_nodes_closer_together_where_gnss_is_weak(sims):
     def horizontal(t):
         return np.hypot(*calib.drive.accuracy.at(t)[0][:, :2].T)
 
-    limit = 1.5 * np.median(horizontal(np.concatenate([r.node_times for r in runs])))
+    # weak as graphcal.problem.refine_weak has it: against the median over the 1 s nodes
+    limit = 1.5 * np.median(horizontal(np.concatenate([r.node_times
+                                                       for r in even_calib.problem.runs])))
     for r in runs:
         t = r.node_times
         weak = horizontal(t) > limit
         short = np.diff(t) < 0.3
         assert np.all(short[weak[:-1] & weak[1:]]), r.name  # inside weak GNSS: short steps
+        assert np.all(np.diff(t)[short] <= 0.1 + 1e-9), r.name  # of weak_node_interval_s
         if short.any():  # and short steps only within one node interval of weak GNSS
             mid = 0.5 * (t[:-1] + t[1:])[short]
             assert np.abs(mid[:, None] - t[weak][None, :]).min(axis=1).max() < 1.0, r.name
     assert any(np.diff(r.node_times).min() < 0.3 for r in runs)
-    print("weak stretches: navigation", cmp.weak_rms_before_m, "with 0.25 s nodes there",
+    print("weak stretches: navigation", cmp.weak_rms_before_m, "with 0.1 s nodes there",
           cmp.weak_rms_after_m, "with 1 s nodes", even.weak_rms_after_m)
     assert cmp.weak_rms_after_m < 0.9 * even.weak_rms_after_m
 
