@@ -137,6 +137,10 @@ class Problem:
 # Values, and its solves took 76 s (23 s with windows of 2 s). At 1 s nodes larger windows slow
 # the variance components' cliques more than they speed the solve.
 BLOCK_SECONDS = 2.0
+# Most nodes a window holds where the nodes are closer together than usual (0.1 s apart where
+# GNSS is weak): there a window of BLOCK_SECONDS would join 20 nodes into one factor, a window of
+# two nodes make ten times the factors.
+BLOCK_MAX_NODES = 8
 
 # The shortest correlation time the evidence may choose, in node intervals.
 MIN_TAU_NODE_INTERVALS = 2.5
@@ -307,8 +311,8 @@ class Adjustment:
         self.run_node_offset = self.node_offset[[r.group for r in problem.runs]]
         steps = np.concatenate([np.diff(t) for t in self.node_times]) if self.node_times else []
         # Nodes per window of a block factor (BLOCK_SECONDS at the nodes' usual spacing).
-        self.block_nodes = max(2, round(BLOCK_SECONDS / float(np.median(steps))) if len(steps)
-                               else 2)
+        self.node_step = float(np.median(steps)) if len(steps) else 1.0
+        self.block_nodes = max(2, round(BLOCK_SECONDS / self.node_step) if len(steps) else 2)
         # Whether the trajectory is a variable in the current stage (held in the first stage of
         # a joint solve).
         self.trajectory_free = problem.estimate_trajectory
@@ -582,10 +586,28 @@ class Adjustment:
         from them (the solve, the one without the mismatches, the variance components').
         """
         sums = self.pair_sums(patches, corr)
-        order = np.lexsort(block_keys(sums.nodes, sums.scanners, self.block_nodes).T[::-1])
+        order = np.lexsort(block_keys(sums.nodes, sums.scanners, self.block_windows()).T[::-1])
         if np.array_equal(order, np.arange(len(order))):
             return sums, corr
         return sums.subset(order), corr.subset(order)
+
+    def block_windows(self) -> NDArray[np.int64]:
+        """The window of every node (global index) that its block factors are grouped by.
+
+        A window spans ``block_nodes`` node steps of the usual spacing and holds at most
+        ``max(block_nodes, BLOCK_MAX_NODES)`` nodes; windows never join two node groups.
+        """
+        span = self.block_nodes * self.node_step
+        cap = max(self.block_nodes, BLOCK_MAX_NODES)
+        out, base = [], 0
+        for t in self.node_times:
+            by_time = np.floor((t - t[0]) / span + 1e-6).astype(np.int64)
+            first = np.searchsorted(by_time, by_time, side="left")  # of each node's window
+            chunk = (np.arange(len(t)) - first) // cap
+            _, window = np.unique(by_time * (len(t) + 1) + chunk, return_inverse=True)
+            out.append(window.ravel() + base)
+            base += int(window.max()) + 1 if len(t) else 0
+        return np.concatenate(out) if out else np.zeros(0, np.int64)
 
     def factor_keys(self, data: PairFactorData, est: Estimate) -> FactorKeys:
         if self.trajectory_free:
@@ -660,7 +682,7 @@ class Adjustment:
         row_sigma[index] = sigmas[index] / np.sqrt(robust_weights(u, kernel,
                                                                   self.cfg.solver.robust_k))
         nodes, scanners = sums.nodes[index], sums.scanners[index]
-        key = (block_keys(nodes, scanners, self.block_nodes) if self.trajectory_free
+        key = (block_keys(nodes, scanners, self.block_windows()) if self.trajectory_free
                else scanners)
         _, block_of = np.unique(key, axis=0, return_inverse=True)
         block_of = block_of.ravel()
@@ -679,7 +701,7 @@ class Adjustment:
         """The correspondences (those where ``mask`` is set) as block factors.
 
         A block holds the correspondences whose first and last nodes fall in the same windows
-        of :attr:`block_nodes` nodes (and that see the same scanners): one Python call per block
+        (:meth:`block_windows`) and that see the same scanners: one Python call per block
         and linearisation instead of one per correspondence, and only a few nodes more in a
         block than in its correspondences. The robust kernel becomes IRLS weights of the
         residuals at ``est`` (the linearisation point of the solve they enter), folded into
@@ -1568,12 +1590,13 @@ class _SolveState:
     warnings: list[str] = field(default_factory=list)
 
 
-def block_keys(nodes: NDArray[np.int64], scanners: NDArray[np.int64], window: int
+def block_keys(nodes: NDArray[np.int64], scanners: NDArray[np.int64], window: NDArray[np.int64]
                ) -> NDArray[np.int64]:
-    """(M, 2 + S) what puts correspondences into one block factor: the windows of ``window``
-    nodes of their first and last node, and their scanners."""
+    """(M, 2 + S) what puts correspondences into one block factor: the windows (``window`` of
+    every node, :meth:`Adjustment.block_windows`) of their first and last node, and their
+    scanners."""
     first = np.where(nodes >= 0, nodes, np.iinfo(np.int64).max).min(axis=1)
-    return np.column_stack([first // window, nodes.max(axis=1) // window, scanners])
+    return np.column_stack([window[first], window[nodes.max(axis=1)], scanners])
 
 
 def _joint_block(cov: CliqueCovariance, keys: list[int]) -> Array:

@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graphcal.adjustment import Adjustment, NodePrior, PriorRows, Problem, ScannerSetup
+from graphcal.adjustment import (BLOCK_MAX_NODES, Adjustment, NodePrior, PriorRows, Problem,
+                                 ScannerSetup)
 from graphcal.config import parse_config
 from graphcal.errors import SolverError
 from graphcal.model import RunGeometry
@@ -143,6 +144,31 @@ def test_block_windows_group_rows_without_changing_the_solution(drive, joint):
                                np.concatenate(joint.estimate.nodes), rtol=0, atol=1e-6)
     np.testing.assert_allclose(wide.boresight_cov[0], joint.boresight_cov[0], rtol=1e-6)
     assert wide.iterations == joint.iterations
+
+
+def test_block_windows_span_two_usual_steps_and_hold_at_most_eight_nodes(drive):
+    """Where the nodes are closer together than usual (0.1 s apart where GNSS is weak) a
+    block factor's window still spans at most BLOCK_SECONDS but holds at most BLOCK_MAX_NODES
+    nodes; at the usual spacing it holds block_nodes; no window joins two node groups."""
+    prob = Problem(drive.runs, [ScannerSetup("s", np.zeros(3), LEVER.copy())], _priors(drive.runs),
+                   _config(), estimate_trajectory=True)
+    adj = Adjustment(prob)
+    fine = np.round(np.arange(22.0, 24.0, 0.1), 6)
+    adj.node_times = [np.arange(0.0, 10.0), np.r_[20.0, 21.0, fine, 24.0, 25.0, 26.0]]
+    adj.node_step, adj.block_nodes = 1.0, 2
+    window = adj.block_windows()
+    times = np.concatenate(adj.node_times)
+    group = np.repeat([0, 1], [len(t) for t in adj.node_times])
+    assert len(window) == len(times) and np.all(np.diff(window) >= 0)
+    np.testing.assert_array_equal(window[:10], np.repeat(np.arange(5), 2))  # usual: 2 nodes
+    for w in np.unique(window):
+        inside = window == w
+        assert len(np.unique(group[inside])) == 1
+        assert inside.sum() <= BLOCK_MAX_NODES
+        assert np.ptp(times[inside]) < 2.0
+    sizes = np.bincount(window)
+    assert sizes.max() == BLOCK_MAX_NODES  # the fine stretch: 8 nodes a window, not 2
+    assert len(sizes) < 5 + (len(adj.node_times[1]) + 1) // 2  # fewer windows than 2 a node
 
 
 def test_linear_blocks_are_the_block_factors_linearised(drive):
