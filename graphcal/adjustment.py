@@ -455,8 +455,9 @@ class Adjustment:
         s = self.p.runs[0].scanner
         R_bl = rpy_to_matrix(*est.boresight_rpy[s]) @ m.C
         r0, J = motion_residual_rows(m, R_bl, est.lever_arm[s])
-        A = J / m.sigma[None, :, None]
-        b = -r0 / m.sigma
+        sigma = m.step_sigma
+        A = J / sigma[:, :, None]
+        b = -r0 / sigma
         unit = gtsam.noiseModel.Unit.Create(6)
         first = int(self.node_offset[0])
         return [gtsam.JacobianFactor(node_key(first + int(k)), A[i, :, :6],

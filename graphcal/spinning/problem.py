@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from graphcal.adjustment import Problem, ScannerSetup
 from graphcal.drive import Drive
 from graphcal.model import RunGeometry, node_times_for
-from graphcal.problem import node_priors
+from graphcal.problem import node_priors, refine_weak
 from graphcal.rotations import rpy_to_matrix
 from graphcal.spinning.drive import OFFSET_MARGIN_S
 from graphcal.spinning.relative import RelativeMotions, relative_motions, weighted
@@ -79,7 +79,8 @@ def spinning_problem(drive: Drive, time_offset_s: float) -> Problem:
     t_min = min(float(r.t.min()) for r in drive.runs) - lidar.time_offset_init_s - margin
     t_max = max(float(r.t.max()) for r in drive.runs) - lidar.time_offset_init_s + margin
     t_min, t_max = max(t_min, drive.local.time[0]), min(t_max, drive.local.time[-1])
-    node_times = node_times_for(t_min, t_max, solver.node_interval_s)
+    node_times = refine_weak([node_times_for(t_min, t_max, solver.node_interval_s)],
+                             drive.accuracy, solver.weak_node_interval_s)[0]
     # A node may fall inside a trajectory gap (chunks skip it, the nodes do not): its prior's
     # attitude (which only turns the covariance into the local frame) is interpolated across it.
     local = drive.local

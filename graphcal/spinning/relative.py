@@ -57,7 +57,10 @@ class RelativeMotions:
         frame at node k (x_k = R x_k+1 + t).
     C : (3, 3) the rotation the boresight is against (x_scanner = C x_lidar).
     R_nav, p_nav : (K, 3, 3), (K, 3) the navigation at every node of the group, local frame.
-    sigma : (6,) rotation (rad) and translation (m) sigma per body axis (:func:`weighted`).
+    sigma : (6,) rotation (rad) and translation (m) sigma per body axis over a step of the
+        usual length (:func:`weighted`).
+    scale : (M,) each step's sigma over ``sigma``: sqrt(its length / the median step's), as
+        for errors independent from scan to scan (nodes closer together where GNSS is weak).
     """
 
     step: NDArray[np.int64]
@@ -67,13 +70,23 @@ class RelativeMotions:
     R_nav: Array
     p_nav: Array
     sigma: Array = field(default_factory=lambda: np.ones(6))
+    scale: Array | None = None
+
+    def __post_init__(self) -> None:
+        if self.scale is None:
+            self.scale = np.ones(len(self.step))
 
     def __len__(self) -> int:
         return len(self.step)
 
+    @property
+    def step_sigma(self) -> Array:
+        """(M, 6) every step's sigmas."""
+        return self.scale[:, None] * self.sigma[None, :]
+
     def subset(self, keep: NDArray[np.bool_]) -> RelativeMotions:
         return RelativeMotions(self.step[keep], self.R[keep], self.t[keep], self.C, self.R_nav,
-                               self.p_nav, self.sigma)
+                               self.p_nav, self.sigma, self.scale[keep])
 
 
 def lidar_poses_at(time: Array, T_odom_lidar: Array, ok: NDArray[np.bool_], at: Array
@@ -107,9 +120,11 @@ def relative_motions(time: Array, T_odom_lidar: Array, ok: NDArray[np.bool_],
     T, valid = lidar_poses_at(time, T_odom_lidar, ok, node_times + time_offset_s)
     step = np.flatnonzero(valid[:-1] & valid[1:])
     dT = np.linalg.inv(T[step]) @ T[step + 1]
+    length = np.diff(node_times)
+    scale = np.sqrt(length[step] / np.median(length)) if len(step) else np.zeros(0)
     return RelativeMotions(step.astype(np.int64), dT[:, :3, :3], dT[:, :3, 3],
                            np.asarray(C, float), np.asarray(R_nav, float),
-                           np.asarray(p_nav, float))
+                           np.asarray(p_nav, float), scale=scale)
 
 
 def motion_residual_rows(motions: RelativeMotions, R_bl: Array, lever_arm: Array
@@ -150,6 +165,7 @@ def weighted(motions: RelativeMotions, R_bl: Array, lever_arm: Array, good: NDAr
     if not len(motions):
         return motions
     r0, _ = motion_residual_rows(motions, R_bl, lever_arm)
+    r0 = r0 / motions.scale[:, None]  # as over a step of the usual length
     sigma = robust_sigmas(r0, good) if sigma is None else np.asarray(sigma, float)
     keep = np.all(np.abs(r0) <= gate * sigma, axis=1)
     return replace(motions.subset(keep), sigma=sigma)
