@@ -310,8 +310,9 @@ class Adjustment:
         self.node_offset = np.cumsum([0] + [len(t) for t in self.node_times])
         self.run_node_offset = self.node_offset[[r.group for r in problem.runs]]
         steps = np.concatenate([np.diff(t) for t in self.node_times]) if self.node_times else []
-        # Nodes per window of a block factor (BLOCK_SECONDS at the nodes' usual spacing).
-        self.node_step = float(np.median(steps)) if len(steps) else 1.0
+        # Nodes per window of a block factor (BLOCK_SECONDS at the nodes' usual spacing: the
+        # longest step, as the steps are shorter where GNSS is weak).
+        self.node_step = float(np.max(steps)) if len(steps) else 1.0
         self.block_nodes = max(2, round(BLOCK_SECONDS / self.node_step) if len(steps) else 2)
         # Whether the trajectory is a variable in the current stage (held in the first stage of
         # a joint solve).

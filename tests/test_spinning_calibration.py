@@ -399,6 +399,31 @@ def test_the_clock_offset_variable_is_the_geometry_rebuilt_to_first_order(outage
         assert np.all(error <= 0.02 * moved_by + 1e-5)
 
 
+def test_the_outage_has_short_node_steps_and_odometry_sigmas_that_scale_with_them(
+        outage_problem) -> None:
+    """Inside the outage the nodes are [solver] weak_node_interval_s (0.1 s) apart, 1 s
+    elsewhere; a motion over a shorter step has its sigmas scaled by sqrt(its length / the
+    usual step's), and its factor is whitened with them."""
+    from graphcal.adjustment import Adjustment
+    from graphcal.rotations import rpy_to_matrix
+    from graphcal.spinning.relative import motion_residual_rows
+
+    problem = outage_problem
+    steps = np.diff(problem.node_times[0])
+    assert steps.min() <= 0.1 + 1e-9 and steps.max() > 0.9
+    m = problem.motions
+    np.testing.assert_allclose(m.scale, np.sqrt(steps[m.step] / steps.max()))
+    short = steps[m.step] < 0.3
+    assert short.any() and (~short).any()  # odometry_factors = "all": both kinds of steps
+    assert np.all(m.scale[short] < 0.33)
+    adj = Adjustment(problem)
+    est = adj.initial_estimate()
+    r0, _ = motion_residual_rows(m, rpy_to_matrix(*est.boresight_rpy[0]) @ m.C, est.lever_arm[0])
+    i = int(np.flatnonzero(short)[0])
+    b = np.asarray(adj.motion_factors(est)[i].getb())
+    np.testing.assert_allclose(b, -r0[i] / (m.scale[i] * m.sigma), rtol=1e-9)
+
+
 def test_odometry_factors_enter_the_solve_and_the_variance_components_alike(outage_problem):
     """With kiss-icp's motions in the graph, the Bayes tree's variance components and
     covariances equal the dense inverse's (the motions are fixed-weight factors on two nodes in

@@ -59,7 +59,7 @@ class RelativeMotions:
     R_nav, p_nav : (K, 3, 3), (K, 3) the navigation at every node of the group, local frame.
     sigma : (6,) rotation (rad) and translation (m) sigma per body axis over a step of the
         usual length (:func:`weighted`).
-    scale : (M,) each step's sigma over ``sigma``: sqrt(its length / the median step's), as
+    scale : (M,) each step's sigma over ``sigma``: sqrt(its length / the usual step's), as
         for errors independent from scan to scan (nodes closer together where GNSS is weak).
     """
 
@@ -120,8 +120,8 @@ def relative_motions(time: Array, T_odom_lidar: Array, ok: NDArray[np.bool_],
     T, valid = lidar_poses_at(time, T_odom_lidar, ok, node_times + time_offset_s)
     step = np.flatnonzero(valid[:-1] & valid[1:])
     dT = np.linalg.inv(T[step]) @ T[step + 1]
-    length = np.diff(node_times)
-    scale = np.sqrt(length[step] / np.median(length)) if len(step) else np.zeros(0)
+    length = np.diff(node_times)  # the usual step is the longest (shorter where GNSS is weak)
+    scale = np.sqrt(length[step] / length.max()) if len(step) else np.zeros(0)
     return RelativeMotions(step.astype(np.int64), dT[:, :3, :3], dT[:, :3, 3],
                            np.asarray(C, float), np.asarray(R_nav, float),
                            np.asarray(p_nav, float), scale=scale)
