@@ -138,8 +138,8 @@ class Problem:
 # the variance components' cliques more than they speed the solve.
 BLOCK_SECONDS = 2.0
 # Most nodes a window holds where the nodes are closer together than usual (0.1 s apart where
-# GNSS is weak): there a window of BLOCK_SECONDS would join 20 nodes into one factor, a window of
-# two nodes make ten times the factors.
+# GNSS is weak): there a window of BLOCK_SECONDS would join 20 nodes into one factor, and one of
+# two nodes would make ten times the factors.
 BLOCK_MAX_NODES = 8
 
 # The shortest correlation time the evidence may choose, in node intervals.

@@ -262,8 +262,9 @@ def odometry_note(problem: Problem, has_accuracy: bool = True) -> str:
     rot = ", ".join(f"{1000 * np.degrees(v):.0f}" for v in m.sigma[:3])
     tra = ", ".join(f"{100 * v:.1f}" for v in m.sigma[3:])
     return (f"odometry factors: kiss-icp's motion over {len(m)} node steps {where}; sigma per "
-            f"step rotation {rot} mdeg, translation {tra} cm about / along body x, y, z "
-            "(their spread against the navigation where it is good)")
+            f"step of the usual length rotation {rot} mdeg, translation {tra} cm about / along "
+            "body x, y, z (their spread against the navigation where it is good; a shorter "
+            "step's by the square root of its length)")
 
 
 def _spinning_result(result: CalibrationResult, drive: Drive, problem: Problem, sol: Solution,
