@@ -809,7 +809,7 @@ class Adjustment:
             for i, (_, _, used) in enumerate(blocks):
                 sl = slice(starts[i], starts[i + 1])
                 terms = [(k, A_nodes[sl, j]) for j, k in enumerate(keyed[i])]
-                terms += [(_block_key(kind, s), mounting[s, kind][sl])
+                terms += [(variable_key(kind, s), mounting[s, kind][sl])
                           for s, kind in variables if s in used]
                 if not terms:
                     raise SolverError("a correspondence without unknowns: nothing to estimate")
@@ -1358,12 +1358,12 @@ class Adjustment:
         N, eta = np.zeros((n_cols, n_cols)), np.zeros(n_cols)
         _, blocks = self.ordering()
         keys = {int(k) for i in range(fixed.size()) for k in fixed.at(i).keys()}
-        touched = [b for b in blocks if _block_key(b[0], b[1]) in keys]
+        touched = [b for b in blocks if variable_key(b[0], b[1]) in keys]
         if not touched:
             return N, eta
         sub = gtsam.Ordering()
         for kind, index, _, _ in touched:
-            sub.push_back(_block_key(kind, index))
+            sub.push_back(variable_key(kind, index))
         N_sub, eta_sub = fixed.linearize(values).hessian(sub)
         cols = np.concatenate([np.arange(c, c + d) for _, _, c, d in touched])
         N[np.ix_(cols, cols)] = N_sub
@@ -1499,7 +1499,7 @@ class Adjustment:
         the dense inverse of the information matrix (the reference).
         """
         _, blocks = self.ordering()
-        keys = [_block_key(kind, i) for kind, i, _, _ in blocks]
+        keys = [variable_key(kind, i) for kind, i, _, _ in blocks]
         dims = {k: d for k, (_, _, _, d) in zip(keys, blocks)}
         graph = self._graph(priors, obs)
         if self.cfg.solver.covariance == "dense":
@@ -1545,7 +1545,7 @@ class Adjustment:
         params = gtsam.LevenbergMarquardtParams()
         _, blocks = self.ordering()
         params.setOrdering(fill_reducing_ordering(
-            graph, [_block_key(kind, i) for kind, i, _, _ in blocks if kind != "node"]))
+            graph, [variable_key(kind, i) for kind, i, _, _ in blocks if kind != "node"]))
         params.setRelativeErrorTol(1e-12)
         params.setAbsoluteErrorTol(1e-14)
         params.setMaxIterations(100)
@@ -1610,7 +1610,8 @@ def _joint_block(cov: CliqueCovariance, keys: list[int]) -> Array:
     return np.block([[cov.block(a), ab], [ab.T, cov.block(b)]])
 
 
-def _block_key(kind: str, index: int) -> int:
+def variable_key(kind: str, index: int) -> int:
+    """The gtsam key of one of :meth:`Adjustment.ordering`'s blocks."""
     return {"node": node_key, "rpy": rpy_key, "lever": lever_key, "offset": offset_key}[kind](index)
 
 
@@ -1696,7 +1697,7 @@ class _SparseVariances:
                  prior_variance: Array) -> None:
         self.rows, self.x0 = rows, x0
         _, blocks = adj.ordering()
-        self.keys = [_block_key(kind, i) for kind, i, _, _ in blocks]
+        self.keys = [variable_key(kind, i) for kind, i, _, _ in blocks]
         self.dims = {k: d for k, (_, _, _, d) in zip(self.keys, blocks)}
         self.obs = obs.linearize(values)
         # the factors the components leave alone (mounting priors, odometry): keys, A, b, A^T A

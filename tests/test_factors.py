@@ -293,7 +293,7 @@ def test_clique_covariance_equals_the_dense_inverse(assoc):
     """Covariance blocks from the Bayes tree (graphcal.covariance) against inv(N): every node's
     diagonal block, every consecutive pair and the boresight, to 1e-9 relative; and the
     boresight block against gtsam.Marginals."""
-    from graphcal.adjustment import _block_key
+    from graphcal.adjustment import variable_key
     from graphcal.covariance import CliqueCovariance, fill_reducing_ordering
 
     adj, patches, corr, sums = assoc
@@ -304,10 +304,10 @@ def test_clique_covariance_equals_the_dense_inverse(assoc):
     order, blocks = adj.ordering()
     lin = graph.linearize(values)
     Q = np.linalg.inv(lin.hessian(order)[0])
-    dims = {_block_key(k, i): d for k, i, _, d in blocks}
+    dims = {variable_key(k, i): d for k, i, _, d in blocks}
     tree = lin.eliminateMultifrontal(fill_reducing_ordering(lin, [rpy_key(0)]))
     cov = CliqueCovariance(tree, dims)
-    col = {_block_key(k, i): c for k, i, c, _ in blocks}
+    col = {variable_key(k, i): c for k, i, c, _ in blocks}
     n_nodes = int(adj.node_offset[-1])
     pairs = [(node_key(g), node_key(g)) for g in range(n_nodes)]
     pairs += [(node_key(g), node_key(g + 1)) for g in range(n_nodes - 1)

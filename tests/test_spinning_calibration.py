@@ -10,6 +10,8 @@ the peer the factor graph must beat.
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import re
 from pathlib import Path
@@ -422,6 +424,29 @@ def test_the_outage_has_short_node_steps_and_odometry_sigmas_that_scale_with_the
     i = int(np.flatnonzero(short)[0])
     b = np.asarray(adj.motion_factors(est)[i].getb())
     np.testing.assert_allclose(b, -r0[i] / (m.scale[i] * m.sigma), rtol=1e-9)
+
+
+def test_the_clock_offset_step_is_the_dense_solution(outage_drive) -> None:
+    """The fresh-association step of the clock offset (graphcal.spinning.timing) solves its
+    linearised graph by elimination and takes the offset's variance from the Bayes tree: the
+    dense inverse of the same information matrix gives the same step and variance to 1e-8."""
+    from graphcal.spinning.problem import with_time_offset
+    from graphcal.spinning.timing import offset_graph, solve_sparse
+
+    drive, problem = outage_drive
+    variable = with_time_offset(problem, drive, drive.spinning.time_offset_init_s,
+                                variable=True)
+    cfg = variable.config.model_copy(deep=True)
+    cfg.solver.max_iterations = 2
+    sol = Adjustment(dataclasses.replace(variable, config=cfg)).solve()
+    adj, graph, start = offset_graph(variable, sol, sol.estimate)
+    step, variance, blocks = solve_sparse(adj, graph, start)
+    info, eta = graph.linearize(adj.values_of(start)).hessian(adj.ordering()[0])
+    dense = np.linalg.solve(info, eta)
+    col = next(c for kind, _, c, _ in blocks if kind == "offset")
+    np.testing.assert_allclose(step, dense, rtol=0, atol=1e-8 * np.abs(dense).max())
+    assert variance == pytest.approx(np.linalg.inv(info)[col, col], rel=1e-8)
+    assert abs(step[col]) > 0 and variance > 0
 
 
 def test_odometry_factors_enter_the_solve_and_the_variance_components_alike(outage_problem):

@@ -24,10 +24,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from graphcal.adjustment import Adjustment, Problem, Solution
+from graphcal.adjustment import Adjustment, Problem, Solution, offset_key, variable_key
+from graphcal.covariance import CliqueCovariance, fill_reducing_ordering
 from graphcal.model import Estimate
 
 Array = NDArray[np.float64]
@@ -59,6 +61,19 @@ def offset_step(problem: Problem, sol: Solution, time_offset_s: float, est: Esti
     docstring). A step beyond ``max_step_s`` in the offset is shortened to it, whole."""
     if not problem.scanners[0].estimate_time_offset:
         raise ValueError("offset_step needs the problem with the clock offset a variable")
+    adj, graph, start = offset_graph(problem, sol, est)
+    step, variance, blocks = solve_sparse(adj, graph, start)
+    col = next(c for kind, s, c, _ in blocks if kind == "offset" and s == 0)
+    shrink = min(1.0, max_step_s / max(abs(step[col]), 1e-300))
+    return OffsetStep(time_offset_s=time_offset_s, delta_s=float(shrink * step[col]),
+                      sigma_s=float(np.sqrt(max(variance, 0.0))), blocks=blocks,
+                      delta_x=shrink * step)
+
+
+def offset_graph(problem: Problem, sol: Solution, est: Estimate
+                 ) -> tuple[Adjustment, gtsam.NonlinearFactorGraph, Estimate]:
+    """The step's graph: the priors and the observations on a fresh association from ``est``
+    (the offset's change zero), without the gate, Cauchy-weighted, ``sol``'s noise model."""
     cfg = problem.config.model_copy(deep=True)
     cfg.solver.robust_kernel = "cauchy"
     adj = Adjustment(Problem(problem.runs, problem.scanners, problem.node_priors, cfg,
@@ -71,15 +86,22 @@ def offset_step(problem: Problem, sol: Solution, time_offset_s: float, est: Esti
     sigma = adj.base_sigmas(patches, corr) * np.sqrt(sol.variance_factor)
     graph = adj._graph(adj.prior_factors(sol.prior_variance, at=start),
                        adj.linear_observation_blocks(data, sigma, start, None)(start))
-    order, blocks = adj.ordering()
-    info, eta = graph.linearize(adj.values_of(start)).hessian(order)
-    covariance = np.linalg.inv(info)
-    step = covariance @ eta
-    col = next(c for kind, s, c, _ in blocks if kind == "offset" and s == 0)
-    shrink = min(1.0, max_step_s / max(abs(step[col]), 1e-300))
-    return OffsetStep(time_offset_s=time_offset_s, delta_s=float(shrink * step[col]),
-                      sigma_s=float(np.sqrt(max(covariance[col, col], 0.0))), blocks=blocks,
-                      delta_x=shrink * step)
+    return adj, graph, start
+
+
+def solve_sparse(adj: Adjustment, graph: gtsam.NonlinearFactorGraph, start: Estimate
+                 ) -> tuple[Array, float, list[tuple[str, int, int, int]]]:
+    """N^-1 eta of the graph linearised at ``start`` (in Adjustment.ordering's columns) and the
+    clock offset's variance, by elimination and the Bayes tree's block, never a dense inverse:
+    nodes 0.1 s apart in an outage make N thousands of columns wide."""
+    _, blocks = adj.ordering()
+    keys = [variable_key(kind, i) for kind, i, _, _ in blocks]
+    lin = graph.linearize(adj.values_of(start))
+    mounting = [k for k, (kind, _, _, _) in zip(keys, blocks) if kind != "node"]
+    tree = lin.eliminateMultifrontal(fill_reducing_ordering(lin, mounting))
+    step = np.asarray(tree.optimize().vector(keys)).ravel()
+    dims = {k: dim for k, (_, _, _, dim) in zip(keys, blocks)}
+    return step, float(CliqueCovariance(tree, dims).block(offset_key(0))[0, 0]), blocks
 
 
 def apply_step(est: Estimate, step: OffsetStep) -> Estimate:
