@@ -1499,8 +1499,7 @@ class Adjustment:
         the dense inverse of the information matrix (the reference).
         """
         _, blocks = self.ordering()
-        keys = [variable_key(kind, i) for kind, i, _, _ in blocks]
-        dims = {k: d for k, (_, _, _, d) in zip(keys, blocks)}
+        keys, dims = self.variable_keys()
         graph = self._graph(priors, obs)
         if self.cfg.solver.covariance == "dense":
             info = self.information(graph, values, order)
@@ -1512,10 +1511,22 @@ class Adjustment:
                 return cov[col[k1]:col[k1] + dims[k1], col[k2]:col[k2] + dims[k2]]
 
             return block, lambda k: np.diag(info)[col[k]:col[k] + dims[k]]
-        lin = graph.linearize(values)
-        mounting = [k for k, (kind, _, _, _) in zip(keys, blocks) if kind != "node"]
-        tree = lin.eliminateMultifrontal(fill_reducing_ordering(lin, mounting))
+        lin, tree = self.eliminate(graph, values)
         return CliqueCovariance(tree, dims).block, lambda k: information_diagonal(lin, k, dims)
+
+    def variable_keys(self) -> tuple[list[int], dict[int, int]]:
+        """The gtsam keys of :meth:`ordering`'s blocks, in its order, and their dimensions."""
+        _, blocks = self.ordering()
+        keys = [variable_key(kind, i) for kind, i, _, _ in blocks]
+        return keys, {k: d for k, (_, _, _, d) in zip(keys, blocks)}
+
+    def eliminate(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
+                  ) -> tuple[gtsam.GaussianFactorGraph, gtsam.GaussianBayesTree]:
+        """``graph`` linearised at ``values`` and its Bayes tree (COLAMD, the mounting last)."""
+        _, blocks = self.ordering()
+        mounting = [variable_key(kind, i) for kind, i, _, _ in blocks if kind != "node"]
+        lin = graph.linearize(values)
+        return lin, lin.eliminateMultifrontal(fill_reducing_ordering(lin, mounting))
 
     @staticmethod
     def _graph(*parts: gtsam.NonlinearFactorGraph | list[gtsam.NonlinearFactor],
@@ -1697,8 +1708,7 @@ class _SparseVariances:
                  prior_variance: Array) -> None:
         self.rows, self.x0 = rows, x0
         _, blocks = adj.ordering()
-        self.keys = [variable_key(kind, i) for kind, i, _, _ in blocks]
-        self.dims = {k: d for k, (_, _, _, d) in zip(self.keys, blocks)}
+        self.keys, self.dims = adj.variable_keys()
         self.obs = obs.linearize(values)
         # the factors the components leave alone (mounting priors, odometry): keys, A, b, A^T A
         lin = fixed.linearize(values)

@@ -28,8 +28,8 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from graphcal.adjustment import Adjustment, Problem, Solution, offset_key, variable_key
-from graphcal.covariance import CliqueCovariance, fill_reducing_ordering
+from graphcal.adjustment import Adjustment, Problem, Solution, offset_key
+from graphcal.covariance import CliqueCovariance
 from graphcal.model import Estimate
 
 Array = NDArray[np.float64]
@@ -95,12 +95,9 @@ def solve_sparse(adj: Adjustment, graph: gtsam.NonlinearFactorGraph, start: Esti
     clock offset's variance, by elimination and the Bayes tree's block, never a dense inverse:
     nodes 0.1 s apart in an outage make N thousands of columns wide."""
     _, blocks = adj.ordering()
-    keys = [variable_key(kind, i) for kind, i, _, _ in blocks]
-    lin = graph.linearize(adj.values_of(start))
-    mounting = [k for k, (kind, _, _, _) in zip(keys, blocks) if kind != "node"]
-    tree = lin.eliminateMultifrontal(fill_reducing_ordering(lin, mounting))
+    keys, dims = adj.variable_keys()
+    _, tree = adj.eliminate(graph, adj.values_of(start))
     step = np.asarray(tree.optimize().vector(keys)).ravel()
-    dims = {k: dim for k, (_, _, _, dim) in zip(keys, blocks)}
     return step, float(CliqueCovariance(tree, dims).block(offset_key(0))[0, 0]), blocks
 
 
