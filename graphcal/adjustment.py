@@ -562,8 +562,11 @@ class Adjustment:
                 var[sel] += np.einsum("mi,mij,mj->m", n[sel] * scale, cov, n[sel])
         return np.sqrt(var)
 
-    def pair_sums(self, patches: list[Patches], corr: Correspondences) -> PairSums:
-        """Gather the points of every patch in a correspondence (once each) and form the sums."""
+    def pair_sums(self, patches: list[Patches], corr: Correspondences,
+                  reference: bool | None = None) -> PairSums:
+        """Gather the points of every patch in a correspondence (once each) and form the sums;
+        ``reference`` (by default: with ``[solver] factor_core = "custom"``) keeps what the
+        per-correspondence factors are made from (:meth:`PairSums.factor`)."""
         M = len(corr)
         ids = np.concatenate([corr.run_a, corr.run_b]).astype(np.int64) << 32 \
             | np.concatenate([corr.patch_a, corr.patch_b]).astype(np.int64)
@@ -576,8 +579,11 @@ class Adjustment:
             mask = patches[r].sample_mask[rows]
             index.append(patches[r].sample[rows][mask])
             count.append(mask.sum(axis=1))
+        if reference is None:
+            reference = self.cfg.solver.factor_core == "custom"
         return pair_sums(self.p.runs, self.run_node_offset, patch_run, np.concatenate(count),
-                         np.concatenate(index), inverse[:M], inverse[M:], corr.normal)
+                         np.concatenate(index), inverse[:M], inverse[M:], corr.normal,
+                         reference=reference)
 
     def sums_in_block_order(self, patches: list[Patches], corr: Correspondences
                             ) -> tuple[PairSums, Correspondences]:

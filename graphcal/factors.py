@@ -50,8 +50,12 @@ Array = NDArray[np.float64]
 class PairSums:
     """The per-point sums of M correspondences (J node slots, S scanner slots at most).
 
-    p0 : (M,) m . sum_i c_i p_nav_i.  normal : (M, 3).  W : (M, J).  T0 : (M, S, 3, 3, 3),
-    b0 : (M, S, 3, 3).  Tj : (M, J, S, 3, 3, 3), bj : (M, J, S, 3, 3).
+    p0 : (M,) m . sum_i c_i p_nav_i.  normal : (M, 3).  W : (M, J).  T0 : (M, S, 3, 3, 3) and
+    b0 : (M, S, 3, 3), the sums over all node slots of Tj (M, J, S, 3, 3, 3) and bj
+    (M, J, S, 3, 3).  TX : (M, S, 3 J, 12), [Tj, bj] crossed with m, node slots and the point
+    axis flattened: Yj x m = TX v for v = [R flattened, lever] (12,) per scanner slot. Tj and bj
+    themselves are not kept (the rows need TX alone, half their size); ``reference`` keeps what
+    rebuilds them for one correspondence (:meth:`factor`, the per-correspondence factor).
     nodes : (M, J) global node index or -1.  scanners : (M, S) scanner index or -1.
     V0 : (M, S, 3), Tw0 : (M, S, 3, 3, 3), bw0 : (M, S, 3, 3), or None: the sums of c_i v_i,
     c_i [w_i]x R_nav_i (x) u_i and c_i [w_i]x R_nav_i over the points of runs that carry the
@@ -67,13 +71,14 @@ class PairSums:
     W: Array
     T0: Array
     b0: Array
-    Tj: Array
-    bj: Array
+    TX: Array
     nodes: NDArray[np.int64]
     scanners: NDArray[np.int64]
     V0: Array | None = None
     Tw0: Array | None = None
     bw0: Array | None = None
+    reference: PatchSlotSums | None = None
+    source_rows: NDArray[np.int64] | None = None  # rows of ``reference``, None: the same rows
     _cache: dict | None = field(default=None, init=False, repr=False, compare=False)
 
     def __len__(self) -> int:
@@ -114,7 +119,7 @@ class PairSums:
                     else None)
         for s, k, on in c["slots"]:
             v = np.concatenate((_rpy_matrix(rpy[k]).ravel(), lever[k]))  # R flattened, lever
-            TX = c["TX"][:, s]
+            TX = self.TX[:, s]
             part_Ym = TX @ v
             part_mY0 = c["m0"][:, s] @ v
             if jacobians:
@@ -155,8 +160,7 @@ class PairSums:
         """What :meth:`rows` needs that depends on the sums alone (made once per PairSums).
 
         Per scanner slot, the sums are contracted with v = [R flattened, lever] (12,):
-        TX : [Tj, bj] crossed with m, node slots and the point axis flattened,
-        (M, S, 3 J, 12), so Yj x m = TX v and, as theta . (Y x m) = Y . (m x theta), the
+        with TX (the sums' own), Yj x m = TX v and, as theta . (Y x m) = Y . (m x theta), the
         Jacobian of theta . (Yj x m) by v is theta . TX; m0 : m . [T0, b0], (M, S, 12), so
         m . Y0 = m0 v; Wm : W m (M, J, 3); slots : (scanner slot, scanner, row mask or None
         when every row has it); node_index : the node of every slot (0 where unused).
@@ -176,23 +180,10 @@ class PairSums:
 
     def _products(self) -> dict[str, Array]:
         """The per-row products of :meth:`_constants` (rows of a subset are rows of these)."""
-        M, J, S = self.Tj.shape[:3]
         m = self.normal
-        # T = [Tj, bj] (M, J, S, 3, 12), seen as (M, S, J, 3, 12); (T x m)[..., a, :] =
-        # T[..., b, :] m_c - T[..., c, :] m_b, (a, b, c) cyclic, written into its final layout
-        # part by part (no concatenated, stacked or transposed copy of T).
-        TX = np.empty((M, S, J, 3, 12))
-        mj = m[:, None, None, :]
-        for part, cols in ((self.Tj.reshape(M, J, S, 3, 9), slice(0, 9)),
-                           (self.bj, slice(9, 12))):
-            T = part.transpose(0, 2, 1, 3, 4)
-            for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-                out = TX[..., a, cols]
-                np.multiply(T[..., b, :], mj[..., c, None], out=out)
-                out -= T[..., c, :] * mj[..., b, None]
+        M, S = self.T0.shape[:2]
         T0 = np.concatenate([self.T0.reshape(M, S, 3, 9), self.b0], axis=-1)  # (M, S, 3, 12)
         out = {
-            "TX": TX.reshape(M, S, 3 * J, 12),
             "m0": np.einsum("ma,msak->msk", m, T0),
             "Wm": self.W[..., None] * m[:, None, :],
         }
@@ -209,22 +200,54 @@ class PairSums:
         A slice gives views of these sums' arrays (and of their products), not copies."""
         rates = ((None,) * 3 if not self.has_rates
                  else (self.V0[index], self.Tw0[index], self.bw0[index]))
+        source = None
+        if self.reference is not None:
+            source = (np.arange(len(self))[index] if self.source_rows is None
+                      else self.source_rows[index])
         out = PairSums(self.p0[index], self.normal[index], self.W[index], self.T0[index],
-                       self.b0[index], self.Tj[index], self.bj[index],
+                       self.b0[index], self.TX[index],
                        self.nodes[index] if nodes is None else nodes, self.scanners[index],
-                       *rates)
+                       *rates, reference=self.reference, source_rows=source)
         if self._cache is not None:
-            out._cache = {k: self._cache[k][index] for k in ("TX", "m0", "Wm", "mw0", "mv")
+            out._cache = {k: self._cache[k][index] for k in ("m0", "Wm", "mw0", "mv")
                           if k in self._cache}
         return out
 
     def factor(self, c: int) -> PairFactorData:
-        """The data of correspondence c, trimmed to its real node and scanner slots."""
+        """The data of correspondence c, trimmed to its real node and scanner slots (the sums
+        must keep their ``reference``: :func:`pair_sums` with ``reference=True``)."""
+        if self.reference is None:
+            raise ValueError("these sums keep no per-correspondence reference: form them with "
+                             "pair_sums(..., reference=True)")
         J = int((self.nodes[c] >= 0).sum())
         S = int((self.scanners[c] >= 0).sum())
+        row = c if self.source_rows is None else int(self.source_rows[c])
+        Tj, bj = self.reference.node_sums(row, self.W.shape[1], self.T0.shape[1])
         return PairFactorData(float(self.p0[c]), self.normal[c], self.W[c, :J],
-                              self.T0[c, :S], self.b0[c, :S], self.Tj[c, :J, :S],
-                              self.bj[c, :J, :S], self.nodes[c, :J], self.scanners[c, :S])
+                              self.T0[c, :S], self.b0[c, :S], Tj[:J, :S], bj[:J, :S],
+                              self.nodes[c, :J], self.scanners[c, :S])
+
+
+@dataclass(frozen=True)
+class PatchSlotSums:
+    """What rebuilds one correspondence's Tj and bj (see :class:`PairSums`): per patch and node
+    slot the sums of w R_nav (x) u (P, 3, 3, 3) and w R_nav (P, 3, 3), and per side of the
+    correspondences (a, then b) the entries each correspondence takes from them."""
+
+    Tp: Array
+    bp: Array
+    sides: tuple[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], Array,
+                       NDArray[np.int64]], ...]  # start (M + 1,), flat, slot, coef (M,), scanner slot (M,)
+
+    def node_sums(self, c: int, J: int, S: int) -> tuple[Array, Array]:
+        """Tj (J, S, 3, 3, 3) and bj (J, S, 3, 3) of correspondence c."""
+        Tj = np.zeros((J, S, 3, 3, 3))
+        bj = np.zeros((J, S, 3, 3))
+        for start, flat, slot, coef, scanner_slot in self.sides:
+            e = slice(start[c], start[c + 1])
+            Tj[slot[e], scanner_slot[c]] += coef[c] * self.Tp[flat[e]]
+            bj[slot[e], scanner_slot[c]] += coef[c] * self.bp[flat[e]]
+        return Tj, bj
 
 
 @dataclass
@@ -429,7 +452,7 @@ def _rate_sums(runs: list[RunGeometry], bounds: NDArray[np.int64], point_index: 
 def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64],
               patch_run: NDArray[np.int64], patch_count: NDArray[np.int64],
               point_index: NDArray[np.int64], side_a: NDArray[np.int64],
-              side_b: NDArray[np.int64], normal: Array) -> PairSums:
+              side_b: NDArray[np.int64], normal: Array, reference: bool = False) -> PairSums:
     """Form the sums of all correspondences at once, each patch's points summed once.
 
     U patches, sorted by run: ``patch_run`` (U,) their runs, ``patch_count`` (U,) their
@@ -438,7 +461,9 @@ def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64],
     Correspondence c joins patch ``side_a[c]`` (coefficient -1/n_A) and ``side_b[c]``
     (+1/n_B) along ``normal`` (M, 3). A patch seen by several correspondences is summed once:
     per patch and node the sums of w R_nav (x) u, w R_nav, w and p_nav over its points (w the
-    interpolation weight of the node), then per correspondence their signed, scaled sum.
+    interpolation weight of the node), then per correspondence their signed, scaled sum, crossed
+    with its normal as the rows use it (TX). ``reference`` keeps the patch sums that rebuild a
+    correspondence's own (:meth:`PairSums.factor`, for the per-correspondence factor).
     """
     M = len(normal)
     Tp, bp, Wp, pn, seg_min, n_slots, first_slot, rates = _patch_sums(
@@ -467,29 +492,49 @@ def pair_sums(runs: list[RunGeometry], run_node_offset: NDArray[np.int64],
         scanners[:, 1] = np.where(sc_a != sc_b, np.maximum(sc_a, sc_b), -1)
     scanner_slot = [(sc_a > sc_b).astype(np.int64), (sc_b > sc_a).astype(np.int64)]
 
-    Tj = np.zeros((M, J, S, 3, 3, 3))
-    bj = np.zeros((M, J, S, 3, 3))
+    # TX (M, S, J, 3, 12): per side its entries' [Tp, bp] scaled and crossed with the normal,
+    # (T x m)[a] = T[b] m_c - T[c] m_b for (a, b, c) cyclic, added into their slots.
+    Tpb = np.concatenate([Tp.reshape(-1, 3, 9), bp], axis=-1)  # (slots of all patches, 3, 12)
+    TX = np.zeros((M, S, J, 3, 12))
     W = np.zeros((M, J))
     n_a = len(sides[0][0])
+    kept = []
     for h, (c, flat, _, coef) in enumerate(sides):
         sl = slot[:n_a] if h == 0 else slot[n_a:]
         ss = scanner_slot[h][c]
-        # slots are distinct within one side of a correspondence: plain fancy-index adds
-        Tj[c, sl, ss] += coef[c][:, None, None, None] * Tp[flat]
-        bj[c, sl, ss] += coef[c][:, None, None] * bp[flat]
+        T = Tpb[flat] * coef[c][:, None, None]
+        mc = normal[c]
+        X = np.empty_like(T)
+        for a, b, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+            np.multiply(T[:, b], mc[:, k, None], out=X[:, a])
+            X[:, a] -= T[:, k] * mc[:, b, None]
+        del T
+        TX[c, ss, sl] += X  # slots are distinct within one side of a correspondence
+        del X
         W[c, sl] += coef[c] * Wp[flat]
+        if reference:
+            start = np.r_[0, np.cumsum(np.bincount(c, minlength=M))]
+            kept.append((start, flat, sl, coef, scanner_slot[h]))
     coef_a, coef_b = sides[0][3], sides[1][3]
+    # T0, b0: every slot's sums together, i.e. each patch's over all its points
+    Tpatch, bpatch = (np.add.reduceat(x, first_slot, axis=0) for x in (Tp, bp))
+    T0 = np.zeros((M, S, 3, 3, 3))
+    b0 = np.zeros((M, S, 3, 3))
+    rows = np.arange(M)
+    for h, (side, coef) in enumerate(((side_a, coef_a), (side_b, coef_b))):
+        T0[rows, scanner_slot[h]] += coef[:, None, None, None] * Tpatch[side]
+        b0[rows, scanner_slot[h]] += coef[:, None, None] * bpatch[side]
     p0 = np.einsum("ma,ma->m", coef_a[:, None] * pn[side_a] + coef_b[:, None] * pn[side_b], normal)
     per_slot = (None,) * 3
     if rates is not None:  # per correspondence and scanner slot: both patches, signed, scaled
         per_slot = tuple(np.zeros((M, S) + part.shape[1:]) for part in rates)
-        rows = np.arange(M)
         for h, (side, coef) in enumerate(((side_a, coef_a), (side_b, coef_b))):
             for out, part in zip(per_slot, rates):
                 out[rows, scanner_slot[h]] += coef.reshape((M,) + (1,) * (part.ndim - 1)) \
                     * part[side]
-    return PairSums(p0, normal, W, Tj.sum(axis=1), bj.sum(axis=1), Tj, bj, nodes, scanners,
-                    *per_slot)
+    return PairSums(p0, normal, W, T0, b0, TX.reshape(M, S, 3 * J, 12), nodes, scanners,
+                    *per_slot, reference=PatchSlotSums(Tp, bp, tuple(kept)) if reference
+                    else None)
 
 
 @dataclass

@@ -63,7 +63,7 @@ def assoc(drive):
     adj = _adjustment(drive)
     est0 = adj.initial_estimate()
     patches, corr = adj.associate(est0)
-    sums = adj.pair_sums(patches, corr)
+    sums = adj.pair_sums(patches, corr, reference=True)  # factor(c) too
     return adj, patches, corr, sums
 
 
