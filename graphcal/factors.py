@@ -236,8 +236,9 @@ class PatchSlotSums:
 
     Tp: Array
     bp: Array
+    # per side: start (M + 1,), flat (E,), slot (E,), coef (M,), scanner slot (M,)
     sides: tuple[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], Array,
-                       NDArray[np.int64]], ...]  # start (M + 1,), flat, slot, coef (M,), scanner slot (M,)
+                       NDArray[np.int64]], ...]
 
     def node_sums(self, c: int, J: int, S: int) -> tuple[Array, Array]:
         """Tj (J, S, 3, 3, 3) and bj (J, S, 3, 3) of correspondence c."""
