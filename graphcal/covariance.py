@@ -92,9 +92,12 @@ class CliqueCovariance:
         R = cond.R()
         model = cond.get_model()
         sig = None if model is None else np.asarray(model.sigmas())  # whiten the rows
-        # R is upper triangular: R^-1 by back substitution of the identity, sigmas folded in
+        # R is upper triangular: R^-1 by blocks (a third of a general solve's work), the
+        # rows' sigmas folded in
         n_front = R.shape[0]
-        R_inv = np.linalg.solve(R, np.diag(sig) if sig is not None else np.eye(n_front))
+        R_inv = upper_triangular_inverse(R)
+        if sig is not None:
+            R_inv *= sig[None, :]
         offset, at = {}, 0
         for k in keys:
             offset[k] = at
@@ -134,6 +137,22 @@ class CliqueCovariance:
                 out = c.sigma[i:i + self.dims[row], j:j + self.dims[col]]
                 return out if row == k1 else out.T
         raise KeyError(f"variables {k1} and {k2} share no clique: their covariance was not kept")
+
+
+def upper_triangular_inverse(R: Array, leaf: int = 64) -> Array:
+    """The inverse of an upper triangular matrix by halves: [[A, B], [0, D]]^-1 is
+    [[A^-1, -A^-1 B D^-1], [0, D^-1]], so most of the work is matrix products (about n^3 / 2
+    flops against a general solve's 8 n^3 / 3); blocks of at most ``leaf`` rows by numpy's inv.
+    The cliques of a city's Bayes tree reach thousands of rows."""
+    n = R.shape[0]
+    if n <= leaf:
+        return np.linalg.inv(R)
+    h = n // 2
+    out = np.zeros((n, n))
+    A_inv = out[:h, :h] = upper_triangular_inverse(R[:h, :h], leaf)
+    D_inv = out[h:, h:] = upper_triangular_inverse(R[h:, h:], leaf)
+    out[:h, h:] = -(A_inv @ R[:h, h:]) @ D_inv
+    return out
 
 
 def fill_reducing_ordering(graph: gtsam.GaussianFactorGraph | gtsam.NonlinearFactorGraph,
