@@ -119,6 +119,7 @@ class Problem:
     # a spinning lidar's odometry between consecutive nodes of group 0 (relative-pose factors)
     motions: RelativeMotions | None = None
     start: Estimate | None = None  # where the solve starts, when not at initial (finer nodes)
+    notes: list[str] = field(default_factory=list)  # how it was built, for the warnings
 
     @property
     def node_times(self) -> list[Array]:
@@ -1457,7 +1458,7 @@ class Adjustment:
         predicted = float(np.sqrt(np.mean(self.patch_noise(last.patches, last.corr)[last.inliers]
                                           ** 2)))
         rms_inliers = float(np.sqrt(np.mean(res[last.inliers] ** 2)))
-        warnings = list(state.warnings)
+        warnings = list(self.p.notes) + list(state.warnings)
         ratio = self.cfg.solver.residual_warning_ratio
         if rms_inliers > ratio * predicted:
             warnings.append(

@@ -85,29 +85,45 @@ def node_groups(spans: list[tuple[float, float]]) -> tuple[list[int], list[tuple
 WEAK_GNSS_FACTOR = 1.5  # weak GNSS: the horizontal smrmsg above 1.5x its median over the drive
 
 
-def refine_weak(group_times: list[Array], accuracy: TrajectoryAccuracy | None, fine_s: float
-                ) -> list[Array]:
-    """Node times with every step that touches weak GNSS split into steps of at most ``fine_s``.
+def refine_weak(group_times: list[Array], accuracy: TrajectoryAccuracy | None, fine_s: float,
+                budget: int = 0) -> tuple[list[Array], str | None]:
+    """Node times with every step that touches weak GNSS split into steps of at most ``fine_s``,
+    and a note when the ``budget`` made them coarser.
 
     Where the smrmsg is raised the navigation error is larger and faster (decimetres within a
     few seconds): nodes a second apart, linearly interpolated, cannot follow it, and what they
     miss goes into the other runs and the boresight. Weak: the horizontal smrmsg at a node above
-    WEAK_GNSS_FACTOR x its median over all the drive's nodes. Without an accuracy file, or with
+    WEAK_GNSS_FACTOR x its median over all the drive's nodes. ``budget`` (0: none) bounds the
+    nodes the splitting adds, over all groups: a city's canyon, seen by many runs, otherwise
+    makes cliques of thousands of variables in the elimination (cost as their cube), so there
+    the weak steps are split as finely as the budget allows. Without an accuracy file, or with
     ``fine_s`` 0, the times are kept.
     """
     if accuracy is None or fine_s <= 0:
-        return group_times
+        return group_times, None
     horizontal = [np.hypot(*accuracy.at(t)[0][:, :2].T) for t in group_times]
     limit = WEAK_GNSS_FACTOR * np.median(np.concatenate(horizontal))
+    weak = [(h[:-1] > limit) | (h[1:] > limit) for h in horizontal]
+    dt = [np.diff(times) for times in group_times]
+    seconds = float(sum(d[w].sum() for d, w in zip(dt, weak)))
+    splits = [np.where(w, np.maximum(np.ceil(d / fine_s - 1e-9), 1), 1).astype(np.int64)
+              for d, w in zip(dt, weak)]
+    added = sum(int((n - 1).sum()) for n in splits)
+    note = None
+    if 0 < budget < added:  # each weak step split into floor(its length / step) parts
+        step = seconds / (budget + int(sum(w.sum() for w in weak)))
+        splits = [np.where(w, np.maximum(np.floor(d / step + 1e-9), 1), 1).astype(np.int64)
+                  for d, w in zip(dt, weak)]
+        parts = sum(int(n[w].sum()) for n, w in zip(splits, weak))
+        note = (f"weak-GNSS nodes {seconds / parts:.2f} s apart instead of {fine_s:g}: "
+                f"{seconds:.0f} s of weak GNSS would have added {added} nodes, more than "
+                f"[solver] weak_node_budget ({budget})")
     out = []
-    for times, h in zip(group_times, horizontal):
-        weak = (h[:-1] > limit) | (h[1:] > limit)
-        dt = np.diff(times)
-        n = np.where(weak, np.maximum(np.ceil(dt / fine_s - 1e-9), 1), 1).astype(np.int64)
+    for times, d, n in zip(group_times, dt, splits):
         first = np.repeat(np.cumsum(n) - n, n)
         frac = (np.arange(n.sum()) - first) / np.repeat(n, n)
-        out.append(np.r_[np.repeat(times[:-1], n) + np.repeat(dt, n) * frac, times[-1]])
-    return out
+        out.append(np.r_[np.repeat(times[:-1], n) + np.repeat(d, n) * frac, times[-1]])
+    return out, note
 
 
 def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | None = None,
@@ -122,8 +138,9 @@ def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | Non
     solver = cfg.solver
     chosen = [drive.runs[i] for i in (only if only is not None else range(len(drive.runs)))]
     group_of, spans = node_groups([(float(r.t.min()), float(r.t.max())) for r in chosen])
-    group_times = refine_weak([node_times_for(t0, t1, solver.node_interval_s) for t0, t1 in spans],
-                              drive.accuracy, solver.weak_node_interval_s)
+    group_times, note = refine_weak(
+        [node_times_for(t0, t1, solver.node_interval_s) for t0, t1 in spans], drive.accuracy,
+        solver.weak_node_interval_s, solver.weak_node_budget)
     priors = [node_priors(drive.local, drive.accuracy, times, solver.default_position_sigma_m,
                           solver.default_attitude_sigma_deg) for times in group_times]
     runs = []
@@ -160,5 +177,5 @@ def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | Non
         # a worse fixed point than the joint's own: RMS 0.695 against 0.675 mm).
         cfg_mode.solver.coarse_to_fine = False
     return Problem(runs, scanners, priors, cfg_mode, estimate_trajectory=mode != "boresight-only",
-                   run_pairs=run_pairs)
+                   run_pairs=run_pairs, notes=[note] if note else [])
 

@@ -27,7 +27,8 @@ class Accuracy:
 
 def test_steps_that_touch_weak_gnss_are_split_and_no_other():
     coarse = [np.arange(0.0, 10.0), np.arange(20.0, 25.0)]
-    fine = refine_weak(coarse, Accuracy(3.5, 5.5), 0.25)
+    fine, note = refine_weak(coarse, Accuracy(3.5, 5.5), 0.25)
+    assert note is None
     np.testing.assert_allclose(fine[1], coarse[1])  # no weak GNSS in the second group
     t = fine[0]
     assert set(coarse[0]) <= set(t) and t[0] == 0.0 and t[-1] == 9.0
@@ -38,7 +39,7 @@ def test_steps_that_touch_weak_gnss_are_split_and_no_other():
 
 
 def test_uneven_steps_are_split_evenly_within_the_interval():
-    fine = refine_weak([np.array([0.0, 0.9, 2.0])], Accuracy(0.5, 1.5), 0.25)[0]
+    fine = refine_weak([np.array([0.0, 0.9, 2.0])], Accuracy(0.5, 1.5), 0.25)[0][0]
     np.testing.assert_allclose(fine, np.r_[np.linspace(0.0, 0.9, 5), np.linspace(0.9, 2.0, 6)[1:]])
 
 
@@ -46,7 +47,26 @@ def test_kept_without_an_accuracy_or_a_fine_interval_or_a_raised_smrmsg():
     coarse = [np.arange(0.0, 10.0)]
     for accuracy, fine_s in ((None, 0.25), (Accuracy(3.5, 5.5), 0.0),
                              (Accuracy(3.5, 5.5, weak_m=0.9 * WEAK_GNSS_FACTOR * 0.02), 0.25)):
-        np.testing.assert_array_equal(refine_weak(coarse, accuracy, fine_s)[0], coarse[0])
+        np.testing.assert_array_equal(refine_weak(coarse, accuracy, fine_s)[0][0], coarse[0])
+
+
+def test_the_budget_bounds_the_added_nodes_and_says_so():
+    """31 s of weak GNSS: 0.1 s steps would add 279 nodes; a budget of 100 splits every weak
+    step evenly as far as it allows (into 4: 93 nodes), and the note names the key."""
+    coarse = [np.arange(0.0, 51.0), np.arange(60.0, 101.0)]
+    accuracy = Accuracy(19.5, 49.5)  # weak nodes 20..49: the steps 19-20 .. 49-50
+    unbounded, note = refine_weak(coarse, accuracy, 0.1, budget=1000)
+    assert note is None and sum(len(t) for t in unbounded) - 92 == 279
+    bounded, note = refine_weak(coarse, accuracy, 0.1, budget=100)
+    assert sum(len(t) for t in bounded) - 92 == 93
+    assert note is not None and "weak_node_budget (100)" in note and "279" in note
+    np.testing.assert_allclose(bounded[1], coarse[1])
+    t = bounded[0]
+    assert set(coarse[0]) <= set(t)  # the coarse nodes stay
+    dt = np.diff(t)
+    weak = (t[:-1] >= 19.0) & (t[1:] <= 50.0)
+    np.testing.assert_allclose(dt[weak], 0.25)
+    np.testing.assert_allclose(dt[~weak], 1.0)
 
 
 def _calibrated(sim, **solver):

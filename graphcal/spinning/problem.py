@@ -79,8 +79,9 @@ def spinning_problem(drive: Drive, time_offset_s: float) -> Problem:
     t_min = min(float(r.t.min()) for r in drive.runs) - lidar.time_offset_init_s - margin
     t_max = max(float(r.t.max()) for r in drive.runs) - lidar.time_offset_init_s + margin
     t_min, t_max = max(t_min, drive.local.time[0]), min(t_max, drive.local.time[-1])
-    node_times = refine_weak([node_times_for(t_min, t_max, solver.node_interval_s)],
-                             drive.accuracy, solver.weak_node_interval_s)[0]
+    (node_times,), note = refine_weak([node_times_for(t_min, t_max, solver.node_interval_s)],
+                                      drive.accuracy, solver.weak_node_interval_s,
+                                      solver.weak_node_budget)
     # A node may fall inside a trajectory gap (chunks skip it, the nodes do not): its prior's
     # attitude (which only turns the covariance into the local frame) is interpolated across it.
     local = drive.local
@@ -96,7 +97,8 @@ def spinning_problem(drive: Drive, time_offset_s: float) -> Problem:
     motions = odometry_motions(drive, node_times, time_offset_s, bridged) \
         if spin.odometry_factors != "off" else None
     return Problem(runs, [scanner], [prior], cfg, estimate_trajectory=True,
-                   run_pairs=pair_mask(runs, spin.min_pair_separation_s), motions=motions)
+                   run_pairs=pair_mask(runs, spin.min_pair_separation_s), motions=motions,
+                   notes=[note] if note else [])
 
 
 def odometry_motions(drive: Drive, node_times: Array, time_offset_s: float,
@@ -149,4 +151,4 @@ def with_time_offset(problem: Problem, drive: Drive, time_offset_s: float,
         motions = odometry_motions(drive, node_times, time_offset_s, bridged, motions.sigma)
     return Problem(runs, scanners, problem.node_priors, problem.config,
                    problem.estimate_trajectory, problem.run_pairs, problem.initial,
-                   motions=motions)
+                   motions=motions, notes=problem.notes)
