@@ -111,7 +111,7 @@ def refine_weak(group_times: list[Array], accuracy: TrajectoryAccuracy | None, f
     added = sum(int((n - 1).sum()) for n in splits)
     note = None
     if 0 < budget < added:  # each weak step split into floor(its length / step) parts
-        step = seconds / (budget + int(sum(w.sum() for w in weak)))
+        step = max(seconds / (budget + int(sum(w.sum() for w in weak))), fine_s)
         splits = [np.where(w, np.maximum(np.floor(d / step + 1e-9), 1), 1).astype(np.int64)
                   for d, w in zip(dt, weak)]
         parts = sum(int(n[w].sum()) for n, w in zip(splits, weak))
