@@ -141,7 +141,7 @@ class CliqueCovariance:
 
 def upper_triangular_inverse(R: Array, leaf: int = 64) -> Array:
     """The inverse of an upper triangular matrix by halves: [[A, B], [0, D]]^-1 is
-    [[A^-1, -A^-1 B D^-1], [0, D^-1]], so most of the work is matrix products (about n^3 / 2
+    [[A^-1, -A^-1 B D^-1], [0, D^-1]], so most of the work is matrix products (about 2 n^3 / 3
     flops against a general solve's 8 n^3 / 3); blocks of at most ``leaf`` rows by numpy's inv.
     The cliques of a city's Bayes tree reach thousands of rows."""
     n = R.shape[0]

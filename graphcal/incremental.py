@@ -259,7 +259,8 @@ def build_added_problem(drive, state: StoredAdjustment, boresight_deg, lever_arm
                                  [z.copy() for z in zeros] + start_nodes))
     return Problem(runs, new.scanners, priors, new.config, estimate_trajectory=True,
                    initial=Estimate(bore, lever, zeros + nodes), frozen=frozen,
-                   stored_paths={int(i): s.path for i, s in zip(stored_index, state.runs)})
+                   stored_paths={int(i): s.path for i, s in zip(stored_index, state.runs)},
+                   notes=new.notes)
 
 
 @dataclass
