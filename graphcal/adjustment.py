@@ -145,9 +145,9 @@ BLOCK_MAX_NODES = 8
 
 # The shortest correlation time the evidence may choose, in node intervals.
 MIN_TAU_NODE_INTERVALS = 2.5
-# Foerstner steps for each candidate correlation time (from the current components; the chosen
-# one then iterates to convergence).
-SELECTION_VCE_STEPS = 4
+# Foerstner steps for each candidate correlation time (from the components converged under the
+# current one; the chosen one then iterates to convergence).
+SELECTION_VCE_STEPS = 2
 # The block factors' robust weights are made again at each solution of an association until the
 # points move less than this (a bound over 30 m of range), at most IRLS_PASSES times more.
 IRLS_TOLERANCE_M = 1e-3
@@ -1173,20 +1173,23 @@ class Adjustment:
         rows = self.prior_rows() if self.trajectory_free else []
         system = self._linear_system(rows, priors, obs, values, order, x0, state.prior_variance,
                                      priors_at)
+        f_obs, prior, _, sigma0 = self._variance_iteration(system, data, sigmas, inliers,
+                                                           state.est, state.prior_variance)
         if rows and cfg.select_correlation_time and not state.tau_settled:
             # chosen again at each iteration until a choice keeps the last one
             t_select = time.perf_counter()
             full = state.tau_selections == 0
-            tau = self._select_correlation_times(system, data, sigmas, inliers, state.est,
-                                                 state.prior_variance, full)
+            tau, start = self._select_correlation_times(system, data, sigmas, inliers,
+                                                        state.est, f_obs, prior, full)
             state.tau_changed = bool(np.any(tau != self.tau))
             state.tau_settled = state.tau_selections > 0 and not state.tau_changed
             state.tau_selections += 1
-            self.tau = tau
-            system = system.with_rows(self.prior_rows())
             self.timings["correlation_time"] += time.perf_counter() - t_select
-        f_obs, prior, _, sigma0 = self._variance_iteration(system, data, sigmas, inliers,
-                                                           state.est, state.prior_variance)
+            if state.tau_changed:  # the chosen chain's components, on from the candidate's
+                self.tau = tau
+                system = system.with_rows(self.prior_rows())
+                f_obs, prior, _, _ = self._variance_iteration(system, data, sigmas, inliers,
+                                                              state.est, start[1], start[0])
         state.obs_variance = float(np.clip(state.obs_variance * f_obs, 1e-6, 1e4))
         state.prior_variance = prior
         return sigma0
@@ -1203,8 +1206,10 @@ class Adjustment:
 
     def _select_correlation_times(self, system: _SparseVariances | _DenseVariances,
                                   data: PairSums, sigmas: Array, inliers: NDArray[np.bool_],
-                                  est: Estimate, prior: Array, full: bool) -> Array:
-        """The correlation time of each prior component with the largest evidence.
+                                  est: Estimate, f_obs: float, prior: Array, full: bool
+                                  ) -> tuple[Array, tuple[float, Array]]:
+        """The correlation time of each prior component with the largest evidence, and the
+        components (f_obs, prior) its evidence was taken at.
 
         The navigation's error process is an input, never quite the truth: a chain whose
         correlation time is too long for the errors (sums of sinusoids of 6-60 s, random-walk
@@ -1214,6 +1219,10 @@ class Adjustment:
         component: over the whole grid at a stage's first choice (``full``), afterwards among
         the neighbours of the current choice; a candidate must gain more than
         ``correlation_time_margin`` (log-likelihood) to replace it, so the choice settles.
+        ``f_obs`` and ``prior`` are the components converged under the current times: the
+        current choice's evidence is taken at them, and each candidate's after
+        SELECTION_VCE_STEPS Foerstner steps from the best choice's so far (the evidence is flat
+        at its maximum, so a component a few percent short of it costs the comparison little).
         """
         cfg = self.cfg.solver
         grid = np.asarray(cfg.correlation_time_grid_s, float)
@@ -1224,14 +1233,14 @@ class Adjustment:
         grid = usable if len(usable) else grid[-1:]
         n_obs = float(inliers.sum())
 
-        def evidence(tau: Array) -> float:
+        def evidence(tau: Array, start: tuple[float, Array]) -> tuple[float, tuple[float, Array]]:
             trial = system.with_rows(self._rows_for(tau))
-            f_obs, comps, _, _ = self._variance_iteration(trial, data, sigmas, inliers, est,
-                                                          prior, steps=SELECTION_VCE_STEPS)
-            return trial.log_evidence(f_obs, comps, n_obs)
+            f, comps, _, _ = self._variance_iteration(trial, data, sigmas, inliers, est, start[1],
+                                                      start[0], steps=SELECTION_VCE_STEPS)
+            return trial.log_evidence(f, comps, n_obs), (f, comps)
 
-        best_tau = self.tau.copy()
-        best = evidence(best_tau)
+        best_tau, best_at = self.tau.copy(), (f_obs, prior)
+        best = system.log_evidence(f_obs, prior, n_obs)
         for c in [PRIOR_COMPONENTS.index(n) for n in cfg.correlation_time_components]:
             i = int(np.argmin(np.abs(np.log(grid / best_tau[c]))))
             for t in (grid if full else grid[max(i - 1, 0):i + 2]):
@@ -1239,16 +1248,17 @@ class Adjustment:
                     continue
                 cand = best_tau.copy()
                 cand[c] = t
-                ev = evidence(cand)
+                ev, at = evidence(cand, best_at)
                 if ev > best + cfg.correlation_time_margin:
-                    best, best_tau = ev, cand
-        return best_tau
+                    best, best_tau, best_at = ev, cand, at
+        return best_tau, best_at
 
     def _variance_iteration(self, system: _SparseVariances | _DenseVariances, data: PairSums,
                             sigmas: Array, inliers: NDArray[np.bool_], est: Estimate,
-                            prior: Array, steps: int | None = None
+                            prior: Array, f_obs: float = 1.0, steps: int | None = None
                             ) -> tuple[float, Array, Array, float]:
-        """Foerstner's iteration on one linearised system from the components ``prior``.
+        """Foerstner's iteration on one linearised system from the components ``prior`` and
+        ``f_obs`` (the observations' factor on the variance their ``sigmas`` state).
 
         Returns the observations' factor on their current variance, the prior components, the
         step from the linearisation point, and sigma0 at the first step's weights.
@@ -1256,7 +1266,6 @@ class Adjustment:
         cfg = self.cfg.solver
         rows = system.rows
         x0 = system.x0
-        f_obs = 1.0
         prior = prior.copy()
         n_obs = float(inliers.sum())
         share = inliers.mean()
