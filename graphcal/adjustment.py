@@ -149,7 +149,8 @@ MIN_TAU_NODE_INTERVALS = 2.5
 # current one; the chosen one then iterates to convergence).
 SELECTION_VCE_STEPS = 2
 # The block factors' robust weights are made again at each solution of an association until the
-# points move less than this (a bound over 30 m of range), at most IRLS_PASSES times more.
+# points move less than this (a bound over 30 m of range), at most IRLS_PASSES times more (a pass
+# is one Gauss-Newton step).
 IRLS_TOLERANCE_M = 1e-3
 IRLS_PASSES = 4
 
@@ -1036,9 +1037,10 @@ class Adjustment:
 
         The reference's factors (``factor_core = "custom"``) carry the robust kernel and weigh
         themselves again at every linearisation. The block factors carry it as IRLS weights,
-        fixed in a solve, so they are made again at each solution and the problem solved again
-        from ``start``, until the solution moves less than IRLS_TOLERANCE_M (at most
-        IRLS_PASSES more solves). With the start's weights alone, far from the data (the first
+        fixed in a solve, so they are made again at each solution: each pass linearises and
+        weighs them at the last solution and takes one Gauss-Newton step from there (one
+        elimination; they are nearly linear), until a step moves less than IRLS_TOLERANCE_M
+        (at most IRLS_PASSES more). With the start's weights alone, far from the data (the first
         joint association where GNSS was weak) the pairs that carry the correction weigh
         almost nothing: the solve moved the trajectory part of the way and the next gate took
         the rest of those pairs for mismatches (the bench outage kept 50 cm of its 72, the
@@ -1046,17 +1048,20 @@ class Adjustment:
         """
         est, weighted_at = start, start
         for _ in range(IRLS_PASSES + 1):
-            if self._linear_core:  # the block factors linearised in numpy (no gtsam callback)
-                values = self._optimise(priors, start, order, linear=(
-                    self.linear_observation_blocks(data, sigmas, weighted_at, mask)))
+            if self._linear_core:
+                # the block factors linearised and weighted at the last solution: one
+                # Gauss-Newton step (they are nearly linear) with the kernel's weights there
+                weighted_at = est
+                values = self._optimise_linear(priors, self.linear_observation_blocks(
+                    data, sigmas, est, mask), est, order, max_updates=0)
             else:
                 values = self._optimise(self._graph(priors, obs), start, order)
-            solved = self.estimate_of(values, start)
+            solved = self.estimate_of(values, est)
             moved, est = self._moved(est, solved), solved
             if self.cfg.solver.factor_core == "custom" or moved < IRLS_TOLERANCE_M:
                 break
-            weighted_at = est
             if not self._linear_core:
+                weighted_at = est
                 obs = self.observations(data, sigmas, est)(mask)
         if self._linear_core and weighted_at is not start:
             obs = self.observations(data, sigmas, weighted_at)(mask)
