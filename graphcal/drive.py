@@ -20,11 +20,11 @@ from numpy.typing import NDArray
 from graphcal.config import Project
 from graphcal.errors import ConfigError, InputError
 from graphcal.geodesy import LocalFrame, PointCrs
-from graphcal.georeference import Mounting, ungeoreference
+from graphcal.georeference import Mounting, ungeoreference_keeping_navigation
 from graphcal.io.csv_trajectory import read_trajectory
 from graphcal.io.las import PointCloud, read_points, split_by_point_source_id
 from graphcal.io.sbet import read_smrmsg
-from graphcal.trajectory import LocalTrajectory, Trajectory, TrajectoryAccuracy
+from graphcal.trajectory import LocalTrajectory, ShotNavigation, Trajectory, TrajectoryAccuracy
 
 if TYPE_CHECKING:  # the spinning path imports kiss-icp and open3d (0.55 s, 150 MB): only for it
     from graphcal.spinning.drive import Chunk, SpinningLidar
@@ -49,6 +49,9 @@ class Run:
     t: Array  # (N,) GPS seconds of week
     crs: PointCrs | None  # of the file, to write it back; None for a spinning lidar's chunk
     file_index: NDArray[np.int64] | None = None  # indices in the file when split by source id
+    # The navigation at each shot, kept from un-georeferencing (files in the scanner frame and
+    # spinning lidars' chunks have none: graphcal.problem interpolates it for them).
+    navigation: ShotNavigation | None = None
 
 
 @dataclass
@@ -129,16 +132,18 @@ def load_drive(project: Project, progress: Progress = no_progress,
             for source_id, part in parts:
                 tb = time.perf_counter()
                 name = path.stem if source_id is None else f"{path.stem}_{source_id}"
+                navigation = None
                 if sc.points_frame == "scanner":
                     x_scanner = part.xyz
                 else:
                     p_local = frame.ecef_to_local(part.crs.to_ecef(*part.xyz.T, source=str(path)))
-                    x_scanner = ungeoreference(p_local, part.gps_time, local, mounting,
-                                               source=str(path))
+                    x_scanner, navigation = ungeoreference_keeping_navigation(
+                        p_local, part.gps_time, local, mounting, source=str(path))
                 index = (np.flatnonzero(cloud.point_source_id == source_id)
                          if source_id is not None else None)
                 # Only the CRS of the file is kept: its coordinates are not needed again.
-                runs.append(Run(name, s, path, x_scanner, part.gps_time, part.crs, index))
+                runs.append(Run(name, s, path, x_scanner, part.gps_time, part.crs, index,
+                                navigation))
                 t_georef += time.perf_counter() - tb
             done += 1
     if len({r.name for r in runs}) != len(runs):  # e.g. run_1.las of two scanners

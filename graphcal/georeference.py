@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from graphcal.errors import ConfigError
 from graphcal.rotations import rotate_by, rpy_to_matrix
-from graphcal.trajectory import LocalTrajectory
+from graphcal.trajectory import LocalTrajectory, ShotNavigation
 
 Array = NDArray[np.float64]
 
@@ -87,6 +87,23 @@ def georeference(x_scanner: Array, t: Array, trajectory: LocalTrajectory, mounti
 def ungeoreference(p_local: Array, t: Array, trajectory: LocalTrajectory, mounting: Mounting,
                    *, source: str = "points") -> Array:
     """Local ENU points (N, 3) shot at times t (N,) back to the scanner frame (N, 3)."""
+    return _ungeoreference(p_local, t, trajectory, mounting, source, None)
+
+
+def ungeoreference_keeping_navigation(p_local: Array, t: Array, trajectory: LocalTrajectory,
+                                      mounting: Mounting, *, source: str = "points"
+                                      ) -> tuple[Array, ShotNavigation]:
+    """:func:`ungeoreference`, and the navigation it interpolated at each shot (float32, see
+    :class:`graphcal.trajectory.ShotNavigation`) for the adjustment's geometry."""
+    n = len(t)
+    p_nav, R_nav = np.empty((n, 3)), np.empty((n, 3, 3), np.float32)
+    x = _ungeoreference(p_local, t, trajectory, mounting, source, (p_nav, R_nav))
+    return x, ShotNavigation.of(p_nav, R_nav)
+
+
+def _ungeoreference(p_local: Array, t: Array, trajectory: LocalTrajectory, mounting: Mounting,
+                    source: str, keep: tuple[Array, NDArray[np.float32]] | None) -> Array:
+    """The scanner points; with ``keep`` its two arrays take the navigation at each shot."""
     p_local = np.asarray(p_local, np.float64)
     trajectory.check_coverage(t, source=source)
     out = np.empty_like(p_local)
@@ -95,4 +112,6 @@ def ungeoreference(p_local: Array, t: Array, trajectory: LocalTrajectory, mounti
         p, R = trajectory.interpolate(t[sl], source=source)
         x_body = np.einsum("nji,nj->ni", R, p_local[sl] - p)
         out[sl] = mounting.body_to_scanner(x_body)
+        if keep is not None:
+            keep[0][sl], keep[1][sl] = p, R
     return out

@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graphcal.rotations import rotate_by, rpy_to_matrix
+from graphcal.trajectory import ShotNavigation
 
 Array = NDArray[np.float64]
 
@@ -105,17 +106,30 @@ class RunGeometry:
     def __init__(self, name: str, group: int, scanner: int, t: Array, u: Array, p_nav: Array,
                  R_nav: Array, node_times: Array, C: Array | None = None,
                  rates: tuple[Array, Array] | None = None) -> None:
+        # The per-shot rotation is the largest array of a drive: float32, as ShotNavigation
+        # says. Every product with it is taken with a float64 operand (points, weights).
+        self._init(name, group, scanner, t, u, ShotNavigation.of(p_nav, R_nav), node_times, C,
+                   rates)
+
+    @classmethod
+    def from_navigation(cls, name: str, group: int, scanner: int, t: Array, u: Array,
+                        navigation: ShotNavigation, node_times: Array,
+                        C: Array | None = None) -> RunGeometry:
+        """A run whose navigation at each shot is at hand (kept from un-georeferencing): its
+        arrays are taken, not copied."""
+        out = cls.__new__(cls)
+        out._init(name, group, scanner, t, u, navigation, node_times, C, None)
+        return out
+
+    def _init(self, name: str, group: int, scanner: int, t: Array, u: Array,
+              navigation: ShotNavigation, node_times: Array, C: Array | None,
+              rates: tuple[Array, Array] | None) -> None:
         self.name, self.group, self.scanner = name, group, scanner
         self.t = t
         self.x = np.asarray(u, np.float64)
         self.C = None if C is None else np.asarray(C, np.float64)
-        p = np.asarray(p_nav, np.float64)
-        self.p_origin = p.mean(axis=0) if len(p) else np.zeros(3)
-        self.p_offset = (p - self.p_origin).astype(np.float32)
-        # The per-shot rotation is the largest array of a drive (72 B a point in float64): stored
-        # in float32 it errs by 6e-8 rad, 3 um at 50 m. Every product with it is taken with a
-        # float64 operand (points, weights), so the arithmetic stays in float64.
-        self.R_nav = np.asarray(R_nav, dtype=np.float32)
+        self.p_origin, self.p_offset, self.R_nav = (navigation.origin, navigation.offset,
+                                                    navigation.R)
         self.node_times = node_times
         seg, self.alpha = node_segments(self.node_times, self.t)
         self.seg = seg.astype(np.int32)

@@ -16,7 +16,7 @@ from graphcal.adjustment import NodePrior, Problem, ScannerSetup
 from graphcal.drive import Drive
 from graphcal.model import RunGeometry, node_times_for
 from graphcal.observability import one_driving_direction
-from graphcal.trajectory import LocalTrajectory, TrajectoryAccuracy
+from graphcal.trajectory import LocalTrajectory, ShotNavigation, TrajectoryAccuracy
 
 Array = NDArray[np.float64]
 
@@ -145,11 +145,13 @@ def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | Non
                           solver.default_attitude_sigma_deg) for times in group_times]
     runs = []
     for i, run in enumerate(chosen):
-        p_nav, R_nav = drive.local.interpolate(run.t, source=str(run.path))
-        C = drive.mountings[run.scanner].C
+        navigation = run.navigation
+        if navigation is None:
+            navigation = ShotNavigation.of(*drive.local.interpolate(run.t, source=str(run.path)))
         g = group_of[i]
-        runs.append(RunGeometry(run.name, g, run.scanner, run.t, run.x_scanner, p_nav, R_nav,
-                                group_times[g], C=C))
+        runs.append(RunGeometry.from_navigation(run.name, g, run.scanner, run.t, run.x_scanner,
+                                                navigation, group_times[g],
+                                                C=drive.mountings[run.scanner].C))
     scanners = []
     for s, sc in enumerate(cfg.scanner):
         m = drive.mountings[s]

@@ -238,6 +238,31 @@ class Coverage:
 
 
 @dataclass
+class ShotNavigation:
+    """The navigation at each shot of a run, as the adjustment keeps it.
+
+    IMU positions are float32 offsets from their mean (within 0.03 mm for a run 1 km long), and
+    the body-to-local rotations float32 (6e-8 rad, 3 um at 50 m): 48 B a shot instead of 96.
+    Un-georeferencing keeps what it interpolated, so that the trajectory is interpolated at
+    every shot once (twice took 1.3 s of a 2.3 M-point drive's 13 s).
+    """
+
+    origin: Array  # (3,) float64, local ENU
+    offset: NDArray[np.float32]  # (N, 3)
+    R: NDArray[np.float32]  # (N, 3, 3) body to local
+
+    @classmethod
+    def of(cls, p: Array, R: Array) -> ShotNavigation:
+        """From positions (N, 3) and rotations (N, 3, 3) in float64 (or R in float32)."""
+        p = np.asarray(p, np.float64)
+        origin = p.mean(axis=0) if len(p) else np.zeros(3)
+        return cls(origin, (p - origin).astype(np.float32), np.asarray(R, np.float32))
+
+    def __len__(self) -> int:
+        return len(self.offset)
+
+
+@dataclass
 class LocalTrajectory:
     """A trajectory in a local ENU frame, ready for vectorised interpolation.
 

@@ -8,7 +8,13 @@ import pytest
 
 from graphcal.errors import GeoreferenceError
 from graphcal.geodesy import R_ecef_ned, LocalFrame, geodetic_to_ecef
-from graphcal.georeference import Mounting, georeference, ungeoreference
+from graphcal.georeference import (
+    Mounting,
+    georeference,
+    ungeoreference,
+    ungeoreference_keeping_navigation,
+)
+from graphcal.model import RunGeometry
 from graphcal.rotations import rot_z, rpy_to_matrix, so3_exp
 from graphcal.trajectory import LocalTrajectory, Trajectory
 
@@ -53,6 +59,25 @@ def test_round_trip_is_exact(scene) -> None:
     back = ungeoreference(p_local, t, local, mounting)
     assert np.abs(back - x_s).max() < 1e-4
     assert np.linalg.norm(p_local[:, :2], axis=1).max() > 900.0  # the drive is really 1 km long
+
+
+def test_the_kept_navigation_is_the_one_the_geometry_would_interpolate(scene) -> None:
+    """Un-georeferencing keeps the navigation at each shot (more than one chunk of them) for the
+    adjustment's geometry: the same scanner points, and the same geometry to the bit as from
+    interpolating the trajectory again."""
+    _, _, local, mounting = scene
+    rng = np.random.default_rng(2)
+    t = np.sort(rng.uniform(local.time[0], local.time[-1], 150_000))
+    p_local = georeference(_scanner_points(len(t)), t, local, mounting)
+    x, nav = ungeoreference_keeping_navigation(p_local, t, local, mounting)
+    assert np.array_equal(x, ungeoreference(p_local, t, local, mounting))
+    nodes = np.linspace(local.time[0], local.time[-1], 11)
+    kept = RunGeometry.from_navigation("run", 0, 0, t, x, nav, nodes, C=mounting.C)
+    again = RunGeometry("run", 0, 0, t, x, *local.interpolate(t), nodes, C=mounting.C)
+    for name in ("p_origin", "p_offset", "R_nav", "seg", "alpha"):
+        assert np.array_equal(getattr(kept, name), getattr(again, name)), name
+    assert kept.R_nav.dtype == np.float32 and kept.p_offset.dtype == np.float32
+    assert np.abs(kept.p_nav - local.interpolate(t)[0]).max() < 1e-4
 
 
 def test_local_equation_equals_the_ecef_equation(scene) -> None:
