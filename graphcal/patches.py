@@ -148,17 +148,17 @@ def _cell_patches(p_local: Array, t: Array, cfg: PatchConfig, run: int, shift_up
     starts = np.flatnonzero(np.r_[True, keys_sorted[1:] != keys_sorted[:-1]])
     counts = np.diff(np.r_[starts, len(keys_sorted)])
     enough = counts >= cfg.min_points
+    members = np.repeat(enough, counts)  # of the sorted points: those of the kept cells
     starts, counts = starts[enough], counts[enough]
     if len(starts) == 0:
         return empty_patches(run, cfg.sample_points), np.zeros(0, np.int64)
 
     # Centre each cell's points on the cell's first point before summing, for precision.
-    cell_of_sorted = np.repeat(np.arange(len(starts)), counts)
-    idx_sorted = _members(order, starts, counts)
+    idx_sorted = order[members]
     p = p_local[idx_sorted]
-    anchor = p[starts_in_members(counts)]
-    q = p - anchor[cell_of_sorted]
     seg = starts_in_members(counts)
+    anchor = p[seg]
+    q = p - np.repeat(anchor, counts, axis=0)
     s1 = np.add.reduceat(q, seg, axis=0)
     s2 = np.empty((len(seg), 3, 3))
     for a in range(3):  # the six distinct second moments, one (N,) product at a time
