@@ -194,6 +194,12 @@ class TileConfig(_Section):
     workers: int = Field(0, ge=0, description="Processes of the local cluster; 0: one per core")
 
 
+class MemoryConfig(_Section):
+    shots: Literal["auto", "ram", "disk"] = Field("auto", description="Where a drive's per-shot arrays (scanner points, times, the navigation at each shot: about 92 B a point) live: 'ram', or 'disk' as memory-mapped scratch files that the operating system pages in and out, so that no stage holds the whole drive in the process's memory and the tiles' workers on this machine map the same files; 'auto': disk above auto_disk_points")
+    auto_disk_points: int = Field(20_000_000, ge=0, description="With shots = 'auto', drives of more points than this keep their shots on disk")
+    scratch_dir: str | None = Field(None, description="Folder for the shot store's temporary files (removed at the end); default: the system's temporary folder (TMPDIR)")
+
+
 class ProjectConfig(_Section):
     frame: FrameConfig = Field(default_factory=FrameConfig, description="Coordinate frames")
     trajectory: TrajectoryConfig = Field(..., description="The IMU/GNSS navigation solution")
@@ -204,6 +210,7 @@ class ProjectConfig(_Section):
     output: OutputConfig = Field(default_factory=OutputConfig, description="Outputs")
     spinning: SpinningConfig = Field(default_factory=SpinningConfig, description="Spinning lidars (scans): chunks, pairs, clock offset")
     tiles: TileConfig = Field(default_factory=TileConfig, description="Tiles of the association on Dask (city-scale drives)")
+    memory: MemoryConfig = Field(default_factory=MemoryConfig, description="Where the drive's shots live: memory or memory-mapped scratch files")
 
     @model_validator(mode="after")
     def _halo_holds_two_cells(self) -> ProjectConfig:

@@ -22,8 +22,9 @@ from graphcal.errors import ConfigError, InputError
 from graphcal.geodesy import LocalFrame, PointCrs
 from graphcal.georeference import Mounting, ungeoreference_keeping_navigation
 from graphcal.io.csv_trajectory import read_trajectory
-from graphcal.io.las import PointCloud, read_points, split_by_point_source_id
+from graphcal.io.las import PointCloud, count_points, read_points, split_by_point_source_id
 from graphcal.io.sbet import read_smrmsg
+from graphcal.store import ShotStore
 from graphcal.trajectory import LocalTrajectory, ShotNavigation, Trajectory, TrajectoryAccuracy
 
 if TYPE_CHECKING:  # the spinning path imports kiss-icp and open3d (0.55 s, 150 MB): only for it
@@ -66,6 +67,7 @@ class Drive:
     timings: dict[str, float] = field(default_factory=dict)
     spinning: SpinningLidar | None = None  # the spinning lidar whose chunks are the runs
     chunks: list[Chunk] = field(default_factory=list)
+    store: ShotStore = field(default_factory=ShotStore)  # where the runs' shots live
 
 
 def load_drive(project: Project, progress: Progress = no_progress,
@@ -107,8 +109,13 @@ def load_drive(project: Project, progress: Progress = no_progress,
         return _spinning_drive(project, spinning[0], frame, trajectory, local, accuracy,
                                timings, progress)
 
+    paths = [project.resolve(rel) for sc in cfg.scanner for rel in sc.runs]
+    if only is not None:
+        paths = [p for p in paths if p.resolve() in only]
+    n_files = len(paths)
+    counted = sum(count_points(p) for p in paths) if cfg.memory.shots == "auto" else 0
+    store = ShotStore.for_drive(project, counted)
     mountings, runs = [], []
-    n_files = sum(len(s.runs) for s in cfg.scanner) if only is None else len(only)
     done = 0
     t_read = t_georef = 0.0
     for s, sc in enumerate(cfg.scanner):
@@ -139,10 +146,13 @@ def load_drive(project: Project, progress: Progress = no_progress,
                     p_local = frame.ecef_to_local(part.crs.to_ecef(*part.xyz.T, source=str(path)))
                     x_scanner, navigation = ungeoreference_keeping_navigation(
                         p_local, part.gps_time, local, mounting, source=str(path))
-                index = (np.flatnonzero(cloud.point_source_id == source_id)
+                    del p_local
+                    navigation = navigation.kept(store.keep)
+                x_scanner, gps_time = store.keep(x_scanner), store.keep(part.gps_time)
+                index = (store.keep(np.flatnonzero(cloud.point_source_id == source_id))
                          if source_id is not None else None)
                 # Only the CRS of the file is kept: its coordinates are not needed again.
-                runs.append(Run(name, s, path, x_scanner, part.gps_time, part.crs, index,
+                runs.append(Run(name, s, path, x_scanner, gps_time, part.crs, index,
                                 navigation))
                 t_georef += time.perf_counter() - tb
             done += 1
@@ -153,7 +163,8 @@ def load_drive(project: Project, progress: Progress = no_progress,
         raise ConfigError(f"{project.path}: a run file is listed twice; list each file once")
     timings["read_points"] = t_read
     timings["ungeoreference"] = t_georef
-    return Drive(project, frame, trajectory, local, accuracy, mountings, runs, timings)
+    return Drive(project, frame, trajectory, local, accuracy, mountings, runs, timings,
+                 store=store)
 
 
 def _spinning_drive(project: Project, s: int, frame: LocalFrame, trajectory: Trajectory,

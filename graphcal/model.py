@@ -17,12 +17,14 @@ decoupled.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from graphcal.rotations import rotate_by, rpy_to_matrix
+from graphcal.store import is_mapped, mapped_state, restored
 from graphcal.trajectory import ShotNavigation
 
 Array = NDArray[np.float64]
@@ -73,6 +75,13 @@ def node_times_for(t_min: float, t_max: float, interval: float) -> Array:
     return np.linspace(t_min, t_max, k + 1)
 
 
+def _itself(array: NDArray) -> NDArray:
+    return array
+
+
+_SHOT_ARRAYS = ("t", "x", "p_offset", "R_nav", "seg", "alpha", "v_nav", "w_nav")
+
+
 class RunGeometry:
     """What one run contributes that does not change during the adjustment.
 
@@ -113,32 +122,54 @@ class RunGeometry:
 
     @classmethod
     def from_navigation(cls, name: str, group: int, scanner: int, t: Array, u: Array,
-                        navigation: ShotNavigation, node_times: Array,
-                        C: Array | None = None) -> RunGeometry:
+                        navigation: ShotNavigation, node_times: Array, C: Array | None = None,
+                        keep: Callable[[NDArray], NDArray] = _itself) -> RunGeometry:
         """A run whose navigation at each shot is at hand (kept from un-georeferencing): its
-        arrays are taken, not copied."""
+        arrays are taken, not copied; ``keep`` stores the node indices and fractions made here
+        (graphcal.store.ShotStore.keep)."""
         out = cls.__new__(cls)
-        out._init(name, group, scanner, t, u, navigation, node_times, C, None)
+        out._init(name, group, scanner, t, u, navigation, node_times, C, None, keep)
         return out
 
     def _init(self, name: str, group: int, scanner: int, t: Array, u: Array,
               navigation: ShotNavigation, node_times: Array, C: Array | None,
-              rates: tuple[Array, Array] | None) -> None:
+              rates: tuple[Array, Array] | None,
+              keep: Callable[[NDArray], NDArray] = _itself) -> None:
         self.name, self.group, self.scanner = name, group, scanner
         self.t = t
-        self.x = np.asarray(u, np.float64)
+        # not np.asarray: it would make a view of a store's memory map that pickles its data
+        self.x = u if isinstance(u, np.ndarray) and u.dtype == np.float64 else \
+            np.asarray(u, np.float64)
         self.C = None if C is None else np.asarray(C, np.float64)
         self.p_origin, self.p_offset, self.R_nav = (navigation.origin, navigation.offset,
                                                     navigation.R)
         self.node_times = node_times
-        seg, self.alpha = node_segments(self.node_times, self.t)
-        self.seg = seg.astype(np.int32)
+        seg, alpha = node_segments(self.node_times, self.t)
+        self.seg, self.alpha = keep(seg.astype(np.int32)), keep(alpha)
         self.v_nav = self.w_nav = None
         if rates is not None:
             self.v_nav, self.w_nav = (np.asarray(a, np.float32) for a in rates)
 
     def __len__(self) -> int:
         return len(self.t)
+
+    # A run whose shots are memory-mapped (graphcal.store) pickles as its files' names: a tile
+    # sent to a Dask worker on this machine maps the same files instead of copying its shots.
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        for name in _SHOT_ARRAYS:
+            state[name] = mapped_state(state[name])
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        for name in _SHOT_ARRAYS:
+            state[name] = restored(state[name])
+        self.__dict__.update(state)
+
+    @property
+    def mapped(self) -> bool:
+        """Whether the shots are memory-mapped files of a store (not arrays of this process)."""
+        return is_mapped(self.x) and is_mapped(self.R_nav)
 
     @property
     def u(self) -> Array:

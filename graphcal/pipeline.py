@@ -129,6 +129,8 @@ def _solve(project: Project, drive: Drive, problem: Problem, mode: str, recorder
     result = to_result(drive, problem, solution, time.perf_counter() - start, spread)
     if tiling:
         result.settings["tiles"] = tiling
+    if drive.store.on_disk:
+        result.settings["shots"] = drive.store.where
     record_after(recorder, problem, solution, before, output.cross_section_width_m,
                  output.max_points_per_run, drive)
     return Calibration(result, drive, problem, solution)

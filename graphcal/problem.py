@@ -147,11 +147,13 @@ def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | Non
     for i, run in enumerate(chosen):
         navigation = run.navigation
         if navigation is None:
-            navigation = ShotNavigation.of(*drive.local.interpolate(run.t, source=str(run.path)))
+            navigation = ShotNavigation.of(*drive.local.interpolate(run.t, source=str(run.path))
+                                           ).kept(drive.store.keep)
         g = group_of[i]
         runs.append(RunGeometry.from_navigation(run.name, g, run.scanner, run.t, run.x_scanner,
                                                 navigation, group_times[g],
-                                                C=drive.mountings[run.scanner].C))
+                                                C=drive.mountings[run.scanner].C,
+                                                keep=drive.store.keep))
     scanners = []
     for s, sc in enumerate(cfg.scanner):
         m = drive.mountings[s]

@@ -45,12 +45,21 @@ HALO_CELLS = 1.5
 
 @dataclass
 class TileRun:
-    """The shots of one run inside a tile: ``index`` into the run, their geometry, their plan."""
+    """The shots of one run inside a tile: ``index`` into the run, their geometry, their plan.
+
+    ``source`` is the tile's own copy of its shots, or, for a run whose shots are memory-mapped
+    (graphcal.store), the whole run: then a tile holds file names and ``index`` only, and its
+    shots are taken from the files each time they are used.
+    """
 
     run: int
     index: NDArray[np.int64]
-    geometry: RunGeometry
+    source: RunGeometry
     planned_en: NDArray[np.float32]  # (n, 2) east, north under the plan's estimate
+
+    @property
+    def geometry(self) -> RunGeometry:
+        return self.source.subset(self.index) if self.source.mapped else self.source
 
 
 @dataclass
@@ -129,9 +138,9 @@ def plan_tiles(runs: list[RunGeometry], est: Estimate, cfg: TileConfig, cell_m: 
         tile_runs = []
         for r, pieces in sorted(by_run.items()):
             index = np.sort(np.concatenate(pieces))
-            tile_runs.append(TileRun(r, index, runs[r].subset(index),
-                                     georeference_run(runs[r], est, index)[:, :2]
-                                     .astype(np.float32)))
+            source = runs[r] if runs[r].mapped else runs[r].subset(index)
+            tile_runs.append(TileRun(r, index, source, georeference_run(runs[r], est, index)
+                                     [:, :2].astype(np.float32)))
         yield Tile(ix, iy, size, cell_m, halo, tile_runs)
 
 
@@ -160,10 +169,12 @@ def associate_tile(tile: Tile, est: Estimate, patch_cfg: PatchConfig, match_cfg:
     _reuse_freed_memory()
     patches, max_move = [], 0.0
     for local, tr in enumerate(tile.runs):
-        p = georeference_run(tr.geometry, est)
+        shots = tr.geometry
+        p = georeference_run(shots, est)
         if len(p):
             max_move = max(max_move, float(np.max(np.abs(p[:, :2] - tr.planned_en))))
-        patches.append(extract_patches(p, tr.geometry.t, patch_cfg, local))
+        patches.append(extract_patches(p, shots.t, patch_cfg, local))
+        del shots
     if max_move > tile.halo_m - HALO_CELLS * tile.cell_m:
         raise TilesMoved(f"tile ({tile.ix}, {tile.iy}): shots moved {max_move:.2f} m")
     run_ids = np.array([tr.run for tr in tile.runs], np.int64)

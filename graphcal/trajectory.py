@@ -261,6 +261,10 @@ class ShotNavigation:
     def __len__(self) -> int:
         return len(self.offset)
 
+    def kept(self, keep) -> ShotNavigation:
+        """The same with its per-shot arrays passed through ``keep`` (a ShotStore's)."""
+        return ShotNavigation(self.origin, keep(self.offset), keep(self.R))
+
 
 @dataclass
 class LocalTrajectory:

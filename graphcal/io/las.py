@@ -213,6 +213,13 @@ def adjusted_to_week_seconds(t_adjusted: Array, gps_week: int | None, *,
     return t_adjusted - (week * SECONDS_PER_WEEK - ADJUSTED_GPS_OFFSET), week
 
 
+def count_points(path: str | os.PathLike[str]) -> int:
+    """The points a LAS/LAZ file's header counts (the same errors as :func:`read_points` for a
+    file that cannot be opened)."""
+    with _open_reader(Path(path)) as reader:
+        return int(reader.header.point_count)
+
+
 def read_points(path: str | os.PathLike[str], *, crs: str | CRS | None = None,
                 gps_week: int | None = None, chunk_size: int = 2_000_000) -> PointCloud:
     """Read the coordinates, GPS times and point source ids of a LAS/LAZ file.

@@ -1,0 +1,134 @@
+"""Where a drive's per-shot arrays live: in memory, or in memory-mapped scratch files.
+
+    store = ShotStore.for_drive(project, n_points)   # [memory] shots: "auto", "ram" or "disk"
+    x = store.keep(x_scanner)                        # on disk: a read-only np.memmap of it
+
+A drive's shots (scanner points, times, the navigation at each shot, node indices and
+fractions: about 92 B a shot) are written once, as they are read, and never changed. On disk
+they are files in a temporary folder that the operating system pages in while a stage reads
+them and drops under memory pressure, so no stage holds a whole drive in the process's own
+memory: the association and the export go through a run in chunks, the factors take the
+patches' sample shots. The tiles' Dask workers on the same machine (or on a file system they
+share) map the same files: a tile goes to its worker as file names and shot indices, not as
+copies of its shots (:func:`mapped_state`).
+
+The folder is removed when the store is closed, or once neither it nor any array of it is in
+use, and at exit.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from graphcal.config import Project
+from graphcal.errors import ConfigError
+
+
+class ShotStore:
+    """Keeps per-shot arrays in memory (``directory`` None) or as memory-mapped ``.npy`` files
+    in a temporary folder under ``directory`` ("" for the system's temporary folder)."""
+
+    def __init__(self, directory: str | None = None) -> None:
+        self._tmp: tempfile.TemporaryDirectory | None = None
+        self.parent = directory
+        self.files = 0
+        self.bytes = 0
+
+    @classmethod
+    def for_drive(cls, project: Project, n_points: int) -> ShotStore:
+        """The store the project's ``[memory]`` section asks for, for a drive of ``n_points``."""
+        cfg = project.config.memory
+        disk = cfg.shots == "disk" or (cfg.shots == "auto" and n_points > cfg.auto_disk_points)
+        return cls(cfg.scratch_dir or "") if disk else cls()
+
+    @property
+    def on_disk(self) -> bool:
+        return self.parent is not None
+
+    @property
+    def where(self) -> str:
+        """For the protocol: where the shots are, and how much of them."""
+        if not self.on_disk:
+            return "in memory"
+        folder = self.parent or tempfile.gettempdir()
+        return (f"memory-mapped scratch files in {folder} ({self.bytes / 1e9:.2f} GB, removed at "
+                "the end)")
+
+    def keep(self, array: NDArray[Any]) -> NDArray[Any]:
+        """``array`` itself in memory; on disk a read-only memory map of a copy of it."""
+        if not self.on_disk:
+            return array
+        array = np.ascontiguousarray(array)
+        if self._tmp is None:
+            parent = self.parent or None
+            try:
+                self._tmp = tempfile.TemporaryDirectory(prefix="graphcal-shots-", dir=parent)
+            except OSError as exc:
+                raise ConfigError(f"[memory] scratch_dir {parent or tempfile.gettempdir()}: "
+                                  f"cannot make the shot store there ({exc.strerror}); give a "
+                                  "writable folder, or shots = \"ram\"") from None
+        path = Path(self._tmp.name) / f"{self.files:05d}.npy"
+        try:
+            np.save(path, array)
+        except OSError as exc:
+            free = shutil.disk_usage(self._tmp.name).free
+            raise ConfigError(f"[memory] scratch_dir {self._tmp.name}: cannot write the shot "
+                              f"store ({exc.strerror}; {free / 1e9:.1f} GB free, the drive "
+                              "needs about 92 B a point); give a folder with room, or "
+                              "shots = \"ram\"") from None
+        self.files += 1
+        self.bytes += array.nbytes
+        mapped = _map(str(path))
+        mapped.graphcal_store = self  # the folder stays while an array of it is in use
+        return mapped
+
+    def close(self) -> None:
+        """Remove the folder (memory maps still open keep their data until they are dropped)."""
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+
+def mapped_state(array: NDArray[Any] | None) -> Any:
+    """What to pickle of an array: a memory map of a whole ``.npy`` file as its file name (the
+    receiver maps the same file), anything else as itself."""
+    path = getattr(array, _WHOLE, None)  # views of the map do not carry it
+    return _Mapped(path) if path is not None else array
+
+
+def is_mapped(array: Any) -> bool:
+    """Whether ``array`` is a whole file of a store (see :meth:`ShotStore.keep`)."""
+    return getattr(array, _WHOLE, None) is not None
+
+
+def restored(state: Any) -> Any:
+    """The array of :func:`mapped_state`'s result."""
+    return _map(state.path) if isinstance(state, _Mapped) else state
+
+
+_WHOLE = "graphcal_store_file"
+
+
+def _map(path: str) -> np.memmap:
+    array = np.load(path, mmap_mode="r")
+    setattr(array, _WHOLE, path)
+    return array
+
+
+class _Mapped:
+    __slots__ = ("path",)
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def __getstate__(self) -> str:
+        return self.path
+
+    def __setstate__(self, path: str) -> None:
+        self.path = path

@@ -1,0 +1,128 @@
+"""The shot store ([memory], graphcal.store): a drive whose shots are memory-mapped scratch files
+calibrates as one held in memory, its tiles go to workers as file names, the files go at the
+end, and a scratch folder that cannot take them is a one-line error."""
+
+from __future__ import annotations
+
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sims import simulate_small, small_street
+
+import graphcal
+from graphcal.adjustment import Adjustment
+from graphcal.config import TileConfig
+from graphcal.drive import load_drive
+from graphcal.problem import build_problem
+from graphcal.store import ShotStore
+from graphcal.tiles import TileEngine, plan_tiles
+
+SMALL_SIM = small_street(6, (0.05, -0.03, 0.12))
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    return simulate_small(tmp_path_factory, "store", SMALL_SIM)
+
+
+@pytest.fixture(scope="module")
+def in_memory(sim):
+    return graphcal.calibrate(graphcal.load_project(sim.project))
+
+
+def on_disk(sim, scratch: Path, **memory):
+    return graphcal.load_project(sim.project, {"memory": {"shots": "disk",
+                                                          "scratch_dir": str(scratch),
+                                                          **memory}})
+
+
+def test_a_drive_on_disk_calibrates_as_in_memory(sim, in_memory, tmp_path):
+    calib = graphcal.calibrate(on_disk(sim, tmp_path))
+    store = calib.drive.store
+    assert store.on_disk and not in_memory.drive.store.on_disk
+    folders = list(tmp_path.glob("graphcal-shots-*"))
+    assert len(folders) == 1 and len(list(folders[0].glob("*.npy"))) == store.files > 0
+    n = sum(len(r.t) for r in calib.drive.runs)
+    assert store.bytes > 80 * n  # points, times, the navigation at each shot, node fractions
+    for run, geom in zip(calib.drive.runs, calib.problem.runs):
+        assert isinstance(run.x_scanner, np.memmap) and not run.x_scanner.flags.writeable
+        assert geom.mapped and geom.x is run.x_scanner
+    for a, b in zip(in_memory.problem.runs, calib.problem.runs):
+        for name in ("t", "x", "p_offset", "R_nav", "seg", "alpha"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    a, b = (c.result.scanners["VZ-400"] for c in (in_memory, calib))
+    assert np.array_equal(a.boresight_rpy_deg, b.boresight_rpy_deg)
+    assert np.array_equal(a.boresight_sigma_deg, b.boresight_sigma_deg)
+    assert str(tmp_path) in calib.result.settings["shots"]
+    assert "shots" not in in_memory.result.settings
+    store.close()
+    assert not folders[0].exists()
+
+
+def test_auto_keeps_small_drives_in_memory_and_large_ones_on_disk(sim, tmp_path):
+    small = load_drive(graphcal.load_project(sim.project))
+    assert not small.store.on_disk  # auto, a few hundred thousand points
+    large = load_drive(on_disk(sim, tmp_path, shots="auto", auto_disk_points=1000))
+    assert large.store.on_disk and large.runs[0].navigation.R.dtype == np.float32
+    large.store.close()
+
+
+def test_a_mapped_run_goes_to_a_tile_worker_as_file_names(sim, tmp_path):
+    ram = build_problem(load_drive(graphcal.load_project(sim.project)), "joint")
+    disk = build_problem(load_drive(on_disk(sim, tmp_path)), "joint")
+    run = disk.runs[0]
+    sent = pickle.dumps(run)
+    assert len(sent) < 20_000 < 80 * len(run)  # names and node times, not 92 B a shot
+    back = pickle.loads(sent)
+    assert back.mapped and np.array_equal(back.R_nav, run.R_nav)
+    assert len(pickle.dumps(ram.runs[0])) > 80 * len(run)
+
+    est = Adjustment(ram).initial_estimate()
+    cfg = TileConfig(enabled=True, size_m=25.0)
+    for a, b in zip(plan_tiles(ram.runs, est, cfg, 1.0), plan_tiles(disk.runs, est, cfg, 1.0)):
+        for ta, tb in zip(a.runs, b.runs):
+            assert tb.source is disk.runs[tb.run]  # its index and plan: 16 B a shot, not 92
+            assert len(pickle.dumps(tb)) < 4000 + 20 * len(tb.index)
+            assert np.array_equal(ta.geometry.x, tb.geometry.x)
+            assert np.array_equal(ta.geometry.alpha, tb.geometry.alpha)
+    (pa, ca) = Adjustment(ram).associate(est)
+    (pb, cb) = Adjustment(disk, tiles=TileEngine(None, cfg)).associate(est)
+    assert len(ca) == len(cb) > 500
+    assert all(np.array_equal(x.sample, y.sample) for x, y in zip(pa, pb))
+
+
+def test_a_store_that_cannot_be_made_is_one_line_exit_1(sim, tmp_path):
+    not_a_folder = tmp_path / "file.txt"
+    not_a_folder.write_text("a file, not a folder")
+    bad = Path(sim.project).with_name("project_bad_store.toml")  # its paths are relative
+    bad.write_text(Path(sim.project).read_text()
+                   + f'\n[memory]\nshots = "disk"\nscratch_dir = "{not_a_folder}"\n')
+    done = subprocess.run([sys.executable, "-m", "graphcal.cli", "calibrate", str(bad), "--out",
+                           str(tmp_path / "out"), "--no-rerun"], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 1
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "[memory] scratch_dir" in lines[0] and 'shots = "ram"' in lines[0]
+    assert not (tmp_path / "out" / "calibration.json").exists()
+
+
+def test_the_store_keeps_arrays_as_they_are_in_memory():
+    store = ShotStore()
+    a = np.arange(12.0).reshape(4, 3)
+    assert store.keep(a) is a and store.where == "in memory"
+
+
+def test_a_local_cluster_maps_the_store_and_calibrates_as_in_memory(sim, in_memory, tmp_path):
+    project = on_disk(sim, tmp_path)
+    project.config.tiles.enabled, project.config.tiles.size_m = True, 30.0
+    project.config.tiles.workers = 2
+    tiled = graphcal.calibrate(project)
+    np.testing.assert_allclose(tiled.result.scanners["VZ-400"].boresight_rpy_deg,
+                               in_memory.result.scanners["VZ-400"].boresight_rpy_deg,
+                               rtol=0, atol=1e-9)
+    assert "local dask cluster of 2 processes" in tiled.result.settings["tiles"]
+    assert "memory-mapped" in tiled.result.settings["shots"]
