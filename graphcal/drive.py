@@ -20,9 +20,20 @@ from numpy.typing import NDArray
 from graphcal.config import Project
 from graphcal.errors import ConfigError, InputError
 from graphcal.geodesy import LocalFrame, PointCrs
-from graphcal.georeference import Mounting, ungeoreference_keeping_navigation
+from graphcal.georeference import (
+    CHUNK,
+    Mounting,
+    ungeoreference_into,
+    ungeoreference_keeping_navigation,
+)
 from graphcal.io.csv_trajectory import read_trajectory
-from graphcal.io.las import PointCloud, count_points, read_points, split_by_point_source_id
+from graphcal.io.las import (
+    count_points,
+    read_points,
+    split_by_point_source_id,
+    stream_points,
+    streamable,
+)
 from graphcal.io.sbet import read_smrmsg
 from graphcal.store import ShotStore
 from graphcal.trajectory import LocalTrajectory, ShotNavigation, Trajectory, TrajectoryAccuracy
@@ -115,6 +126,7 @@ def load_drive(project: Project, progress: Progress = no_progress,
     n_files = len(paths)
     counted = sum(count_points(p) for p in paths) if cfg.memory.shots == "auto" else 0
     store = ShotStore.for_drive(project, counted)
+    drive_frame = _DriveFrame(frame, trajectory, local, project)
     mountings, runs = [], []
     done = 0
     t_read = t_georef = 0.0
@@ -131,8 +143,16 @@ def load_drive(project: Project, progress: Progress = no_progress,
             # Scanner-frame files carry their own (engineering) CRS record: [frame] crs is for
             # georeferenced files only.
             crs = None if sc.points_frame == "scanner" else cfg.frame.crs
+            if store.on_disk and not sc.split_by_point_source_id \
+                    and streamable(path, cfg.trajectory.gps_week):
+                run, seconds = _streamed_run(path, s, sc.points_frame, crs, drive_frame, store,
+                                             mounting)
+                runs.append(run)
+                t_read, t_georef = t_read + seconds, t_georef + time.perf_counter() - ta - seconds
+                done += 1
+                continue
             cloud = read_points(path, crs=crs, gps_week=cfg.trajectory.gps_week)
-            _check_week(cloud, trajectory, path)
+            _check_week(cloud.time_encoding, cloud.gps_week, trajectory, path)
             t_read += time.perf_counter() - ta
             parts = (split_by_point_source_id(cloud) if sc.split_by_point_source_id
                      else [(None, cloud)])
@@ -187,9 +207,67 @@ def _spinning_drive(project: Project, s: int, frame: LocalFrame, trajectory: Tra
                  spinning=lidar, chunks=chunks)
 
 
-def _check_week(cloud: PointCloud, trajectory: Trajectory, path: Path) -> None:
-    if cloud.time_encoding == "adjusted" and trajectory.gps_week is not None \
-            and cloud.gps_week is not None and cloud.gps_week != trajectory.gps_week:
-        raise InputError(f"{path}: points are from GPS week {cloud.gps_week}, the trajectory "
+def _check_week(encoding: str, week: int | None, trajectory: Trajectory, path: Path) -> None:
+    if encoding == "adjusted" and trajectory.gps_week is not None \
+            and week is not None and week != trajectory.gps_week:
+        raise InputError(f"{path}: points are from GPS week {week}, the trajectory "
                          f"from week {trajectory.gps_week}; check [trajectory] gps_week")
+
+
+@dataclass
+class _DriveFrame:
+    """What reading a run needs of the drive: its frame, trajectory, project."""
+
+    frame: LocalFrame
+    trajectory: Trajectory
+    local: LocalTrajectory
+    project: Project
+
+
+def _streamed_run(path: Path, scanner: int, points_frame: str, crs: str | None,
+                  drive: _DriveFrame, store: ShotStore, mounting: Mounting
+                  ) -> tuple[Run, float]:
+    """A run read chunk by chunk straight into the shot store, and the seconds spent reading.
+
+    Each chunk is converted, un-georeferenced (a file in the world frame) and written, so that
+    a file of any size is read in memory for one chunk; the shots are those the whole-file
+    reading gives, to the bit (the navigation's float32 positions are offsets from the mean of
+    the run's positions, which are kept in float64 on disk until every chunk is in).
+    """
+    source, gps_week = str(path), drive.project.config.trajectory.gps_week
+    reading = 0.0
+    with stream_points(path, crs=crs, gps_week=gps_week) as stream:
+        _check_week(stream.time_encoding, stream.gps_week, drive.trajectory, path)
+        n = stream.n
+        x, t = store.empty((n, 3), np.float64), store.empty((n,), np.float64)
+        p, R = store.empty((n, 3), np.float64), store.empty((n, 3, 3), np.float32)
+        done = 0
+        chunks = iter(stream.chunks)
+        while True:
+            ta = time.perf_counter()
+            chunk = next(chunks, None)
+            reading += time.perf_counter() - ta
+            if chunk is None:
+                break
+            xyz, times = chunk
+            sl = slice(done, done + len(times))
+            t[sl] = times
+            if points_frame == "scanner":
+                x[sl] = xyz
+                p[sl], R[sl] = drive.local.interpolate(times, source=source)
+            else:
+                p_local = drive.frame.ecef_to_local(stream.crs.to_ecef(*xyz.T, source=source))
+                x[sl] = ungeoreference_into(p_local, times, drive.local, mounting, p[sl], R[sl],
+                                            source=source)
+            done += len(times)
+    origin = p.mean(axis=0)
+    offset = store.empty((n, 3), np.float32)
+    for start in range(0, n, CHUNK):
+        sl = slice(start, start + CHUNK)
+        offset[sl] = p[sl] - origin
+    store.discard(p)
+    del p
+    navigation = ShotNavigation(origin, store.seal(offset), store.seal(R))
+    return (Run(path.stem, scanner, path, store.seal(x), store.seal(t), stream.crs, None,
+                navigation), reading)
 

@@ -101,6 +101,14 @@ def ungeoreference_keeping_navigation(p_local: Array, t: Array, trajectory: Loca
     return x, ShotNavigation.of(p_nav, R_nav)
 
 
+def ungeoreference_into(p_local: Array, t: Array, trajectory: LocalTrajectory,
+                        mounting: Mounting, p_nav: Array, R_nav: NDArray[np.float32], *,
+                        source: str = "points") -> Array:
+    """:func:`ungeoreference`, writing the navigation at each shot into ``p_nav`` (N, 3) and
+    ``R_nav`` (N, 3, 3) (views of a run's arrays, e.g. of a graphcal.store file)."""
+    return _ungeoreference(p_local, t, trajectory, mounting, source, (p_nav, R_nav))
+
+
 def _ungeoreference(p_local: Array, t: Array, trajectory: LocalTrajectory, mounting: Mounting,
                     source: str, keep: tuple[Array, NDArray[np.float32]] | None) -> Array:
     """The scanner points; with ``keep`` its two arrays take the navigation at each shot."""

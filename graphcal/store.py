@@ -37,8 +37,9 @@ class ShotStore:
     def __init__(self, directory: str | None = None) -> None:
         self._tmp: tempfile.TemporaryDirectory | None = None
         self.parent = directory
-        self.files = 0
+        self.files = 0  # arrays kept, and their bytes
         self.bytes = 0
+        self._made = 0
 
     @classmethod
     def for_drive(cls, project: Project, n_points: int) -> ShotStore:
@@ -60,11 +61,44 @@ class ShotStore:
         return (f"memory-mapped scratch files in {folder} ({self.bytes / 1e9:.2f} GB, removed at "
                 "the end)")
 
+    def empty(self, shape: tuple[int, ...], dtype: Any) -> NDArray[Any]:
+        """A new array to fill (in memory, or a writable map of a new file); :meth:`seal` it."""
+        if not self.on_disk:
+            return np.empty(shape, dtype)
+        path = self._new_file()
+        try:
+            return np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
+        except OSError as exc:
+            raise self._full(exc) from None
+
+    def seal(self, array: NDArray[Any]) -> NDArray[Any]:
+        """A filled :meth:`empty` array, read-only from here on."""
+        if not isinstance(array, np.memmap):
+            return array
+        array.flush()
+        self.files += 1
+        self.bytes += array.nbytes
+        return self._mapped(str(array.filename))
+
+    def discard(self, array: NDArray[Any]) -> None:
+        """Drop the file of an :meth:`empty` array no longer needed (a scratch one)."""
+        if isinstance(array, np.memmap) and array.filename is not None:
+            Path(array.filename).unlink(missing_ok=True)
+
     def keep(self, array: NDArray[Any]) -> NDArray[Any]:
         """``array`` itself in memory; on disk a read-only memory map of a copy of it."""
         if not self.on_disk:
             return array
-        array = np.ascontiguousarray(array)
+        path = self._new_file()
+        try:
+            np.save(path, np.ascontiguousarray(array))
+        except OSError as exc:
+            raise self._full(exc) from None
+        self.files += 1
+        self.bytes += array.nbytes
+        return self._mapped(str(path))
+
+    def _new_file(self) -> Path:
         if self._tmp is None:
             parent = self.parent or None
             try:
@@ -73,18 +107,18 @@ class ShotStore:
                 raise ConfigError(f"[memory] scratch_dir {parent or tempfile.gettempdir()}: "
                                   f"cannot make the shot store there ({exc.strerror}); give a "
                                   "writable folder, or shots = \"ram\"") from None
-        path = Path(self._tmp.name) / f"{self.files:05d}.npy"
-        try:
-            np.save(path, array)
-        except OSError as exc:
-            free = shutil.disk_usage(self._tmp.name).free
-            raise ConfigError(f"[memory] scratch_dir {self._tmp.name}: cannot write the shot "
-                              f"store ({exc.strerror}; {free / 1e9:.1f} GB free, the drive "
-                              "needs about 92 B a point); give a folder with room, or "
-                              "shots = \"ram\"") from None
-        self.files += 1
-        self.bytes += array.nbytes
-        mapped = _map(str(path))
+        self._made += 1
+        return Path(self._tmp.name) / f"{self._made:05d}.npy"
+
+    def _full(self, exc: OSError) -> ConfigError:
+        free = shutil.disk_usage(self._tmp.name).free if self._tmp is not None else 0
+        return ConfigError(f"[memory] scratch_dir {self.parent or tempfile.gettempdir()}: cannot "
+                           f"write the shot store ({exc.strerror}; {free / 1e9:.1f} GB free, a "
+                           "drive needs about 92 B a point); give a folder with room, or "
+                           "shots = \"ram\"")
+
+    def _mapped(self, path: str) -> np.memmap:
+        mapped = _map(path)
         mapped.graphcal_store = self  # the folder stays while an array of it is in use
         return mapped
 

@@ -18,6 +18,7 @@ from graphcal.io.las import (
     SECONDS_PER_WEEK,
     read_points,
     split_by_point_source_id,
+    stream_points,
     write_like,
     write_points,
 )
@@ -331,6 +332,28 @@ def test_a_truncated_laz_is_one_line_naming_it(tmp_path: Path, drive: dict) -> N
     path.write_bytes(path.read_bytes()[:-2000])
     with pytest.raises(InputError, match=r"cut\.laz: .*truncated") as info:
         read_points(path)
+    assert "\n" not in str(info.value)
+
+
+def test_streamed_chunks_are_the_points_read_whole(tmp_path: Path, drive: dict) -> None:
+    path = tmp_path / "strips.laz"
+    write_points(path, drive["xyz"], drive["gps_time"], drive["crs"])
+    whole = read_points(path)
+    with stream_points(path, chunk_size=1300) as stream:
+        chunks = list(stream.chunks)
+    assert stream.n == len(whole) and len(chunks) == 4 and stream.crs.crs == whole.crs.crs
+    assert np.array_equal(np.concatenate([c[0] for c in chunks]), whole.xyz)
+    assert np.array_equal(np.concatenate([c[1] for c in chunks]), whole.gps_time)
+
+
+def test_a_truncated_laz_streamed_is_one_line_naming_it(tmp_path: Path, drive: dict) -> None:
+    path = tmp_path / "cut.laz"
+    write_points(path, drive["xyz"], drive["gps_time"], drive["crs"])
+    path.write_bytes(path.read_bytes()[:-2000])
+    with pytest.raises(InputError, match=r"cut\.laz: .*truncated") as info:
+        with stream_points(path, chunk_size=1000) as stream:
+            for _ in stream.chunks:
+                pass
     assert "\n" not in str(info.value)
 
 

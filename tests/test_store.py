@@ -21,7 +21,7 @@ from graphcal.problem import build_problem
 from graphcal.store import ShotStore
 from graphcal.tiles import TileEngine, plan_tiles
 
-SMALL_SIM = small_street(6, (0.05, -0.03, 0.12))
+SMALL_SIM = small_street(6, (0.05, -0.03, 0.12)) + "[output]\nscanner_frame = true\n"
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +61,21 @@ def test_a_drive_on_disk_calibrates_as_in_memory(sim, in_memory, tmp_path):
     assert "shots" not in in_memory.result.settings
     store.close()
     assert not folders[0].exists()
+
+
+@pytest.mark.parametrize("frame", ["world", "scanner"])
+def test_a_run_is_streamed_into_the_store_as_it_is_read_whole(sim, tmp_path, frame):
+    project = sim.project if frame == "world" else Path(sim.project).with_name("project_socs.toml")
+    ram = build_problem(load_drive(graphcal.load_project(project)), "joint")
+    disk_project = graphcal.load_project(project, {"memory": {"shots": "disk",
+                                                              "scratch_dir": str(tmp_path)}})
+    drive = load_drive(disk_project)
+    disk = build_problem(drive, "joint")
+    assert all(r.navigation is not None for r in drive.runs)  # interpolated as it was read
+    for a, b in zip(ram.runs, disk.runs):
+        assert b.mapped and a.name == b.name
+        for name in ("t", "x", "p_origin", "p_offset", "R_nav", "seg", "alpha"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
 
 
 def test_auto_keeps_small_drives_in_memory_and_large_ones_on_disk(sim, tmp_path):

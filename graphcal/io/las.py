@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import os
 import struct
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
@@ -256,40 +258,14 @@ def read_points(path: str | os.PathLike[str], *, crs: str | CRS | None = None,
     """
     path = Path(path)
     with _open_reader(path) as reader:
-        header = reader.header
-        if "gps_time" not in header.point_format.dimension_names:
-            raise InputError(
-                f"{path}: LAS point format {header.point_format.id} has no gps_time; calibration "
-                "needs a time per point (point formats 1, 3, 5, 6-10)"
-            )
-        point_crs = resolve_crs(header, path, crs)
-        n = int(header.point_count)
-        if n == 0:
-            raise InputError(f"{path}: holds no points (its header counts 0); export the run "
-                             "again or remove it from the scanner's runs in the project file")
+        point_crs, n, scales, offsets, encoding_adjusted = _header_facts(reader, path, crs)
         # Chunks are kept and joined, not written into arrays of the header's count: a corrupt
         # count would allocate terabytes before the first point is read.
         X, gps_time, point_source_id = [], [], []
-        done = 0
-        try:
-            for chunk in reader.chunk_iterator(max(int(chunk_size), 1)):
-                arr = chunk.array
-                if len(arr) == 0:
-                    break
-                X.append(np.column_stack([arr["X"], arr["Y"], arr["Z"]]).astype(np.int32))
-                gps_time.append(np.asarray(arr["gps_time"], np.float64))
-                point_source_id.append(np.asarray(arr["point_source_id"], np.uint16))
-                done += len(arr)
-        except _READ_ERRORS as exc:
-            raise InputError(f"{path}: cannot read the points after point {done} "
-                             f"({_one_line(exc)}); the file is truncated or corrupt, copy or "
-                             "export it again") from None
-        if done < n:
-            raise InputError(f"{path}: the header promises {n} points but only {done} could be "
-                             "read; the file is truncated, copy or export it again")
-        scales = np.asarray(header.scales, np.float64)
-        offsets = np.asarray(header.offsets, np.float64)
-        encoding_adjusted = bool(header.global_encoding.value & 1)
+        for arr in _raw_chunks(reader, path, n, chunk_size):
+            X.append(np.column_stack([arr["X"], arr["Y"], arr["Z"]]).astype(np.int32))
+            gps_time.append(np.asarray(arr["gps_time"], np.float64))
+            point_source_id.append(np.asarray(arr["point_source_id"], np.uint16))
 
     _check_scales(scales, offsets, path)
     X, gps_time = np.concatenate(X), np.concatenate(gps_time)
@@ -301,6 +277,94 @@ def read_points(path: str | os.PathLike[str], *, crs: str | CRS | None = None,
         gps_time, week = adjusted_to_week_seconds(gps_time, gps_week, source=str(path))
         return PointCloud(path, xyz, gps_time, point_source_id, point_crs, week, "adjusted")
     return PointCloud(path, xyz, gps_time, point_source_id, point_crs, gps_week, "week")
+
+
+@dataclass
+class PointStream:
+    """A LAS/LAZ file read chunk by chunk (:func:`stream_points`): what its header says, and
+    its chunks as (xyz (n, 3) in ``crs``, gps_time (n,) in GPS seconds of week)."""
+
+    path: Path
+    n: int  # points the header counts (fewer read is an InputError at the end)
+    crs: PointCrs
+    gps_week: int | None
+    time_encoding: Literal["week", "adjusted"]
+    chunks: Iterator[tuple[Array, Array]]
+
+
+def streamable(path: str | os.PathLike[str], gps_week: int | None) -> bool:
+    """Whether :func:`stream_points` reads the file as :func:`read_points` would: always, except
+    adjusted standard times without a ``gps_week``, whose week is that of the file's earliest
+    point (known only once every point is read)."""
+    with _open_reader(Path(path)) as reader:
+        return gps_week is not None or not reader.header.global_encoding.value & 1
+
+
+@contextmanager
+def stream_points(path: str | os.PathLike[str], *, crs: str | CRS | None = None,
+                  gps_week: int | None = None, chunk_size: int = 2_000_000
+                  ) -> Iterator[PointStream]:
+    """:func:`read_points` one chunk at a time, with its checks (a chunk whose times are all 0
+    is refused as a file's would be), so a file of any size is read in bounded memory. Only for
+    a file that is :func:`streamable`."""
+    path = Path(path)
+    with _open_reader(path) as reader:
+        point_crs, n, scales, offsets, encoding_adjusted = _header_facts(reader, path, crs)
+        _check_scales(scales, offsets, path)
+        if encoding_adjusted and gps_week is None:
+            raise ValueError(f"{path}: adjusted GPS times without a week are not streamable")
+
+        def chunks() -> Iterator[tuple[Array, Array]]:
+            first = 0
+            for arr in _raw_chunks(reader, path, n, chunk_size):
+                t = np.asarray(arr["gps_time"], np.float64)
+                _check_times(t, path, first)
+                first += len(t)
+                xyz = np.column_stack([arr["X"], arr["Y"], arr["Z"]]) * scales + offsets
+                point_crs.check(xyz[:, 0], xyz[:, 1], xyz[:, 2], source=str(path))
+                if encoding_adjusted:
+                    t = adjusted_to_week_seconds(t, gps_week, source=str(path))[0]
+                yield xyz, t
+
+        yield PointStream(path, n, point_crs, gps_week,
+                          "adjusted" if encoding_adjusted else "week", chunks())
+
+
+def _header_facts(reader: laspy.LasReader, path: Path, crs: str | CRS | None
+                  ) -> tuple[PointCrs, int, Array, Array, bool]:
+    """The points' CRS, count, scales, offsets and whether times are adjusted standard time."""
+    header = reader.header
+    if "gps_time" not in header.point_format.dimension_names:
+        raise InputError(
+            f"{path}: LAS point format {header.point_format.id} has no gps_time; calibration "
+            "needs a time per point (point formats 1, 3, 5, 6-10)"
+        )
+    point_crs = resolve_crs(header, path, crs)
+    n = int(header.point_count)
+    if n == 0:
+        raise InputError(f"{path}: holds no points (its header counts 0); export the run "
+                         "again or remove it from the scanner's runs in the project file")
+    return (point_crs, n, np.asarray(header.scales, np.float64),
+            np.asarray(header.offsets, np.float64), bool(header.global_encoding.value & 1))
+
+
+def _raw_chunks(reader: laspy.LasReader, path: Path, n: int, chunk_size: int):
+    """The file's point records chunk by chunk; a file that ends early is an InputError."""
+    done = 0
+    try:
+        for chunk in reader.chunk_iterator(max(int(chunk_size), 1)):
+            arr = chunk.array
+            if len(arr) == 0:
+                break
+            done += len(arr)
+            yield arr
+    except _READ_ERRORS as exc:
+        raise InputError(f"{path}: cannot read the points after point {done} "
+                         f"({_one_line(exc)}); the file is truncated or corrupt, copy or "
+                         "export it again") from None
+    if done < n:
+        raise InputError(f"{path}: the header promises {n} points but only {done} could be "
+                         "read; the file is truncated, copy or export it again")
 
 
 def _check_scales(scales: Array, offsets: Array, path: Path) -> None:
@@ -315,12 +379,13 @@ def _check_scales(scales: Array, offsets: Array, path: Path) -> None:
                          "run again")
 
 
-def _check_times(gps_time: Array, path: Path) -> None:
-    """Refuse NaN or infinite times and files whose times were never filled in (all zero)."""
+def _check_times(gps_time: Array, path: Path, first: int = 0) -> None:
+    """Refuse NaN or infinite times and files whose times were never filled in (all zero);
+    ``first`` is the file's index of ``gps_time[0]``."""
     bad = ~np.isfinite(gps_time)
     if bad.any():
-        raise InputError(f"{path}: point {int(np.argmax(bad))} has a non-finite gps_time; the file "
-                         "is corrupt, export the run again")
+        raise InputError(f"{path}: point {first + int(np.argmax(bad))} has a non-finite "
+                         "gps_time; the file is corrupt, export the run again")
     if not gps_time.any():
         raise InputError(f"{path}: gps_time is 0 for every point, the export wrote no times; "
                          "export the run again with GPS time")
