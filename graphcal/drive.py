@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,7 +35,7 @@ from graphcal.io.las import (
     streamable,
 )
 from graphcal.io.sbet import read_smrmsg
-from graphcal.store import ShotStore
+from graphcal.store import ShotStore, StoreWriter, mapped_dict, restored_dict
 from graphcal.trajectory import LocalTrajectory, ShotNavigation, Trajectory, TrajectoryAccuracy
 
 if TYPE_CHECKING:  # the spinning path imports kiss-icp and open3d (0.55 s, 150 MB): only for it
@@ -43,6 +43,13 @@ if TYPE_CHECKING:  # the spinning path imports kiss-icp and open3d (0.55 s, 150 
 
 Array = NDArray[np.float64]
 Progress = Callable[[str, float], None]
+
+
+class Workers(Protocol):
+    """Where files can be read in parallel (graphcal.tiles.TileEngine): ``fn(item, *shared)``
+    of every item, in order."""
+
+    def map(self, fn: Callable[..., Any], items: list, *shared: Any) -> list: ...
 
 
 def no_progress(_: str, __: float) -> None:
@@ -65,6 +72,12 @@ class Run:
     # spinning lidars' chunks have none: graphcal.problem interpolates it for them).
     navigation: ShotNavigation | None = None
 
+    def __getstate__(self) -> dict:  # a store's memory maps as their files' names
+        return mapped_dict(self.__dict__)
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(restored_dict(state))
+
 
 @dataclass
 class Drive:
@@ -82,8 +95,11 @@ class Drive:
 
 
 def load_drive(project: Project, progress: Progress = no_progress,
-               only: set[Path] | None = None) -> Drive:
+               only: set[Path] | None = None, workers: Workers | None = None) -> Drive:
     """Read the trajectory, its accuracy and every run, and bring the runs into the scanner frame.
+
+    With ``workers`` (the Dask tiles' engine) and the shot store on disk, the files are read on
+    the workers, each straight into the store; the rest in this process.
 
     With ``only`` (resolved paths) just those run files are read (runs added to a stored
     adjustment, graphcal.incremental).
@@ -127,55 +143,65 @@ def load_drive(project: Project, progress: Progress = no_progress,
     counted = sum(count_points(p) for p in paths) if cfg.memory.shots == "auto" else 0
     store = ShotStore.for_drive(project, counted)
     drive_frame = _DriveFrame(frame, trajectory, local, project)
-    mountings, runs = [], []
+    mountings = [Mounting.from_degrees(sc.lever_arm_m, sc.rotation, sc.boresight_rpy_deg,
+                                       name=sc.name) for sc in cfg.scanner]
+    # Scanner-frame files carry their own (engineering) CRS record: [frame] crs is for
+    # georeferenced files only.
+    files = [(path, s, sc.points_frame, None if sc.points_frame == "scanner" else cfg.frame.crs)
+             for s, sc in enumerate(cfg.scanner) for path in map(project.resolve, sc.runs)
+             if only is None or path.resolve() in only]
+    streamed: dict[Path, tuple[Run, float, float]] = {}
+    if store.on_disk:
+        jobs = [(path, s, frame_, crs, mountings[s]) for path, s, frame_, crs in files
+                if not cfg.scanner[s].split_by_point_source_id
+                and streamable(path, cfg.trajectory.gps_week)]
+        if workers is not None and jobs:
+            progress(f"reading {len(jobs)} files on the workers", 0.0)
+            jobs = [job + (store.writer(f"r{k:04d}-"),) for k, job in enumerate(jobs)]
+            for job, (run, *seconds) in zip(jobs, workers.map(_read_job, jobs, drive_frame)):
+                streamed[job[0]] = (_adopted(run, store), *seconds)
+        else:
+            for k, job in enumerate(jobs):
+                progress(f"reading {job[0].name}", k / max(n_files, 1))
+                streamed[job[0]] = _read_job(job + (store,), drive_frame)
+    runs = []
     done = 0
     t_read = t_georef = 0.0
-    for s, sc in enumerate(cfg.scanner):
-        mounting = Mounting.from_degrees(sc.lever_arm_m, sc.rotation, sc.boresight_rpy_deg,
-                                         name=sc.name)
-        mountings.append(mounting)
-        for rel in sc.runs:
-            path = project.resolve(rel)
-            if only is not None and path.resolve() not in only:
-                continue
-            progress(f"reading {path.name}", done / max(n_files, 1))
-            ta = time.perf_counter()
-            # Scanner-frame files carry their own (engineering) CRS record: [frame] crs is for
-            # georeferenced files only.
-            crs = None if sc.points_frame == "scanner" else cfg.frame.crs
-            if store.on_disk and not sc.split_by_point_source_id \
-                    and streamable(path, cfg.trajectory.gps_week):
-                run, seconds = _streamed_run(path, s, sc.points_frame, crs, drive_frame, store,
-                                             mounting)
-                runs.append(run)
-                t_read, t_georef = t_read + seconds, t_georef + time.perf_counter() - ta - seconds
-                done += 1
-                continue
-            cloud = read_points(path, crs=crs, gps_week=cfg.trajectory.gps_week)
-            _check_week(cloud.time_encoding, cloud.gps_week, trajectory, path)
-            t_read += time.perf_counter() - ta
-            parts = (split_by_point_source_id(cloud) if sc.split_by_point_source_id
-                     else [(None, cloud)])
-            for source_id, part in parts:
-                tb = time.perf_counter()
-                name = path.stem if source_id is None else f"{path.stem}_{source_id}"
-                navigation = None
-                if sc.points_frame == "scanner":
-                    x_scanner = part.xyz
-                else:
-                    p_local = frame.ecef_to_local(part.crs.to_ecef(*part.xyz.T, source=str(path)))
-                    x_scanner, navigation = ungeoreference_keeping_navigation(
-                        p_local, part.gps_time, local, mounting, source=str(path))
-                    del p_local
-                    navigation = navigation.kept(store.keep)
-                x_scanner, gps_time = store.keep(x_scanner), store.keep(part.gps_time)
-                index = (store.keep(np.flatnonzero(cloud.point_source_id == source_id))
-                         if source_id is not None else None)
-                # Only the CRS of the file is kept: its coordinates are not needed again.
-                runs.append(Run(name, s, path, x_scanner, gps_time, part.crs, index,
-                                navigation))
-                t_georef += time.perf_counter() - tb
+    for path, s, points_frame, crs in files:
+        sc, mounting = cfg.scanner[s], mountings[s]
+        if path in streamed:
+            run, reading, seconds = streamed[path]
+            runs.append(run)
+            t_read, t_georef = t_read + reading, t_georef + seconds - reading
             done += 1
+            continue
+        progress(f"reading {path.name}", done / max(n_files, 1))
+        ta = time.perf_counter()
+        cloud = read_points(path, crs=crs, gps_week=cfg.trajectory.gps_week)
+        _check_week(cloud.time_encoding, cloud.gps_week, trajectory, path)
+        t_read += time.perf_counter() - ta
+        parts = (split_by_point_source_id(cloud) if sc.split_by_point_source_id
+                 else [(None, cloud)])
+        for source_id, part in parts:
+            tb = time.perf_counter()
+            name = path.stem if source_id is None else f"{path.stem}_{source_id}"
+            navigation = None
+            if sc.points_frame == "scanner":
+                x_scanner = part.xyz
+            else:
+                p_local = frame.ecef_to_local(part.crs.to_ecef(*part.xyz.T, source=str(path)))
+                x_scanner, navigation = ungeoreference_keeping_navigation(
+                    p_local, part.gps_time, local, mounting, source=str(path))
+                del p_local
+                navigation = navigation.kept(store.keep)
+            x_scanner, gps_time = store.keep(x_scanner), store.keep(part.gps_time)
+            index = (store.keep(np.flatnonzero(cloud.point_source_id == source_id))
+                     if source_id is not None else None)
+            # Only the CRS of the file is kept: its coordinates are not needed again.
+            runs.append(Run(name, s, path, x_scanner, gps_time, part.crs, index,
+                            navigation))
+            t_georef += time.perf_counter() - tb
+        done += 1
     if len({r.name for r in runs}) != len(runs):  # e.g. run_1.las of two scanners
         for r in runs:
             r.name = f"{cfg.scanner[r.scanner].name}_{r.name}"
@@ -224,8 +250,24 @@ class _DriveFrame:
     project: Project
 
 
+def _read_job(job: tuple, drive: _DriveFrame) -> tuple[Run, float, float]:
+    """One file read into the store (on a worker, or here): the run, the seconds spent reading
+    the file and in all. ``job``: path, scanner, points frame, CRS, mounting, store (writer)."""
+    path, scanner, points_frame, crs, mounting, store = job
+    start = time.perf_counter()
+    run, reading = _streamed_run(path, scanner, points_frame, crs, drive, store, mounting)
+    return run, reading, time.perf_counter() - start
+
+
+def _adopted(run: Run, store: ShotStore) -> Run:
+    """A run a worker read into ``store``, its arrays the store's own (kept while in use)."""
+    nav = run.navigation
+    return replace(run, x_scanner=store.adopt(run.x_scanner), t=store.adopt(run.t),
+                   navigation=None if nav is None else nav.kept(store.adopt))
+
+
 def _streamed_run(path: Path, scanner: int, points_frame: str, crs: str | None,
-                  drive: _DriveFrame, store: ShotStore, mounting: Mounting
+                  drive: _DriveFrame, store: StoreWriter, mounting: Mounting
                   ) -> tuple[Run, float]:
     """A run read chunk by chunk straight into the shot store, and the seconds spent reading.
 

@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graphcal.rotations import rotate_by, rpy_to_matrix
-from graphcal.store import is_mapped, mapped_state, restored
+from graphcal.store import is_mapped, mapped_dict, restored_dict
 from graphcal.trajectory import ShotNavigation
 
 Array = NDArray[np.float64]
@@ -77,9 +77,6 @@ def node_times_for(t_min: float, t_max: float, interval: float) -> Array:
 
 def _itself(array: NDArray) -> NDArray:
     return array
-
-
-_SHOT_ARRAYS = ("t", "x", "p_offset", "R_nav", "seg", "alpha", "v_nav", "w_nav")
 
 
 class RunGeometry:
@@ -156,15 +153,10 @@ class RunGeometry:
     # A run whose shots are memory-mapped (graphcal.store) pickles as its files' names: a tile
     # sent to a Dask worker on this machine maps the same files instead of copying its shots.
     def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        for name in _SHOT_ARRAYS:
-            state[name] = mapped_state(state[name])
-        return state
+        return mapped_dict(self.__dict__)
 
     def __setstate__(self, state: dict) -> None:
-        for name in _SHOT_ARRAYS:
-            state[name] = restored(state[name])
-        self.__dict__.update(state)
+        self.__dict__.update(restored_dict(state))
 
     @property
     def mapped(self) -> bool:

@@ -70,26 +70,33 @@ def calibrate(project: Project, mode: str | None = None, *, recorder: Recorder |
         calib = _solve(project, drive, problem, "strip", recorder, progress, start)
         calib.result.warnings.insert(0, added.note())
         return _untiled(calib, "runs added to a stored adjustment")
-    drive = load_drive(project, progress)
-    if drive.spinning is not None:  # a spinning lidar: chunks of scans on one trajectory
-        from graphcal.spinning.calibrate import calibrate_spinning
+    cfg = project.config
+    reference = [sc.reference for sc in cfg.scanner]
+    two_stages = any(reference) and not all(reference) and mode != "strip"
+    if any(sc.scans is not None for sc in cfg.scanner) or two_stages:
+        drive = load_drive(project, progress)
+        if drive.spinning is not None:  # a spinning lidar: chunks of scans on one trajectory
+            from graphcal.spinning.calibrate import calibrate_spinning
 
-        return _untiled(calibrate_spinning(project, drive, mode, recorder, progress, start),
-                        "a spinning lidar's chunks")
-    reference = [sc.reference for sc in project.config.scanner]
-    if any(reference) and not all(reference) and mode != "strip":
+            return _untiled(calibrate_spinning(project, drive, mode, recorder, progress, start),
+                            "a spinning lidar's chunks")
         return _untiled(_calibrate_against_reference(project, drive, mode, recorder, progress,
                                                      boresight_deg, lever_arm, start),
                         "the two stages against a reference scanner")
-    problem = build_problem(drive, mode, boresight_deg, lever_arm)
-    return _solve(project, drive, problem, mode, recorder, progress, start,
-                  rebuild=lambda finer: build_problem(finer, mode, boresight_deg, lever_arm))
+    with _tile_engine(project) as tiles:  # the files are read on its workers too
+        drive = load_drive(project, progress, workers=tiles)
+        problem = build_problem(drive, mode, boresight_deg, lever_arm)
+        return _solve(project, drive, problem, mode, recorder, progress, start,
+                      rebuild=lambda finer: build_problem(finer, mode, boresight_deg, lever_arm),
+                      tiles=tiles)
 
 
 def _solve(project: Project, drive: Drive, problem: Problem, mode: str, recorder: Recorder,
            progress: Progress, start: float,
-           rebuild: Callable[[Drive], Problem] | None = None) -> Calibration:
-    """Adjust a problem, with the recording before and after and the leave-one-run-out sigmas.
+           rebuild: Callable[[Drive], Problem] | None = None,
+           tiles: TileEngine | None = None) -> Calibration:
+    """Adjust a problem, with the recording before and after and the leave-one-run-out sigmas;
+    the association on ``tiles`` when given.
 
     With ``rebuild`` (the problem of a drive whose project has other node spacing) a solve
     whose residual is far above the patch noise's prediction is made again with finer nodes
@@ -107,10 +114,10 @@ def _solve(project: Project, drive: Drive, problem: Problem, mode: str, recorder
                            rec.n_correspondences, rec.sigma0)
 
     def adjust(problem: Problem) -> tuple[Adjustment, Solution, str | None]:
-        with _tile_engine(project, problem) as tiles:
-            adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration,
-                                    tiles=tiles)
-            return adjustment, adjustment.solve(), tiles.summary() if tiles is not None else None
+        engine = tiles if problem.frozen is None else None
+        adjustment = Adjustment(problem, progress=progress, on_iteration=on_iteration,
+                                tiles=engine)
+        return adjustment, adjustment.solve(), engine.summary() if engine is not None else None
 
     adjustment, solution, tiling = adjust(problem)
     finer = _finer_nodes(drive, problem, solution) if rebuild is not None else None
@@ -180,9 +187,10 @@ def _untiled(calib: Calibration, what: str) -> Calibration:
 
 
 @contextmanager
-def _tile_engine(project: Project, problem: Problem) -> Iterator[TileEngine | None]:
-    """The Dask engine of the association ([tiles] enabled), closed afterwards; else None."""
-    if not project.config.tiles.enabled or problem.frozen is not None:
+def _tile_engine(project: Project) -> Iterator[TileEngine | None]:
+    """The Dask engine of the reading and the association ([tiles] enabled), closed
+    afterwards; else None."""
+    if not project.config.tiles.enabled:
         yield None
         return
     engine = TileEngine.start(project.config.tiles)

@@ -30,41 +30,20 @@ from graphcal.config import Project
 from graphcal.errors import ConfigError
 
 
-class ShotStore:
-    """Keeps per-shot arrays in memory (``directory`` None) or as memory-mapped ``.npy`` files
-    in a temporary folder under ``directory`` ("" for the system's temporary folder)."""
+class StoreWriter:
+    """Writes a store's files into ``folder``, their names starting with ``tag``. Picklable: a
+    Dask worker that reads a run writes into the store of the process that asked for it."""
 
-    def __init__(self, directory: str | None = None) -> None:
-        self._tmp: tempfile.TemporaryDirectory | None = None
-        self.parent = directory
+    on_disk = True
+
+    def __init__(self, folder: str | None, tag: str, parent: str | None) -> None:
+        self.folder, self.tag, self.parent = folder, tag, parent
         self.files = 0  # arrays kept, and their bytes
         self.bytes = 0
         self._made = 0
 
-    @classmethod
-    def for_drive(cls, project: Project, n_points: int) -> ShotStore:
-        """The store the project's ``[memory]`` section asks for, for a drive of ``n_points``."""
-        cfg = project.config.memory
-        disk = cfg.shots == "disk" or (cfg.shots == "auto" and n_points > cfg.auto_disk_points)
-        return cls(cfg.scratch_dir or "") if disk else cls()
-
-    @property
-    def on_disk(self) -> bool:
-        return self.parent is not None
-
-    @property
-    def where(self) -> str:
-        """For the protocol: where the shots are, and how much of them."""
-        if not self.on_disk:
-            return "in memory"
-        folder = self.parent or tempfile.gettempdir()
-        return (f"memory-mapped scratch files in {folder} ({self.bytes / 1e9:.2f} GB, removed at "
-                "the end)")
-
     def empty(self, shape: tuple[int, ...], dtype: Any) -> NDArray[Any]:
-        """A new array to fill (in memory, or a writable map of a new file); :meth:`seal` it."""
-        if not self.on_disk:
-            return np.empty(shape, dtype)
+        """A new array to fill (a writable map of a new file); :meth:`seal` it."""
         path = self._new_file()
         try:
             return np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
@@ -86,9 +65,7 @@ class ShotStore:
             Path(array.filename).unlink(missing_ok=True)
 
     def keep(self, array: NDArray[Any]) -> NDArray[Any]:
-        """``array`` itself in memory; on disk a read-only memory map of a copy of it."""
-        if not self.on_disk:
-            return array
+        """A read-only memory map of a copy of ``array``."""
         path = self._new_file()
         try:
             np.save(path, np.ascontiguousarray(array))
@@ -99,6 +76,74 @@ class ShotStore:
         return self._mapped(str(path))
 
     def _new_file(self) -> Path:
+        self._made += 1
+        return Path(self.folder) / f"{self.tag}{self._made:05d}.npy"
+
+    def _full(self, exc: OSError) -> ConfigError:
+        free = shutil.disk_usage(self.folder).free if self.folder else 0
+        return ConfigError(f"[memory] scratch_dir {self.parent or tempfile.gettempdir()}: cannot "
+                           f"write the shot store ({exc.strerror}; {free / 1e9:.1f} GB free, a "
+                           "drive needs about 92 B a point); give a folder with room, or "
+                           "shots = \"ram\"")
+
+    def _mapped(self, path: str) -> np.memmap:
+        return _map(path)
+
+
+class ShotStore(StoreWriter):
+    """Keeps per-shot arrays in memory (``directory`` None) or as memory-mapped ``.npy`` files
+    in a temporary folder under ``directory`` ("" for the system's temporary folder)."""
+
+    def __init__(self, directory: str | None = None) -> None:
+        super().__init__(None, "", directory)
+        self._tmp: tempfile.TemporaryDirectory | None = None
+
+    @classmethod
+    def for_drive(cls, project: Project, n_points: int) -> ShotStore:
+        """The store the project's ``[memory]`` section asks for, for a drive of ``n_points``."""
+        cfg = project.config.memory
+        disk = cfg.shots == "disk" or (cfg.shots == "auto" and n_points > cfg.auto_disk_points)
+        return cls(cfg.scratch_dir or "") if disk else cls()
+
+    @property
+    def on_disk(self) -> bool:  # type: ignore[override]
+        return self.parent is not None
+
+    @property
+    def where(self) -> str:
+        """For the protocol: where the shots are, and how much of them."""
+        if not self.on_disk:
+            return "in memory"
+        folder = self.parent or tempfile.gettempdir()
+        return (f"memory-mapped scratch files in {folder} ({self.bytes / 1e9:.2f} GB, removed at "
+                "the end)")
+
+    def empty(self, shape: tuple[int, ...], dtype: Any) -> NDArray[Any]:
+        return super().empty(shape, dtype) if self.on_disk else np.empty(shape, dtype)
+
+    def keep(self, array: NDArray[Any]) -> NDArray[Any]:
+        """``array`` itself in memory; on disk a read-only memory map of a copy of it."""
+        return super().keep(array) if self.on_disk else array
+
+    def writer(self, tag: str) -> StoreWriter:
+        """A writer of files into this store (its names start with ``tag``, unique per writer),
+        for another process; :meth:`adopt` what it sends back."""
+        self._folder()
+        return StoreWriter(self.folder, tag, self.parent)
+
+    def adopt(self, array: Any) -> Any:
+        """A memory map another process wrote with :meth:`writer`, as one of this store's."""
+        if not is_mapped(array):
+            return array
+        self.files += 1
+        self.bytes += array.nbytes
+        return self._mapped(getattr(array, _WHOLE))
+
+    def _new_file(self) -> Path:
+        self._folder()
+        return super()._new_file()
+
+    def _folder(self) -> None:
         if self._tmp is None:
             parent = self.parent or None
             try:
@@ -107,15 +152,7 @@ class ShotStore:
                 raise ConfigError(f"[memory] scratch_dir {parent or tempfile.gettempdir()}: "
                                   f"cannot make the shot store there ({exc.strerror}); give a "
                                   "writable folder, or shots = \"ram\"") from None
-        self._made += 1
-        return Path(self._tmp.name) / f"{self._made:05d}.npy"
-
-    def _full(self, exc: OSError) -> ConfigError:
-        free = shutil.disk_usage(self._tmp.name).free if self._tmp is not None else 0
-        return ConfigError(f"[memory] scratch_dir {self.parent or tempfile.gettempdir()}: cannot "
-                           f"write the shot store ({exc.strerror}; {free / 1e9:.1f} GB free, a "
-                           "drive needs about 92 B a point); give a folder with room, or "
-                           "shots = \"ram\"")
+            self.folder = self._tmp.name
 
     def _mapped(self, path: str) -> np.memmap:
         mapped = _map(path)
@@ -134,6 +171,16 @@ def mapped_state(array: NDArray[Any] | None) -> Any:
     receiver maps the same file), anything else as itself."""
     path = getattr(array, _WHOLE, None)  # views of the map do not carry it
     return _Mapped(path) if path is not None else array
+
+
+def mapped_dict(state: dict[str, Any]) -> dict[str, Any]:
+    """An object's ``__dict__`` to pickle, each memory map of a store as its file name."""
+    return {k: mapped_state(v) for k, v in state.items()}
+
+
+def restored_dict(state: dict[str, Any]) -> dict[str, Any]:
+    """The ``__dict__`` of :func:`mapped_dict`'s result."""
+    return {k: restored(v) for k, v in state.items()}
 
 
 def is_mapped(array: Any) -> bool:

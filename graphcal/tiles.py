@@ -275,8 +275,10 @@ class TileEngine:
                                   "cluster") from None
             return cls(client, cfg)
         workers = cfg.workers or os.cpu_count() or 1
+        # A task's error (a truncated file read on a worker) comes back here and is named in
+        # one line; the workers' own log of it would print its traceback beside that line.
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=logging.ERROR)
+                               dashboard_address=None, silence_logs=logging.CRITICAL)
         return cls(Client(cluster), cfg, cluster)
 
     @property
@@ -305,6 +307,15 @@ class TileEngine:
             self._futures.append(self.client.scatter(tile, workers=[worker]))
             load[worker] += tile.n_points
             self.sizes.append(tile.n_points)
+
+    def map(self, fn, items: list, *shared) -> list:
+        """``fn(item, *shared)`` of every item on the workers (here without a cluster), in
+        order; ``shared`` goes to each worker once."""
+        if self.client is None:
+            return [fn(item, *shared) for item in items]
+        sent = [self.client.scatter(x, broadcast=True) for x in shared]
+        return self.client.gather([self.client.submit(fn, item, *sent, pure=False)
+                                   for item in items])
 
     def ensure(self, runs: list[RunGeometry], est: Estimate, cell_m: float) -> None:
         """Load ``runs`` unless they are the ones on the workers already."""

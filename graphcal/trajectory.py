@@ -24,6 +24,7 @@ from graphcal.rotations import (
     rpy_to_matrix,
     so3_log,
 )
+from graphcal.store import mapped_dict, restored_dict
 
 Array = NDArray[np.float64]
 
@@ -260,6 +261,12 @@ class ShotNavigation:
 
     def __len__(self) -> int:
         return len(self.offset)
+
+    def __getstate__(self) -> dict:  # a store's memory maps as their files' names
+        return mapped_dict(self.__dict__)
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(restored_dict(state))
 
     def kept(self, keep) -> ShotNavigation:
         """The same with its per-shot arrays passed through ``keep`` (a ShotStore's)."""

@@ -49,6 +49,8 @@ def _rss_kb(pid: int) -> tuple[int, int]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", type=Path, help="also write the figures to this file")
+    parser.add_argument("--timeline", type=Path,
+                        help="also write every sample (seconds, RSS kB, anonymous RSS kB) here")
     parser.add_argument("command", nargs=argparse.REMAINDER)
     args = parser.parse_args()
     command = args.command[1:] if args.command[:1] == ["--"] else args.command
@@ -57,11 +59,15 @@ def main() -> None:
     start = time.perf_counter()
     child = subprocess.Popen(command)
     peak_rss = peak_anon = 0
+    samples = []
     while child.poll() is None:
         sums = [_rss_kb(pid) for pid in _tree(child.pid)]
-        peak_rss = max(peak_rss, sum(s[0] for s in sums))
-        peak_anon = max(peak_anon, sum(s[1] for s in sums))
+        rss, anon = sum(s[0] for s in sums), sum(s[1] for s in sums)
+        peak_rss, peak_anon = max(peak_rss, rss), max(peak_anon, anon)
+        samples.append(f"{time.perf_counter() - start:.1f} {rss} {anon}")
         time.sleep(0.1)
+    if args.timeline:
+        args.timeline.write_text("\n".join(["seconds rss_kb anonymous_rss_kb", *samples]) + "\n")
     figures = {"command": command, "returncode": child.returncode,
                "wall_s": round(time.perf_counter() - start, 2),
                "peak_rss_kb": peak_rss, "peak_anonymous_rss_kb": peak_anon}

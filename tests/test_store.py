@@ -17,6 +17,7 @@ import graphcal
 from graphcal.adjustment import Adjustment
 from graphcal.config import TileConfig
 from graphcal.drive import load_drive
+from graphcal.io.las import read_points, write_points
 from graphcal.problem import build_problem
 from graphcal.store import ShotStore
 from graphcal.tiles import TileEngine, plan_tiles
@@ -141,3 +142,23 @@ def test_a_local_cluster_maps_the_store_and_calibrates_as_in_memory(sim, in_memo
                                rtol=0, atol=1e-9)
     assert "local dask cluster of 2 processes" in tiled.result.settings["tiles"]
     assert "memory-mapped" in tiled.result.settings["shots"]
+    for run in tiled.drive.runs:  # read on the workers, each file into the store by its writer
+        assert Path(run.x_scanner.filename).name.startswith("r")
+        assert run.x_scanner.graphcal_store is tiled.drive.store
+
+
+def test_a_truncated_file_read_on_a_worker_is_one_line_exit_1(sim, tmp_path):
+    # a LAZ cut short: its header cannot tell, the worker finds out while reading
+    cloud = read_points(Path(sim.project).with_name("run_1.las"))
+    cut = Path(sim.project).with_name("cut_run.laz")
+    write_points(cut, cloud.xyz, cloud.gps_time, cloud.crs.crs)
+    cut.write_bytes(cut.read_bytes()[:-4000])
+    bad = Path(sim.project).with_name("project_cut_on_workers.toml")
+    bad.write_text(Path(sim.project).read_text().replace('"run_1.las"', '"cut_run.laz"')
+                   + '\n[memory]\nshots = "disk"\n[tiles]\nenabled = true\nworkers = 2\n')
+    done = subprocess.run([sys.executable, "-m", "graphcal.cli", "calibrate", str(bad), "--out",
+                           str(tmp_path / "out"), "--no-rerun"], capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 1
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cut_run.laz" in lines[0] and "truncated" in lines[0], lines
