@@ -51,6 +51,8 @@ class Workers(Protocol):
 
     def map(self, fn: Callable[..., Any], items: list, *shared: Any) -> list: ...
 
+    def check_shared(self, folder: str) -> None: ...
+
 
 def no_progress(_: str, __: float) -> None:
     """A progress callback that reports nothing."""
@@ -158,6 +160,7 @@ def load_drive(project: Project, progress: Progress = no_progress,
         if workers is not None and jobs:
             progress(f"reading {len(jobs)} files on the workers", 0.0)
             jobs = [job + (store.writer(f"r{k:04d}-"),) for k, job in enumerate(jobs)]
+            workers.check_shared(jobs[0][-1].folder)
             for job, (run, *seconds) in zip(jobs, workers.map(_read_job, jobs, drive_frame)):
                 streamed[job[0]] = (_adopted(run, store), *seconds)
         else:

@@ -24,8 +24,10 @@ import ctypes
 import functools
 import logging
 import os
+import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
@@ -293,6 +295,9 @@ class TileEngine:
     def load(self, runs: list[RunGeometry], est: Estimate, cell_m: float) -> None:
         """Plan the tiles under ``est`` and put their shots on the workers."""
         self._runs, self._cell_m = runs, cell_m
+        mapped = [r for r in runs if r.mapped]
+        if mapped:  # the tiles carry file names: the workers must see the files
+            self.check_shared(str(Path(mapped[0].x.filename).parent))
         tiles = plan_tiles(runs, est, self.cfg, cell_m)
         if self.client is None:
             self.tiles = list(tiles)
@@ -307,6 +312,23 @@ class TileEngine:
             self._futures.append(self.client.scatter(tile, workers=[worker]))
             load[worker] += tile.n_points
             self.sizes.append(tile.n_points)
+
+    def check_shared(self, folder: str) -> None:
+        """Refuse a shot store on disk that the workers cannot see (a cluster on other
+        machines without a file system it shares with this one)."""
+        if self.client is None or self._cluster is not None:  # here, or on this machine
+            return
+        probe = Path(folder) / f"probe-{uuid.uuid4().hex}"
+        probe.touch()
+        try:
+            seen = self.client.run(os.path.exists, str(probe))
+        finally:
+            probe.unlink(missing_ok=True)
+        blind = sum(not ok for ok in seen.values())
+        if blind:
+            raise ConfigError(f"[memory] scratch_dir {folder}: {blind} of the {len(seen)} dask "
+                              f"workers at {self.cfg.scheduler} cannot see the shot store there; "
+                              "give a folder on a file system they share, or shots = \"ram\"")
 
     def map(self, fn, items: list, *shared) -> list:
         """``fn(item, *shared)`` of every item on the workers (here without a cluster), in

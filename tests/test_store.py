@@ -162,3 +162,20 @@ def test_a_truncated_file_read_on_a_worker_is_one_line_exit_1(sim, tmp_path):
     assert done.returncode == 1
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "cut_run.laz" in lines[0] and "truncated" in lines[0], lines
+
+
+class _BlindWorkers:
+    """A stand-in dask client of a cluster on other machines: no worker sees this one's files."""
+
+    def run(self, fn, *args):
+        return {"tcp://10.0.0.7:40001": False, "tcp://10.0.0.8:40001": False}
+
+
+def test_a_store_the_workers_cannot_see_is_named(tmp_path):
+    engine = TileEngine(_BlindWorkers(), TileConfig(enabled=True, scheduler="tcp://10.0.0.7:8786"))
+    with pytest.raises(graphcal.GraphcalError, match=r"\[memory\] scratch_dir .*: 2 of the 2 "
+                                                     r"dask workers at tcp://10.0.0.7:8786 cannot "
+                                                     r"see the shot store"):
+        engine.check_shared(str(tmp_path))
+    assert not list(tmp_path.iterdir())  # the probe is gone
+    TileEngine(None, TileConfig(enabled=True)).check_shared(str(tmp_path / "absent"))  # here
