@@ -138,23 +138,20 @@ def load_drive(project: Project, progress: Progress = no_progress,
         return _spinning_drive(project, spinning[0], frame, trajectory, local, accuracy,
                                timings, progress)
 
-    paths = [project.resolve(rel) for sc in cfg.scanner for rel in sc.runs]
-    if only is not None:
-        paths = [p for p in paths if p.resolve() in only]
-    n_files = len(paths)
-    counted = sum(count_points(p) for p in paths) if cfg.memory.shots == "auto" else 0
-    store = ShotStore.for_drive(project, counted)
-    drive_frame = _DriveFrame(frame, trajectory, local, project)
-    mountings = [Mounting.from_degrees(sc.lever_arm_m, sc.rotation, sc.boresight_rpy_deg,
-                                       name=sc.name) for sc in cfg.scanner]
     # Scanner-frame files carry their own (engineering) CRS record: [frame] crs is for
     # georeferenced files only.
     files = [(path, s, sc.points_frame, None if sc.points_frame == "scanner" else cfg.frame.crs)
              for s, sc in enumerate(cfg.scanner) for path in map(project.resolve, sc.runs)
              if only is None or path.resolve() in only]
-    streamed: dict[Path, tuple[Run, float, float]] = {}
+    n_files = len(files)
+    counted = sum(count_points(f[0]) for f in files) if cfg.memory.shots == "auto" else 0
+    store = ShotStore.for_drive(project, counted)
+    drive_frame = _DriveFrame(frame, trajectory, local, project)
+    mountings = [Mounting.from_degrees(sc.lever_arm_m, sc.rotation, sc.boresight_rpy_deg,
+                                       name=sc.name) for sc in cfg.scanner]
+    streamed: dict[tuple[Path, int], tuple[Run, float, float]] = {}  # by file and scanner
     if store.on_disk:
-        jobs = [(path, s, frame_, crs, mountings[s]) for path, s, frame_, crs in files
+        jobs = [(path, s, points_frame, crs, mountings[s]) for path, s, points_frame, crs in files
                 if not cfg.scanner[s].split_by_point_source_id
                 and streamable(path, cfg.trajectory.gps_week)]
         if workers is not None and jobs:
@@ -162,18 +159,18 @@ def load_drive(project: Project, progress: Progress = no_progress,
             jobs = [job + (store.writer(f"r{k:04d}-"),) for k, job in enumerate(jobs)]
             workers.check_shared(jobs[0][-1].folder)
             for job, (run, *seconds) in zip(jobs, workers.map(_read_job, jobs, drive_frame)):
-                streamed[job[0]] = (_adopted(run, store), *seconds)
+                streamed[job[0], job[1]] = (_adopted(run, store), *seconds)
         else:
             for k, job in enumerate(jobs):
                 progress(f"reading {job[0].name}", k / max(n_files, 1))
-                streamed[job[0]] = _read_job(job + (store,), drive_frame)
+                streamed[job[0], job[1]] = _read_job(job + (store,), drive_frame)
     runs = []
     done = 0
     t_read = t_georef = 0.0
     for path, s, points_frame, crs in files:
         sc, mounting = cfg.scanner[s], mountings[s]
-        if path in streamed:
-            run, reading, seconds = streamed[path]
+        if (path, s) in streamed:
+            run, reading, seconds = streamed[path, s]
             runs.append(run)
             t_read, t_georef = t_read + reading, t_georef + seconds - reading
             done += 1
@@ -189,7 +186,7 @@ def load_drive(project: Project, progress: Progress = no_progress,
             tb = time.perf_counter()
             name = path.stem if source_id is None else f"{path.stem}_{source_id}"
             navigation = None
-            if sc.points_frame == "scanner":
+            if points_frame == "scanner":
                 x_scanner = part.xyz
             else:
                 p_local = frame.ecef_to_local(part.crs.to_ecef(*part.xyz.T, source=str(path)))
