@@ -27,7 +27,7 @@ from graphcal.config import CsvTrajectoryConfig, load_project
 from graphcal.errors import GraphcalError
 from graphcal.geodesy import LocalFrame, PointCrs, parse_crs
 from graphcal.io.csv_trajectory import read_csv_trajectory
-from graphcal.io.las import read_points, write_points
+from graphcal.io.las import read_points, stream_points, streamable, write_points
 from graphcal.io.sbet import read_sbet, read_smrmsg, write_sbet, write_smrmsg
 from graphcal.trajectory import Trajectory, TrajectoryAccuracy
 
@@ -176,6 +176,34 @@ def test_damaged_las_and_laz_are_one_line_or_valid_points(tiny: Path, data, name
     if cloud is not None:
         assert len(cloud) > 0 and np.all(np.isfinite(cloud.xyz))
         assert np.all(np.isfinite(cloud.gps_time))
+
+
+def _streamed(path: Path, gps_week: int | None = None):
+    """The points of ``path`` as stream_points gives them in chunks of 37, joined."""
+    with stream_points(path, gps_week=gps_week, chunk_size=37) as stream:
+        chunks = list(stream.chunks)
+    return np.concatenate([c[0] for c in chunks]), np.concatenate([c[1] for c in chunks])
+
+
+@FUZZ
+@given(data=st.data(), name=st.sampled_from(["run_1.las", "run_2.laz"]))
+def test_damaged_las_and_laz_streamed_are_one_line_or_the_points_read_whole(
+        tiny: Path, data, name: str) -> None:
+    original = (tiny / name).read_bytes()
+    bad = data.draw(damaged(original, header_size(tiny / name)))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / name
+        path.write_bytes(bad)
+        try:
+            week = 2300 if not streamable(path, None) else None  # adjusted times need a week
+            xyz, t = _streamed(path, week)
+        except GraphcalError as exc:
+            assert_one_line_naming(exc, name)
+            return
+        finally:
+            assert path.read_bytes() == bad, "the reader modified its input"
+        whole = read_points(path, gps_week=week)  # what streams reads whole, the same
+        assert np.array_equal(xyz, whole.xyz) and np.array_equal(t, whole.gps_time)
 
 
 # ------------------------------------------------------------------------ the project file
