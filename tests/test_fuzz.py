@@ -178,32 +178,26 @@ def test_damaged_las_and_laz_are_one_line_or_valid_points(tiny: Path, data, name
         assert np.all(np.isfinite(cloud.gps_time))
 
 
-def _streamed(path: Path, gps_week: int | None = None):
-    """The points of ``path`` as stream_points gives them in chunks of 37, joined."""
-    with stream_points(path, gps_week=gps_week, chunk_size=37) as stream:
+def _streamed_as_read_whole(path: Path) -> np.ndarray:
+    """The points of ``path`` as stream_points gives them in chunks of 37, which must be those
+    read_points gives (a file that streams must read whole)."""
+    week = None if streamable(path, None) else 2300  # adjusted times need a week to stream
+    with stream_points(path, gps_week=week, chunk_size=37) as stream:
         chunks = list(stream.chunks)
-    return np.concatenate([c[0] for c in chunks]), np.concatenate([c[1] for c in chunks])
+    xyz, t = (np.concatenate([c[k] for c in chunks]) for k in (0, 1))
+    try:
+        whole = read_points(path, gps_week=week)
+    except GraphcalError as exc:
+        raise AssertionError(f"streamed, but not read whole: {exc}") from None
+    assert np.array_equal(xyz, whole.xyz) and np.array_equal(t, whole.gps_time)
+    return xyz
 
 
 @FUZZ
 @given(data=st.data(), name=st.sampled_from(["run_1.las", "run_2.laz"]))
 def test_damaged_las_and_laz_streamed_are_one_line_or_the_points_read_whole(
         tiny: Path, data, name: str) -> None:
-    original = (tiny / name).read_bytes()
-    bad = data.draw(damaged(original, header_size(tiny / name)))
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / name
-        path.write_bytes(bad)
-        try:
-            week = 2300 if not streamable(path, None) else None  # adjusted times need a week
-            xyz, t = _streamed(path, week)
-        except GraphcalError as exc:
-            assert_one_line_naming(exc, name)
-            return
-        finally:
-            assert path.read_bytes() == bad, "the reader modified its input"
-        whole = read_points(path, gps_week=week)  # what streams reads whole, the same
-        assert np.array_equal(xyz, whole.xyz) and np.array_equal(t, whole.gps_time)
+    check_reader(tiny, name, _streamed_as_read_whole, data)
 
 
 # ------------------------------------------------------------------------ the project file
