@@ -179,3 +179,23 @@ def test_a_store_the_workers_cannot_see_is_named(tmp_path):
         engine.check_shared(str(tmp_path))
     assert not list(tmp_path.iterdir())  # the probe is gone
     TileEngine(None, TileConfig(enabled=True)).check_shared(str(tmp_path / "absent"))  # here
+
+
+def test_runs_added_from_the_store_agree_with_runs_added_from_memory(sim, in_memory, tmp_path):
+    graphcal.write_outputs(in_memory, tmp_path / "all")
+    text = Path(sim.project).read_text()
+    listed = ", ".join(f'"run_{k}.las"' for k in range(1, 7))
+    four = Path(sim.project).with_name("project_store_four.toml")
+    four.write_text(text.replace(listed, ", ".join(f'"run_{k}.las"' for k in range(1, 5))))
+    graphcal.write_outputs(graphcal.adjust(four, tmp_path / "all" / "calibration.json"),
+                           tmp_path / "four")
+    runs = [Path(sim.project).with_name(f"run_{k}.las") for k in (5, 6)]
+    added = {}
+    for shots in ("ram", "disk"):
+        project = graphcal.load_project(sim.project, {"memory": {"shots": shots}})
+        added[shots] = graphcal.adjust(project, tmp_path / "four" / "calibration.json",
+                                       add=runs)
+    ram, disk = added["ram"], added["disk"]
+    assert disk.drive.store.on_disk and [r.name for r in disk.drive.runs] == ["run_5", "run_6"]
+    for a, b in zip(ram.solution.estimate.nodes, disk.solution.estimate.nodes):
+        assert np.array_equal(a, b)
