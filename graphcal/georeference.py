@@ -97,7 +97,7 @@ def ungeoreference_keeping_navigation(p_local: Array, t: Array, trajectory: Loca
     :class:`graphcal.trajectory.ShotNavigation`) for the adjustment's geometry."""
     n = len(t)
     p_nav, R_nav = np.empty((n, 3)), np.empty((n, 3, 3), np.float32)
-    x = _ungeoreference(p_local, t, trajectory, mounting, source, (p_nav, R_nav))
+    x = ungeoreference_into(p_local, t, trajectory, mounting, p_nav, R_nav, source=source)
     return x, ShotNavigation.of(p_nav, R_nav)
 
 
