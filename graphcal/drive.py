@@ -281,6 +281,8 @@ def _streamed_run(path: Path, scanner: int, points_frame: str, crs: str | None,
     with stream_points(path, crs=crs, gps_week=gps_week) as stream:
         _check_week(stream.time_encoding, stream.gps_week, drive.trajectory, path)
         n = stream.n
+        if store.on_disk:  # what the reading holds on disk at its most, 104 B a shot
+            store.check_room(104 * n, source, n)
         x, t = store.empty((n, 3), np.float64), store.empty((n,), np.float64)
         p, R = store.empty((n, 3), np.float64), store.empty((n, 3, 3), np.float32)
         done = 0

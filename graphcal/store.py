@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
+import weakref
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from graphcal.config import Project
-from graphcal.errors import ConfigError
+from graphcal.errors import ConfigError, InputError
 
 
 class StoreWriter:
@@ -41,6 +42,20 @@ class StoreWriter:
         self.files = 0  # arrays kept, and their bytes
         self.bytes = 0
         self._made = 0
+
+    def check_room(self, n_bytes: int, source: str, n_points: int) -> None:
+        """Refuse to store a file whose ``n_points`` (``n_bytes`` in the store) would not fit in
+        the folder: a corrupt count in a LAZ header, or a folder too small for the drive."""
+        free = shutil.disk_usage(self._ensure_folder()).free
+        if n_bytes > free:
+            raise InputError(f"{source}: its header counts {n_points:,} points, "
+                             f"{n_bytes / 1e9:,.1f} GB in the shot store, more than the "
+                             f"{free / 1e9:,.1f} GB free in {self.folder}; if the count is wrong "
+                             "the file is corrupt (export it again), else give [memory] "
+                             "scratch_dir a folder with room")
+
+    def _ensure_folder(self) -> str:
+        return str(self.folder)
 
     def empty(self, shape: tuple[int, ...], dtype: Any) -> NDArray[Any]:
         """A new array to fill (a writable map of a new file); :meth:`seal` it."""
@@ -96,7 +111,7 @@ class ShotStore(StoreWriter):
 
     def __init__(self, directory: str | None = None) -> None:
         super().__init__(None, "", directory)
-        self._tmp: tempfile.TemporaryDirectory | None = None
+        self._removal: weakref.finalize | None = None  # of the folder, once it is made
 
     @classmethod
     def for_drive(cls, project: Project, n_points: int) -> ShotStore:
@@ -143,16 +158,22 @@ class ShotStore(StoreWriter):
         self._folder()
         return super()._new_file()
 
+    def _ensure_folder(self) -> str:
+        self._folder()
+        return str(self.folder)
+
     def _folder(self) -> None:
-        if self._tmp is None:
+        if self._removal is None:
             parent = self.parent or None
             try:
-                self._tmp = tempfile.TemporaryDirectory(prefix="graphcal-shots-", dir=parent)
+                self.folder = tempfile.mkdtemp(prefix="graphcal-shots-", dir=parent)
             except OSError as exc:
                 raise ConfigError(f"[memory] scratch_dir {parent or tempfile.gettempdir()}: "
                                   f"cannot make the shot store there ({exc.strerror}); give a "
                                   "writable folder, or shots = \"ram\"") from None
-            self.folder = self._tmp.name
+            # Removed when the store is collected (a drive whose reading failed half-way) or at
+            # exit, without TemporaryDirectory's warning about an implicit clean-up.
+            self._removal = weakref.finalize(self, shutil.rmtree, self.folder, True)
 
     def _mapped(self, path: str) -> np.memmap:
         mapped = _map(path)
@@ -161,9 +182,8 @@ class ShotStore(StoreWriter):
 
     def close(self) -> None:
         """Remove the folder (memory maps still open keep their data until they are dropped)."""
-        if self._tmp is not None:
-            self._tmp.cleanup()
-            self._tmp = None
+        if self._removal is not None:
+            self._removal()
 
 
 def mapped_state(array: NDArray[Any] | None) -> Any:

@@ -199,3 +199,19 @@ def test_runs_added_from_the_store_agree_with_runs_added_from_memory(sim, in_mem
     assert disk.drive.store.on_disk and [r.name for r in disk.drive.runs] == ["run_5", "run_6"]
     for a, b in zip(ram.solution.estimate.nodes, disk.solution.estimate.nodes):
         assert np.array_equal(a, b)
+
+
+def test_a_laz_header_counting_a_trillion_points_is_named_not_stored(sim):
+    """The count makes `auto` choose the disk; the store refuses it before it writes a byte."""
+    cloud = read_points(Path(sim.project).with_name("run_1.las"))
+    big = Path(sim.project).with_name("trillion.laz")
+    write_points(big, cloud.xyz, cloud.gps_time, cloud.crs.crs)
+    data = bytearray(big.read_bytes())
+    data[247:255] = (2**40).to_bytes(8, "little")  # LAS 1.4's 64-bit point count
+    big.write_bytes(bytes(data))
+    bad = Path(sim.project).with_name("project_trillion.toml")
+    bad.write_text(Path(sim.project).read_text().replace('"run_1.las"', '"trillion.laz"'))
+    with pytest.raises(graphcal.GraphcalError, match=r"trillion\.laz: its header counts "
+                                                     r"1,099,511,627,776 points") as info:
+        load_drive(graphcal.load_project(bad))
+    assert "\n" not in str(info.value) and "corrupt" in str(info.value)
