@@ -55,6 +55,7 @@ class StoreWriter:
                              "scratch_dir a folder with room")
 
     def _ensure_folder(self) -> str:
+        """The folder the files go to (made when needed, by a store)."""
         return str(self.folder)
 
     def empty(self, shape: tuple[int, ...], dtype: Any) -> NDArray[Any]:
@@ -92,7 +93,7 @@ class StoreWriter:
 
     def _new_file(self) -> Path:
         self._made += 1
-        return Path(self.folder) / f"{self.tag}{self._made:05d}.npy"
+        return Path(self._ensure_folder()) / f"{self.tag}{self._made:05d}.npy"
 
     def _full(self, exc: OSError) -> ConfigError:
         free = shutil.disk_usage(self.folder).free if self.folder else 0
@@ -143,8 +144,7 @@ class ShotStore(StoreWriter):
     def writer(self, tag: str) -> StoreWriter:
         """A writer of files into this store (its names start with ``tag``, unique per writer),
         for another process; :meth:`adopt` what it sends back."""
-        self._folder()
-        return StoreWriter(self.folder, tag, self.parent)
+        return StoreWriter(self._ensure_folder(), tag, self.parent)
 
     def adopt(self, array: Any) -> Any:
         """A memory map another process wrote with :meth:`writer`, as one of this store's."""
@@ -154,15 +154,7 @@ class ShotStore(StoreWriter):
         self.bytes += array.nbytes
         return self._mapped(getattr(array, _WHOLE))
 
-    def _new_file(self) -> Path:
-        self._folder()
-        return super()._new_file()
-
     def _ensure_folder(self) -> str:
-        self._folder()
-        return str(self.folder)
-
-    def _folder(self) -> None:
         if self._removal is None:
             parent = self.parent or None
             try:
@@ -174,6 +166,7 @@ class ShotStore(StoreWriter):
             # Removed when the store is collected (a drive whose reading failed half-way) or at
             # exit, without TemporaryDirectory's warning about an implicit clean-up.
             self._removal = weakref.finalize(self, shutil.rmtree, self.folder, True)
+        return str(self.folder)
 
     def _mapped(self, path: str) -> np.memmap:
         mapped = _map(path)
