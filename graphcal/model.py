@@ -17,17 +17,18 @@ decoupled.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from graphcal.rotations import rotate_by, rpy_to_matrix
+from graphcal.rotations import rpy_to_matrix
 from graphcal.store import is_mapped, mapped_dict, restored_dict
 from graphcal.trajectory import ShotNavigation
 
 Array = NDArray[np.float64]
+Columns = Sequence[Array]  # the coordinates of N vectors, three (N,) arrays
 
 
 # Below this squared angle (0.01 rad) the series of sin(x)/x and (1 - cos x)/x^2 to x^4 is exact
@@ -36,13 +37,22 @@ _SERIES_ANGLE2 = 1e-4
 
 
 def rotate_vectors(theta: Array, v: Array) -> Array:
-    """Exp(theta) v for rotation vectors theta (N, 3) and vectors v (N, 3), without matrices.
+    """Exp(theta) v for rotation vectors theta (N, 3) and vectors v (N, 3), without matrices
+    (Rodrigues, :func:`rotate_columns`)."""
+    return np.stack(rotate_columns(theta.T, v.T), axis=1)
+
+
+def rotate_columns(theta: Columns, v: Columns) -> list[Array]:
+    """Exp(theta) v given as their three coordinates, each an (N,) array.
 
     Rodrigues: v + a theta x v + b theta x (theta x v). Trajectory corrections are far below
     0.01 rad, where a and b come from their series (no square root, sine or cosine: 5x faster
-    on 2.4 M points); larger angles take the closed form.
+    on 2.4 M points); larger angles take the closed form. Coordinate arrays rather than (N, 3)
+    rows: every product is of contiguous arrays (the row form's columns are strided), 2.7x
+    faster at the georeferencing's chunk size.
     """
-    angle2 = np.einsum("ni,ni->n", theta, theta)
+    t0, t1, t2 = theta
+    angle2 = t0 * t0 + t1 * t1 + t2 * t2
     a = 1.0 - angle2 / 6.0 + angle2**2 / 120.0
     b = 0.5 - angle2 / 24.0 + angle2**2 / 720.0
     large = np.flatnonzero(angle2 >= _SERIES_ANGLE2)
@@ -50,22 +60,19 @@ def rotate_vectors(theta: Array, v: Array) -> Array:
         angle = np.sqrt(angle2[large])
         a[large] = np.sin(angle) / angle
         b[large] = (1.0 - np.cos(angle)) / angle2[large]
-    c = _cross(theta, v)
-    out = _cross(theta, c)
-    out *= b[:, None]
-    c *= a[:, None]
-    out += c
-    out += v
+    c = _cross_columns(theta, v)
+    out = _cross_columns(theta, c)
+    for i in range(3):
+        out[i] *= b
+        c[i] *= a
+        out[i] += c[i]
+        out[i] += v[i]
     return out
 
 
-def _cross(a: Array, b: Array) -> Array:
-    """Row-wise a x b of (N, 3) arrays (np.cross costs more at this size)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape), np.result_type(a, b))
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
+def _cross_columns(a: Columns, b: Columns) -> list[Array]:
+    """a x b of vectors given as their three coordinates."""
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 
 
 def node_times_for(t_min: float, t_max: float, interval: float) -> Array:
@@ -240,31 +247,47 @@ def interpolate_nodes(nodes: Array, seg: NDArray[np.int64], alpha: Array) -> tup
     return v[:, :3], v[:, 3:]
 
 
-# Shots georeferenced at a time: the temporaries of one chunk (about 250 B a shot) stay near
-# 50 MB however long the run, instead of being the largest transient of an association.
-GEOREFERENCE_CHUNK = 1 << 18
+# Shots georeferenced at a time: each coordinate of a chunk's temporaries (256 kB) stays in the
+# processor's cache. Measured on the demo's runs: 26 ms a run of 360 k shots at 16-64 k, 56 ms at
+# 256 k; a long run's temporaries stay a few MB.
+GEOREFERENCE_CHUNK = 1 << 15
 
 
 def georeference_run(geom: RunGeometry, est: Estimate, index: NDArray[np.int64] | None = None
                      ) -> Array:
     """Local ENU points (N, 3) of a run (or of the shots ``index``) under an estimate."""
     n = len(geom) if index is None else len(index)
-    if n <= GEOREFERENCE_CHUNK:
-        return _georeference(geom, est, slice(None) if index is None else index)
     out = np.empty((n, 3))
     for start in range(0, n, GEOREFERENCE_CHUNK):
         part = slice(start, min(start + GEOREFERENCE_CHUNK, n))
-        out[part] = _georeference(geom, est, part if index is None else index[part])
+        _georeference(geom, est, part if index is None else index[part], out[part])
     return out
 
 
-def _georeference(geom: RunGeometry, est: Estimate, sl: slice | NDArray[np.int64]) -> Array:
+def _georeference(geom: RunGeometry, est: Estimate, sl: slice | NDArray[np.int64],
+                  out: Array) -> None:
+    """The shots ``sl`` into ``out`` (n, 3), coordinate by coordinate (:func:`rotate_columns`)."""
     R_bore = rpy_to_matrix(*est.boresight_rpy[geom.scanner])
-    x_body = geom.body_points(R_bore, sl) + est.lever_arm[geom.scanner]
-    y = rotate_by(geom.R_nav[sl], x_body)
-    theta, d = interpolate_nodes(est.nodes[geom.group], geom.seg[sl], geom.alpha[sl])
-    out = geom.p_nav_at(sl) + d + rotate_vectors(theta, y)
+    M = R_bore if geom.C is None else R_bore @ geom.C
+    x = M @ geom.x[sl].T  # (3, n): the body points but the lever arm
+    x += est.lever_arm[geom.scanner][:, None]
+    R = geom.R_nav[sl]
+    y = [R[:, i, 0] * x[0] for i in range(3)]  # R_nav x_body
+    for i in range(3):
+        y[i] += R[:, i, 1] * x[1]
+        y[i] += R[:, i, 2] * x[2]
+    nodes = est.nodes[geom.group]
+    k, alpha = np.asarray(geom.seg[sl], np.intp), geom.alpha[sl]
+    start, slope = nodes[:-1].T.copy(), np.diff(nodes, axis=0).T.copy()  # (6, K - 1)
+    node = [np.take(start[q], k) + np.take(slope[q], k) * alpha for q in range(6)]  # theta, d
+    turned = rotate_columns(node[:3], y)
+    offset = geom.p_offset[sl]
+    for i in range(3):
+        column = geom.p_origin[i] + offset[:, i]
+        column += node[3 + i]
+        column += turned[i]
+        out[:, i] = column
     dt = float(est.time_offset[geom.scanner])
     if dt != 0.0 and geom.v_nav is not None:  # the navigation dt earlier (first order)
-        out -= dt * (geom.v_nav[sl] + _cross(geom.w_nav[sl].astype(np.float64), y))
-    return out
+        w = geom.w_nav[sl]
+        out -= dt * (geom.v_nav[sl] + np.stack(_cross_columns(w.T.astype(np.float64), y), 1))

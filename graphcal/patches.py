@@ -142,7 +142,7 @@ def _cell_patches(p_local: Array, t: Array, cfg: PatchConfig, run: int, shift_up
     it, sparse ones included (a shifted cell missing the tail beyond the face would be biased
     by the very truncation it is there to avoid)."""
     shift = np.array([0.0, 0.0, 0.5 * cfg.cell_size_m if shift_up else 0.0])
-    keys = cell_keys(p_local - shift, cfg.cell_size_m)
+    keys = cell_keys(p_local - shift if shift_up else p_local, cfg.cell_size_m)
     order = np.argsort(keys, kind="stable")
     keys_sorted = keys[order]
     starts = np.flatnonzero(np.r_[True, keys_sorted[1:] != keys_sorted[:-1]])

@@ -164,3 +164,37 @@ def test_rotate_vectors_is_the_exponential_map_at_every_angle():
     v = rng.normal(0, 30, (400, 3))
     expected = np.einsum("nij,nj->ni", so3_exp(theta), v)
     np.testing.assert_allclose(rotate_vectors(theta, v), expected, rtol=0, atol=1e-12 * 30 * 3)
+
+
+@pytest.mark.parametrize("by_index", [False, True])
+def test_georeference_run_is_the_model_equation_shot_by_shot(scene, monkeypatch, by_index):
+    """georeference_run, chunk by chunk and coordinate by coordinate, equals the model equation
+    x = p_nav + d + Exp(theta) R_nav (R_bore C x_s + a) written per shot with rotation matrices,
+    the clock term included (p_nav - dt v, R_nav - dt [w]x R_nav), over many chunks."""
+    import graphcal.model as model
+    from graphcal.model import Estimate, georeference_run, interpolate_nodes
+
+    monkeypatch.setattr(model, "GEOREFERENCE_CHUNK", 1000)
+    _, _, local, mounting = scene
+    rng = np.random.default_rng(6)
+    t = np.sort(rng.uniform(local.time[0], local.time[-1], 5_500))
+    x_s = _scanner_points(len(t), seed=6)
+    v_nav, w_nav = rng.normal(0, 10, (len(t), 3)), rng.normal(0, 0.3, (len(t), 3))
+    nodes = np.linspace(local.time[0], local.time[-1], 23)
+    geom = RunGeometry("run", 0, 0, t, x_s, *local.interpolate(t), nodes, C=mounting.C,
+                       rates=(v_nav, w_nav))
+    est = Estimate(np.radians([[0.3, -0.2, 1.1]]), np.array([[0.4, -0.1, 0.2]]),
+                   [np.c_[rng.normal(0, 3e-4, (23, 3)), rng.normal(0, 0.05, (23, 3))]],
+                   np.array([0.004]))
+    index = rng.permutation(len(t))[:3_100] if by_index else np.arange(len(t))
+    got = georeference_run(geom, est, index if by_index else None)
+
+    theta, d = interpolate_nodes(est.nodes[0], geom.seg[index], geom.alpha[index])
+    R_bore = rpy_to_matrix(*est.boresight_rpy[0])
+    y = np.einsum("nij,nj->ni", geom.R_nav[index].astype(np.float64),
+                  x_s[index] @ (R_bore @ mounting.C).T + est.lever_arm[0])
+    dt = est.time_offset[0]
+    wf, vf = geom.w_nav[index].astype(np.float64), geom.v_nav[index].astype(np.float64)
+    expected = (geom.p_nav[index] + d + np.einsum("nij,nj->ni", so3_exp(theta), y)
+                - dt * (vf + np.cross(wf, y)))
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-9)
