@@ -397,27 +397,49 @@ def _patch_sums(runs: list[RunGeometry], patch_run: NDArray[np.int64],
     n_slots = np.maximum.reduceat(seg, starts[:-1]) - seg_min + 2
     first_slot = np.r_[0, np.cumsum(n_slots)[:-1]]  # patch p's slots: first_slot[p] + j
     key = first_slot[patch_of] + seg - seg_min[patch_of]
-    size = int(n_slots.sum())
-    w0, w1 = 1.0 - alpha, alpha
-
-    def per_slot(values: Array) -> Array:
-        return np.bincount(key, w0 * values, size) + np.bincount(key + 1, w1 * values, size)
-
-    Tp = np.empty((size, 3, 3, 3))
-    bp = np.empty((size, 3, 3))
-    for a in range(3):
-        for k in range(3):
-            Rak = R_nav[:, a, k]
-            bp[:, a, k] = per_slot(Rak)
-            for m in range(3):
-                Tp[:, a, k, m] = per_slot(Rak * u[:, m])
-    Wp = per_slot(np.ones(len(seg)))
+    Tp, bp, Wp = _slot_sums(key, alpha, R_nav, u, int(n_slots.sum()))
     rates = _rate_sums(runs, bounds, point_index, patch_of, U, R_nav, u)
     del R_nav, u
     p_nav = _gather(runs, bounds, point_index, lambda run, i: run.p_nav_at(i))
     pn = np.stack([np.bincount(patch_of, p_nav[:, k], U) for k in range(3)], -1)
     return Tp, bp, Wp, pn, seg_min, n_slots, first_slot, rates
 
+
+# Points summed at a time into the slots: a chunk's 37 products a point stay near 20 MB.
+_SLOT_CHUNK = 1 << 16
+
+
+def _slot_sums(key: NDArray[np.int64], alpha: Array, R_nav: Array, u: Array, size: int
+               ) -> tuple[Array, Array, Array]:
+    """Per slot the sums of w R_nav (x) u (size, 3, 3, 3), w R_nav (size, 3, 3) and w (size,),
+    where point i weighs 1 - alpha_i into slot key_i and alpha_i into key_i + 1.
+
+    The 37 products of the points are 37 rows, and the points of a slot one run of columns
+    (the keys are sorted: a patch's points come in time order): one contiguous sum per run
+    (``np.add.reduceat``) instead of a scattered sum per product, 3x faster on the demo.
+    """
+    order = None if np.all(key[1:] >= key[:-1]) else np.argsort(key, kind="stable")
+    sums = np.zeros((size, 37))
+    for start in range(0, len(key), _SLOT_CHUNK):
+        part = slice(start, min(start + _SLOT_CHUNK, len(key)))
+        if order is not None:
+            part = order[part]
+        k, w1 = key[part], alpha[part]
+        R = R_nav[part].reshape(-1, 9).T.astype(np.float64)  # (9, n)
+        rows = np.empty((37, len(k)))
+        np.multiply(R[:, None, :], u[part].T[None, :, :], out=rows[:27].reshape(9, 3, -1))
+        rows[27:36] = R
+        rows[36] = 1.0
+        first = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+        slot = k[first]  # distinct within the chunk
+        whole = np.add.reduceat(rows, first, axis=1)
+        rows *= w1
+        moved = np.add.reduceat(rows, first, axis=1)  # the share of slot key + 1
+        whole -= moved
+        sums[slot] += whole.T
+        sums[slot + 1] += moved.T
+    return (sums[:, :27].reshape(size, 3, 3, 3), sums[:, 27:36].reshape(size, 3, 3),
+            sums[:, 36].copy())
 
 def _rate_sums(runs: list[RunGeometry], bounds: NDArray[np.int64], point_index: NDArray[np.int64],
                patch_of: NDArray[np.int64], U: int, R_nav: Array, u: Array

@@ -320,3 +320,31 @@ def test_clique_covariance_equals_the_dense_inverse(assoc):
         np.testing.assert_allclose(cov.block(a, b), dense, rtol=0, atol=1e-9 * scale.max())
     marginal = gtsam.Marginals(graph, values).marginalCovariance(rpy_key(0))
     np.testing.assert_allclose(cov.block(rpy_key(0)), marginal, rtol=1e-8)
+
+
+@pytest.mark.parametrize("sorted_keys", [True, False])
+def test_slot_sums_equal_the_sums_point_by_point(monkeypatch, sorted_keys):
+    """The per-slot sums, formed as runs of columns chunk by chunk, equal each point added into
+    slots key (weight 1 - alpha) and key + 1 (weight alpha) one at a time, keys in order or not,
+    a slot's points split across chunks."""
+    import graphcal.factors as factors
+
+    monkeypatch.setattr(factors, "_SLOT_CHUNK", 64)
+    rng = np.random.default_rng(3)
+    n, size = 1_000, 120
+    key = np.sort(rng.integers(0, size - 1, n))
+    if not sorted_keys:
+        key = rng.permutation(key)
+    alpha = rng.uniform(0, 1, n)
+    R = rng.normal(size=(n, 3, 3)).astype(np.float32)
+    u = rng.normal(0, 20, (n, 3))
+    T, b, W = factors._slot_sums(key, alpha, R, u, size)
+    T_ref, b_ref, W_ref = np.zeros((size, 3, 3, 3)), np.zeros((size, 3, 3)), np.zeros(size)
+    R64 = R.astype(np.float64)
+    for slot, w in ((key, 1.0 - alpha), (key + 1, alpha)):
+        np.add.at(T_ref, slot, w[:, None, None, None] * R64[:, :, :, None] * u[:, None, None, :])
+        np.add.at(b_ref, slot, w[:, None, None] * R64)
+        np.add.at(W_ref, slot, w)
+    np.testing.assert_allclose(T, T_ref, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(b, b_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(W, W_ref, rtol=0, atol=1e-12)
