@@ -356,3 +356,25 @@ def test_a_world_fixed_position_error_costs_the_same_through_a_u_turn():
     straight = cost(np.array([90.0, 90.0]))
     u_turn = cost(np.array([90.0, 90.0, 90.0, 270.0, 270.0, 270.0]))
     assert u_turn == pytest.approx(straight, rel=1e-9)
+
+
+@pytest.mark.parametrize("high", [40, 2**40])
+def test_row_groups_are_numpys_distinct_rows(high):
+    """Rows grouped as mixed-radix numbers, or compared as records where their spans are too
+    wide for one int64, are np.unique's distinct rows in its order; each group's distinct
+    node values (the -1 of an empty slot left out) are those of its rows."""
+    from graphcal.adjustment import _distinct_per_group, _row_groups
+
+    rng = np.random.default_rng(4)
+    key = rng.integers(-1, high, (3_000, 3))
+    key[::7] = key[3::7][: len(key[::7])]  # repeated rows
+    expected = np.unique(key, axis=0, return_inverse=True)[1].ravel()
+    group = _row_groups(key)
+    assert np.array_equal(group, expected)
+    n = int(group.max()) + 1
+    values = rng.integers(-1, 30, (3_000, 4))
+    got = _distinct_per_group(group, values, n)
+    assert len(got) == n
+    for g in (0, n // 2, n - 1):
+        rows = values[group == g]
+        assert np.array_equal(got[g], np.unique(rows[rows >= 0]))
