@@ -786,12 +786,10 @@ class Adjustment:
         starts = np.r_[0, np.cumsum(sizes)]
         n_keys = np.array([len(g) for _, g, _ in blocks])
         k_max = int(n_keys.max()) if self.trajectory_free else 0
-        # each row's block nodes (padded with node 0) and each slot's place among them
-        row_keys = np.zeros((len(rows), max(k_max, 1)), np.int64)
+        # each slot's place among its block's nodes
         slot_place = np.full(sums.nodes[rows].shape, -1)
         if self.trajectory_free:
             for i, (r, g, _) in enumerate(blocks):
-                row_keys[starts[i]:starts[i + 1], :len(g)] = g
                 slot = sums.nodes[r]
                 slot_place[starts[i]:starts[i + 1]] = np.where(slot >= 0,
                                                                np.searchsorted(g, slot), -1)
@@ -805,8 +803,18 @@ class Adjustment:
         keyed = [[node_key(int(n)) for n in g] if self.trajectory_free else []
                  for _, g, _ in blocks]
         unit = [gtsam.noiseModel.Unit.Create(int(n)) for n in sizes]
-        zeros = {d: np.zeros(d) for d in (1, 3, 6)}
-        index = np.arange(len(rows))
+        # the zero point of every factor's keys, one Values that each factor takes its own from
+        zero = gtsam.Values()
+        for k in sorted({k for ks in keyed for k in ks}):
+            zero.insert(k, np.zeros(6))
+        for s, kind in variables:
+            zero.insert(variable_key(kind, s), np.zeros(1 if kind == "offset" else 3))
+        # where each row's node slots go among its block's nodes (a slot is one place of its
+        # row: no repeats), and the node of each slot in use
+        in_use = slot_place >= 0
+        row_of_slot = np.nonzero(in_use)[0]
+        place = row_of_slot * max(k_max, 1) + slot_place[in_use]
+        node_of_slot = sums.nodes[rows][in_use]
 
         def at(x: Estimate) -> list[gtsam.LinearContainerFactor]:
             all_nodes = np.concatenate(x.nodes)
@@ -815,12 +823,11 @@ class Adjustment:
             b = -r[rows] * w
             A_nodes = np.zeros((len(rows), max(k_max, 1), 6))
             if self.trajectory_free:
-                J = J_nodes[rows]
-                for j in range(J.shape[1]):  # a slot is one place of its row: no repeats
-                    ok = slot_place[:, j] >= 0
-                    A_nodes[index[ok], slot_place[ok, j]] += J[ok, j]
+                J = J_nodes[rows][in_use]
+                A_nodes.reshape(-1, 6)[place] = J
                 A_nodes *= w[:, None, None]
-                b += np.einsum("nkq,nkq->n", A_nodes, all_nodes[row_keys])
+                b += w * np.bincount(row_of_slot, np.einsum("iq,iq->i", J, all_nodes[node_of_slot]),
+                                     len(rows))
             mounting = {}
             for s, kind in variables:
                 Jm, value = {"rpy": (J_rpy, x.boresight_rpy[s]),
@@ -838,9 +845,6 @@ class Adjustment:
                           for s, kind in variables if s in used]
                 if not terms:
                     raise SolverError("a correspondence without unknowns: nothing to estimate")
-                zero = gtsam.Values()
-                for k, A in terms:
-                    zero.insert(k, zeros[A.shape[1]])
                 factors.append(gtsam.LinearContainerFactor(gtsam.JacobianFactor(
                     gtsam.GaussianConditional(terms, 1, b[sl], unit[i])), zero))
             return factors
