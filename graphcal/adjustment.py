@@ -962,7 +962,10 @@ class Adjustment:
             sigmas = base * np.sqrt(state.obs_variance)
             if state.residuals_before is None:
                 state.residuals_before = self.residuals(data, self.initial_estimate())
-            obs_at = self.observations(data, sigmas, state.est)
+            # the block factors of the correspondences (the linear core solves with their
+            # linearisation instead, formed at each pass: none are made for it)
+            obs_at = (self.observations(data, sigmas, state.est) if not self._linear_core
+                      else lambda mask: None)
             obs = obs_at(None)
             priors = self.prior_factors(state.prior_variance, at=state.est)
             self.timings["factors"] += time.perf_counter() - t0
@@ -1054,7 +1057,8 @@ class Adjustment:
                       mask: NDArray[np.bool_] | None = None
                       ) -> tuple[gtsam.Values, Estimate, gtsam.NonlinearFactorGraph]:
         """One association's solve from ``start``, with ``obs`` the correspondences (``mask``)
-        weighted at ``start``.
+        weighted at ``start``; the solution and the correspondences' graph as the last pass
+        weighed them (None for the linear core: it forms their linearisation at each pass).
 
         The reference's factors (``factor_core = "custom"``) carry the robust kernel and weigh
         themselves again at every linearisation. The block factors carry it as IRLS weights,
@@ -1067,12 +1071,11 @@ class Adjustment:
         the rest of those pairs for mismatches (the bench outage kept 50 cm of its 72, the
         reference 16.6).
         """
-        est, weighted_at = start, start
+        est = start
         for _ in range(IRLS_PASSES + 1):
             if self._linear_core:
                 # the block factors linearised and weighted at the last solution: one
                 # Gauss-Newton step (they are nearly linear) with the kernel's weights there
-                weighted_at = est
                 values = self._optimise_linear(priors, self.linear_observation_blocks(
                     data, sigmas, est, mask), est, order, max_updates=0)
             else:
@@ -1082,10 +1085,7 @@ class Adjustment:
             if self.cfg.solver.factor_core == "custom" or moved < IRLS_TOLERANCE_M:
                 break
             if not self._linear_core:
-                weighted_at = est
                 obs = self.observations(data, sigmas, est)(mask)
-        if self._linear_core and weighted_at is not start:
-            obs = self.observations(data, sigmas, weighted_at)(mask)
         return values, est, obs
 
     @property
@@ -1621,7 +1621,7 @@ class _Last:
     residuals: Array
     inliers: NDArray[np.bool_]
     priors: gtsam.NonlinearFactorGraph
-    obs: gtsam.NonlinearFactorGraph
+    obs: gtsam.NonlinearFactorGraph | None  # None until the polish (linear core)
     values: gtsam.Values
     base: Array
     associated_at: Estimate  # the estimate the patches and pairs were made under
