@@ -24,8 +24,12 @@ _UP = 2  # the vertical axis of the local frame
 
 def cell_keys(p_local: Array, cell_size: float) -> NDArray[np.int64]:
     """One int64 key per point: its voxel cell (ix, iy, iz) packed into 63 bits."""
-    ijk = np.floor(p_local / cell_size).astype(np.int64) + _KEY_OFFSET
-    return (ijk[:, 0] << (2 * _KEY_BITS)) | (ijk[:, 1] << _KEY_BITS) | ijk[:, 2]
+    key = np.zeros(len(p_local), np.int64)
+    for axis, shift in enumerate((2 * _KEY_BITS, _KEY_BITS, 0)):  # an (N,) temporary at a time
+        ijk = np.floor(p_local[:, axis] / cell_size).astype(np.int64)
+        ijk += _KEY_OFFSET
+        key |= ijk << shift
+    return key
 
 
 def cell_centres(key: NDArray[np.int64], cell_size: float) -> Array:
@@ -145,6 +149,7 @@ def _cell_patches(p_local: Array, t: Array, cfg: PatchConfig, run: int, shift_up
     keys = cell_keys(p_local - shift if shift_up else p_local, cfg.cell_size_m)
     order = np.argsort(keys, kind="stable")
     keys_sorted = keys[order]
+    del keys
     starts = np.flatnonzero(np.r_[True, keys_sorted[1:] != keys_sorted[:-1]])
     counts = np.diff(np.r_[starts, len(keys_sorted)])
     enough = counts >= cfg.min_points
@@ -155,10 +160,12 @@ def _cell_patches(p_local: Array, t: Array, cfg: PatchConfig, run: int, shift_up
 
     # Centre each cell's points on the cell's first point before summing, for precision.
     idx_sorted = order[members]
-    p = p_local[idx_sorted]
+    del members
+    q = p_local[idx_sorted]
     seg = starts_in_members(counts)
-    anchor = p[seg]
-    q = p - np.repeat(anchor, counts, axis=0)
+    anchor = q[seg]
+    for axis in range(3):  # an (N,) temporary at a time
+        q[:, axis] -= np.repeat(anchor[:, axis], counts)
     s1 = np.add.reduceat(q, seg, axis=0)
     s2 = np.empty((len(seg), 3, 3))
     for a in range(3):  # the six distinct second moments, one (N,) product at a time
