@@ -30,10 +30,13 @@ enough to change the patches, until the RMS, the last three iterations and the c
 from __future__ import annotations
 
 import copy
+import ctypes
+import functools
 import os
+import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -304,8 +307,26 @@ def run_patches(runs: list[RunGeometry], est: Estimate, cfg: PatchConfig) -> lis
     workers = min(len(runs), len(os.sched_getaffinity(0)))
     if workers <= 1:
         return [one(i) for i in range(len(runs))]
+    _one_malloc_arena()
     with ThreadPoolExecutor(workers) as pool:
         return list(pool.map(one, range(len(runs))))
+
+
+@functools.cache
+def _one_malloc_arena() -> None:
+    """Let threads share the main thread's malloc arena (glibc), unless MALLOC_ARENA_MAX says
+    otherwise. An arena of each association thread's own keeps what it freed: the demo's
+    calibrate peaked at 0.61 GB with them, 0.52 GB with one, in the same wall time (numpy's
+    allocations are few and large: the threads hardly wait for each other's)."""
+    if "MALLOC_ARENA_MAX" in os.environ or not sys.platform.startswith("linux"):
+        return
+    try:
+        ctypes.CDLL(None).mallopt(_M_ARENA_MAX, 1)
+    except (AttributeError, OSError):  # not glibc (musl has no arenas to share)
+        pass
+
+
+_M_ARENA_MAX = -8  # glibc's malloc.h
 
 
 class Adjustment:
