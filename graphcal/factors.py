@@ -405,8 +405,9 @@ def _patch_sums(runs: list[RunGeometry], patch_run: NDArray[np.int64],
     return Tp, bp, Wp, pn, seg_min, n_slots, first_slot, rates
 
 
-# Points summed at a time into the slots: a chunk's 37 products a point stay near 20 MB.
-_SLOT_CHUNK = 1 << 16
+# Points summed at a time into the slots: a chunk's 37 products a point (1.2 MB) stay in the
+# processor's cache. On the demo's 475 k pair points: 66 ms at 4 k, 97 ms at 64 k.
+_SLOT_CHUNK = 1 << 12
 
 
 def _slot_sums(key: NDArray[np.int64], alpha: Array, R_nav: Array, u: Array, size: int
