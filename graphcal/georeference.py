@@ -78,7 +78,7 @@ def georeference(x_scanner: Array, t: Array, trajectory: LocalTrajectory, mounti
     out = np.empty_like(x_scanner)
     for s in range(0, len(t), CHUNK):
         sl = slice(s, s + CHUNK)
-        p, R = trajectory.interpolate(t[sl], source=source)
+        p, R = trajectory.interpolate(t[sl], check=False)  # checked above
         x_body = mounting.scanner_to_body(x_scanner[sl])
         out[sl] = p + rotate_by(R, x_body)
     return out
@@ -117,7 +117,7 @@ def _ungeoreference(p_local: Array, t: Array, trajectory: LocalTrajectory, mount
     out = np.empty_like(p_local)
     for s in range(0, len(t), CHUNK):
         sl = slice(s, s + CHUNK)
-        p, R = trajectory.interpolate(t[sl], source=source)
+        p, R = trajectory.interpolate(t[sl], check=False)  # checked above
         x_body = np.einsum("nji,nj->ni", R, p_local[sl] - p)
         out[sl] = mounting.body_to_scanner(x_body)
         if keep is not None:

@@ -7,6 +7,8 @@ radians unless a name ends in ``_deg``. Quaternions are ``(w, x, y, z)``, scalar
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -194,19 +196,42 @@ def quaternion_to_matrix(q: ArrayLike) -> Array:
 
 def quaternion_slerp(q0: ArrayLike, q1: ArrayLike, alpha: ArrayLike) -> Array:
     """Spherical linear interpolation between quaternions (N, 4) at fractions ``alpha`` (N,)."""
-    q0 = np.asarray(q0, dtype=np.float64)
-    q1 = np.asarray(q1, dtype=np.float64)
-    alpha = np.asarray(alpha, dtype=np.float64)[..., None]
-    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
-    q1 = np.where(dot < 0, -q1, q1)  # shortest arc
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    near = theta < 1e-10
-    sin_theta = np.where(near, 1.0, np.sin(theta))
-    w0 = np.where(near, 1.0 - alpha, np.sin((1.0 - alpha) * theta) / sin_theta)
-    w1 = np.where(near, alpha, np.sin(alpha * theta) / sin_theta)
-    q = w0 * q0 + w1 * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return SlerpPairs.of(q0, q1).at(Ellipsis, alpha)
+
+
+@dataclass(frozen=True)
+class SlerpPairs:
+    """Slerp between the quaternions q0[k] and q1[k] of K pairs (..., 4), with what it needs of
+    each pair formed once: the shortest arc's end q1 and the angle. A trajectory interpolated at
+    many shots per epoch step then forms per shot only the weights (the same numbers to the bit
+    as forming it all per shot)."""
+
+    q0: Array
+    q1: Array
+    theta: Array  # (..., 1)
+    sin_theta: Array  # (..., 1), 1 where the angle is below 1e-10 rad
+    near: NDArray[np.bool_]  # (..., 1), the angle below 1e-10 rad: linear weights
+
+    @classmethod
+    def of(cls, q0: ArrayLike, q1: ArrayLike) -> SlerpPairs:
+        q0 = np.asarray(q0, dtype=np.float64)
+        q1 = np.asarray(q1, dtype=np.float64)
+        dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+        q1 = np.where(dot < 0, -q1, q1)  # shortest arc
+        dot = np.abs(dot)
+        theta = np.arccos(np.clip(dot, -1.0, 1.0))
+        near = theta < 1e-10
+        return cls(q0, q1, theta, np.where(near, 1.0, np.sin(theta)), near)
+
+    def at(self, pair, alpha: ArrayLike) -> Array:
+        """Unit quaternions between the pairs ``pair`` (an index into the K pairs, or Ellipsis
+        for all) at fractions ``alpha``."""
+        alpha = np.asarray(alpha, dtype=np.float64)[..., None]
+        theta, sin_theta, near = self.theta[pair], self.sin_theta[pair], self.near[pair]
+        w0 = np.where(near, 1.0 - alpha, np.sin((1.0 - alpha) * theta) / sin_theta)
+        w1 = np.where(near, alpha, np.sin(alpha * theta) / sin_theta)
+        q = w0 * self.q0[pair] + w1 * self.q1[pair]
+        return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def rotate_by(R: Array, v: Array) -> Array:

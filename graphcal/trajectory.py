@@ -10,6 +10,7 @@ never across a gap or beyond the ends.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,9 +18,9 @@ from numpy.typing import NDArray
 from graphcal.errors import GeoreferenceError, InputError
 from graphcal.geodesy import R_ENU_NED, LocalFrame
 from graphcal.rotations import (
+    SlerpPairs,
     matrix_to_quaternion,
     matrix_to_rpy,
-    quaternion_slerp,
     quaternion_to_matrix,
     rpy_to_matrix,
     so3_log,
@@ -336,19 +337,30 @@ class LocalTrajectory:
             "encoding"
         )
 
-    def interpolate(self, t: Array, *, source: str = "points") -> tuple[Array, Array]:
+    def interpolate(self, t: Array, *, source: str = "points", check: bool = True
+                    ) -> tuple[Array, Array]:
         """IMU position (N, 3) and body-to-local rotation (N, 3, 3) at times t (N,).
 
-        Raises a GeoreferenceError for any time outside the trajectory or inside a gap.
+        Raises a GeoreferenceError for any time outside the trajectory or inside a gap (unless
+        ``check`` is False: the caller has checked the times, e.g. a whole run before its chunks).
         """
         t = np.asarray(t, np.float64)
-        self.check_coverage(t, source=source)
+        if check:
+            self.check_coverage(t, source=source)
         seg = np.clip(np.searchsorted(self.time, t, side="right") - 1, 0, len(self.time) - 2)
         t0, t1 = self.time[seg], self.time[seg + 1]
         alpha = (t - t0) / (t1 - t0)
-        p = self.p_local[seg] + alpha[:, None] * (self.p_local[seg + 1] - self.p_local[seg])
-        q = quaternion_slerp(self.q_local_body[seg], self.q_local_body[seg + 1], alpha)
-        return p, quaternion_to_matrix(q)
+        p = self.p_local[seg] + alpha[:, None] * self._steps[seg]
+        return p, quaternion_to_matrix(self._slerp.at(seg, alpha))
+
+    # What interpolation needs of each epoch step, formed once (about 70 B an epoch).
+    @cached_property
+    def _steps(self) -> Array:
+        return np.diff(self.p_local, axis=0)
+
+    @cached_property
+    def _slerp(self) -> SlerpPairs:
+        return SlerpPairs.of(self.q_local_body[:-1], self.q_local_body[1:])
 
     def rates(self, t: Array, *, source: str = "points") -> tuple[Array, Array]:
         """Velocity (N, 3, m/s) and angular rate (N, 3, rad/s, local frame: dR/dt = [w]x R) of

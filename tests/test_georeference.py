@@ -151,6 +151,29 @@ def test_slerp_at_the_midpoint() -> None:
     np.testing.assert_allclose(R[1], R0 @ so3_exp(omega / 4), atol=1e-12)
 
 
+
+def test_interpolation_is_the_exponential_map_along_each_step() -> None:
+    """Each epoch step's slerp, formed once per step, gives R_k Exp(alpha Log(R_k^T R_k+1)) at
+    every shot of the step, across steps whose quaternions flip sign (the shortest arc) and a
+    step without rotation (the linear weights)."""
+    rng = np.random.default_rng(8)
+    n = 40
+    omega = rng.normal(0, 0.05, (n - 1, 3))
+    omega[7] = 0.0
+    R = [rpy_to_matrix(0.3, -0.2, 1.1)]
+    for w in omega:
+        R.append(R[-1] @ so3_exp(w))
+    time = np.arange(n) * 0.005
+    local = LocalTrajectory(time, rng.normal(0, 10, (n, 3)), np.stack(R))
+    local.q_local_body[1::2] *= -1.0  # the same rotations: every other step is the long arc
+    t = np.sort(rng.uniform(time[0], time[-1], 500))
+    _, R_t = local.interpolate(t)
+    k = np.clip(np.searchsorted(time, t, side="right") - 1, 0, n - 2)
+    alpha = (t - time[k]) / (time[k + 1] - time[k])
+    expected = np.stack(R)[k] @ so3_exp(alpha[:, None] * omega[k])
+    np.testing.assert_allclose(R_t, expected, rtol=0, atol=1e-12)
+
+
 def test_rotate_vectors_is_the_exponential_map_at_every_angle():
     """The series branch (below 0.01 rad) and the closed form both equal Exp(theta) v from the
     rotation matrix, to 1e-12 relative, from 1e-9 rad to 3 rad and across the switch."""
