@@ -304,12 +304,19 @@ def run_patches(runs: list[RunGeometry], est: Estimate, cfg: PatchConfig) -> lis
     def one(i: int) -> Patches:
         return extract_patches(georeference_run(runs[i], est), runs[i].t, cfg, i)
 
-    workers = min(len(runs), len(os.sched_getaffinity(0)))
+    workers = min(len(runs), _cores())
     if workers <= 1:
         return [one(i) for i in range(len(runs))]
     _one_malloc_arena()
     with ThreadPoolExecutor(workers) as pool:
         return list(pool.map(one, range(len(runs))))
+
+
+def _cores() -> int:
+    """The cores this process may run on (all of the machine's where that cannot be asked)."""
+    if hasattr(os, "sched_getaffinity"):  # Linux
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
 
 
 @functools.cache

@@ -378,3 +378,25 @@ def test_row_groups_are_numpys_distinct_rows(high):
     for g in (0, n // 2, n - 1):
         rows = values[group == g]
         assert np.array_equal(got[g], np.unique(rows[rows >= 0]))
+
+
+def test_patches_on_several_cores_are_those_made_one_run_after_another(drive, monkeypatch):
+    """The association's runs side by side on threads give the same patches to the bit as one
+    after the other, in run order."""
+    import graphcal.adjustment as adjustment
+    from graphcal.model import Estimate
+
+    cfg = _config().patches
+    rng = np.random.default_rng(9)
+    est = Estimate(np.radians([[0.02, -0.01, 0.05]]), LEVER[None].copy(),
+                   [np.c_[rng.normal(0, 1e-4, (len(r.node_times), 3)),
+                          rng.normal(0, 0.02, (len(r.node_times), 3))] for r in drive.runs])
+    monkeypatch.setattr(adjustment, "_cores", lambda: 3)
+    threaded = adjustment.run_patches(drive.runs, est, cfg)
+    monkeypatch.setattr(adjustment, "_cores", lambda: 1)
+    serial = adjustment.run_patches(drive.runs, est, cfg)
+    assert [p.run for p in threaded] == list(range(len(drive.runs)))
+    for a, b in zip(threaded, serial, strict=True):
+        assert len(a) > 50
+        for name in ("key", "centroid", "normal", "sample", "sample_mask"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
