@@ -238,13 +238,20 @@ def node_segments(node_times: Array, t: Array) -> tuple[NDArray[np.int64], Array
 def interpolate_nodes(nodes: Array, seg: NDArray[np.int64], alpha: Array) -> tuple[Array, Array]:
     """theta (N, 3) and d (N, 3) between nodes seg and seg + 1 (see :func:`node_segments`).
 
-    The one place node corrections are interpolated: the factors, the georeferencing, the
-    corrected trajectory and the comparison with truth all go through it.
+    The one place node corrections are interpolated (with :func:`node_columns`, its
+    coordinate form): the factors, the georeferencing, the corrected trajectory and the
+    comparison with truth all go through it.
     """
-    k = np.asarray(seg, np.intp)
-    v = np.take(nodes, k, axis=0)  # each segment's start and slope: one gather of each
-    v += np.take(np.diff(nodes, axis=0), k, axis=0) * alpha[:, None]
+    v = np.stack(node_columns(nodes, seg, alpha), axis=1)
     return v[:, :3], v[:, 3:]
+
+
+def node_columns(nodes: Array, seg: NDArray[np.int64], alpha: Array) -> list[Array]:
+    """:func:`interpolate_nodes` coordinate by coordinate: theta and d as six (N,) arrays, each
+    a segment's start plus its slope times alpha (one gather of each)."""
+    k = np.asarray(seg, np.intp)
+    start, slope = nodes[:-1].T.copy(), np.diff(nodes, axis=0).T.copy()  # (6, K - 1)
+    return [np.take(start[q], k) + np.take(slope[q], k) * alpha for q in range(6)]
 
 
 # Shots georeferenced at a time: each coordinate of a chunk's temporaries (256 kB) stays in the
@@ -276,10 +283,7 @@ def _georeference(geom: RunGeometry, est: Estimate, sl: slice | NDArray[np.int64
     for i in range(3):
         y[i] += R[:, i, 1] * x[1]
         y[i] += R[:, i, 2] * x[2]
-    nodes = est.nodes[geom.group]
-    k, alpha = np.asarray(geom.seg[sl], np.intp), geom.alpha[sl]
-    start, slope = nodes[:-1].T.copy(), np.diff(nodes, axis=0).T.copy()  # (6, K - 1)
-    node = [np.take(start[q], k) + np.take(slope[q], k) * alpha for q in range(6)]  # theta, d
+    node = node_columns(est.nodes[geom.group], geom.seg[sl], geom.alpha[sl])  # theta, d
     turned = rotate_columns(node[:3], y)
     offset = geom.p_offset[sl]
     for i in range(3):
