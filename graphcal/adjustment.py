@@ -323,7 +323,7 @@ def _cores() -> int:
 def _one_malloc_arena() -> None:
     """Let threads share the main thread's malloc arena (glibc), unless MALLOC_ARENA_MAX says
     otherwise. An arena of each association thread's own keeps what it freed: the demo's
-    calibrate peaked at 0.61 GB with them, 0.52 GB with one, in the same wall time (numpy's
+    calibrate peaked at 0.61 GB with them, 0.55 GB sharing one, in the same wall time (numpy's
     allocations are few and large: the threads hardly wait for each other's)."""
     if "MALLOC_ARENA_MAX" in os.environ or not sys.platform.startswith("linux"):
         return
@@ -1081,9 +1081,10 @@ class Adjustment:
             d["covariance"] - d["correlation_time"], d["correlation_time"])))
 
     def _robust_solve(self, data: PairSums, sigmas: Array, priors: gtsam.NonlinearFactorGraph,
-                      start: Estimate, order: gtsam.Ordering, obs: gtsam.NonlinearFactorGraph,
+                      start: Estimate, order: gtsam.Ordering,
+                      obs: gtsam.NonlinearFactorGraph | None,
                       mask: NDArray[np.bool_] | None = None
-                      ) -> tuple[gtsam.Values, Estimate, gtsam.NonlinearFactorGraph]:
+                      ) -> tuple[gtsam.Values, Estimate, gtsam.NonlinearFactorGraph | None]:
         """One association's solve from ``start``, with ``obs`` the correspondences (``mask``)
         weighted at ``start``; the solution and the correspondences' graph as the last pass
         weighed them (None for the linear core: it forms their linearisation at each pass).

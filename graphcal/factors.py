@@ -417,7 +417,8 @@ def _slot_sums(key: NDArray[np.int64], alpha: Array, R_nav: Array, u: Array, siz
 
     The 37 products of the points are 37 rows, and the points of a slot one run of columns
     (the keys are sorted: a patch's points come in time order): one contiguous sum per run
-    (``np.add.reduceat``) instead of a scattered sum per product, 3x faster on the demo.
+    (``np.add.reduceat``) instead of two scattered sums per product (np.bincount): the demo's
+    pair sums 0.45 -> 0.27 s.
     """
     order = None if np.all(key[1:] >= key[:-1]) else np.argsort(key, kind="stable")
     sums = np.zeros((size, 37))
@@ -441,6 +442,7 @@ def _slot_sums(key: NDArray[np.int64], alpha: Array, R_nav: Array, u: Array, siz
         sums[slot + 1] += moved.T
     return (sums[:, :27].reshape(size, 3, 3, 3), sums[:, 27:36].reshape(size, 3, 3),
             sums[:, 36].copy())
+
 
 def _rate_sums(runs: list[RunGeometry], bounds: NDArray[np.int64], point_index: NDArray[np.int64],
                patch_of: NDArray[np.int64], U: int, R_nav: Array, u: Array

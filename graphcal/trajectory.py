@@ -353,7 +353,8 @@ class LocalTrajectory:
         p = self.p_local[seg] + alpha[:, None] * self._steps[seg]
         return p, quaternion_to_matrix(self._slerp.at(seg, alpha))
 
-    # What interpolation needs of each epoch step, formed once (about 70 B an epoch).
+    # What interpolation needs of each epoch step, formed once (about 70 B an epoch; a
+    # trajectory's arrays are not changed once it is made).
     @cached_property
     def _steps(self) -> Array:
         return np.diff(self.p_local, axis=0)
