@@ -370,11 +370,15 @@ class LocalTrajectory:
         t = np.asarray(t, np.float64)
         self.check_coverage(t, source=source)
         seg = np.clip(np.searchsorted(self.time, t, side="right") - 1, 0, len(self.time) - 2)
+        v, w = self._rates
+        return v[seg], w[seg]
+
+    @cached_property
+    def _rates(self) -> tuple[Array, Array]:
+        """Each epoch step's velocity and angular rate (formed once, not at every call)."""
         step = np.diff(self.time)[:, None]
         R = self.R_local_body
-        v = np.diff(self.p_local, axis=0) / step
-        w = so3_log(R[1:] @ np.swapaxes(R[:-1], -1, -2)) / step
-        return v[seg], w[seg]
+        return (self._steps / step, so3_log(R[1:] @ np.swapaxes(R[:-1], -1, -2)) / step)
 
     def to_trajectory(self, frame: LocalFrame, template: Trajectory) -> Trajectory:
         """Back to geodetic/NED form at the same epochs, keeping ``template``'s other columns."""
