@@ -319,6 +319,22 @@ class LocalTrajectory:
         inside = ~(before | after | in_gap)
         return Coverage(inside, int(before.sum()), int(after.sum()), int(in_gap.sum()))
 
+    def served_within(self, t: Array, margin_s: float) -> NDArray[np.bool_]:
+        """Which times t (N,) can be interpolated at every time within ``margin_s`` of them:
+        their window inside the trajectory's span and meeting no gap (a gap's step counts from
+        its first epoch on, as in :meth:`coverage`)."""
+        t = np.asarray(t, np.float64)
+        lo, hi = t - margin_s, t + margin_s
+        ok = (lo >= self.time[0]) & (hi <= self.time[-1])
+        gap = np.flatnonzero(self.gap_after)
+        if len(gap):
+            g0, g1 = self.time[gap], self.time[gap + 1]
+            first = np.searchsorted(g1, lo, side="right")  # the first gap ending after lo
+            meets = first < len(gap)
+            meets[meets] = g0[first[meets]] <= hi[meets]
+            ok &= ~meets
+        return ok
+
     def check_coverage(self, t: Array, *, source: str) -> None:
         """Raise a GeoreferenceError naming ``source`` if any time cannot be interpolated."""
         cov = self.coverage(t)

@@ -221,3 +221,22 @@ def test_georeference_run_is_the_model_equation_shot_by_shot(scene, monkeypatch,
     expected = (geom.p_nav[index] + d + np.einsum("nij,nj->ni", so3_exp(theta), y)
                 - dt * (vf + np.cross(wf, y)))
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-9)
+
+
+def test_served_within_is_coverage_at_every_shift() -> None:
+    """A time is served within a margin exactly when the trajectory covers it at every shift
+    of the margin (sampled finer than any gap), across the ends and two gaps (405 and 65 ms)."""
+    rng = np.random.default_rng(3)
+    time = np.cumsum(np.r_[0.0, np.full(2000, 0.005)])
+    time[700:] += 0.4
+    time[1500:] += 0.06
+    local = LocalTrajectory(time, rng.normal(size=(len(time), 3)),
+                            np.repeat(rpy_to_matrix(0.1, 0.2, 0.3)[None], len(time), 0))
+    t = rng.uniform(time[0] - 0.3, time[-1] + 0.3, 50_000)
+    margin = 0.1
+    sampled = np.ones(len(t), bool)
+    for shift in np.linspace(-margin, margin, 41):
+        sampled &= local.coverage(t + shift).inside
+    served = local.served_within(t, margin)
+    assert np.array_equal(served, sampled)
+    assert 0.5 < served.mean() < 0.95

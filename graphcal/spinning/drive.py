@@ -154,11 +154,8 @@ def make_chunks(lidar: SpinningLidar, cfg: SpinningConfig, local: LocalTrajector
         members = np.flatnonzero(index == k)
         x = np.concatenate([lidar.scans[i].x_lidar for i in members])
         t = np.concatenate([lidar.scans[i].t for i in members])
-        served = np.ones(len(t), bool)
-        # every time the offset may take within the margin, at steps shorter than any gap
-        for shift in np.linspace(-margin_s, margin_s, 2 * int(np.ceil(margin_s / 0.02)) + 1):
-            served &= local.coverage(t - lidar.time_offset_init_s + shift).inside
-        keep = np.flatnonzero(served)
+        # at every time the offset may take within the margin
+        keep = np.flatnonzero(local.served_within(t - lidar.time_offset_init_s, margin_s))
         if len(keep) > cfg.max_points_per_chunk:
             keep = keep[np.linspace(0, len(keep) - 1, cfg.max_points_per_chunk).astype(np.int64)]
         if len(keep) < 100:
