@@ -294,17 +294,24 @@ class PriorRows:
         return float(2.0 * np.sum(log_abs) - np.sum(np.log(variance[self.component])))
 
 
+# Shots the association's threads may hold at once: each run in flight holds its points and
+# their patch temporaries (about 100 B a shot), so runs of more than half of this go one at a
+# time instead of doubling the largest transient of a drive of long runs.
+SHOTS_IN_FLIGHT = 20_000_000
+
+
 def run_patches(runs: list[RunGeometry], est: Estimate, cfg: PatchConfig) -> list[Patches]:
-    """The patches of every run under ``est``, runs side by side on the machine's cores.
+    """The patches of every run under ``est``, runs side by side on the machine's cores (as
+    many as SHOTS_IN_FLIGHT allows for the longest run).
 
     numpy releases the interpreter lock in the georeferencing's and the patches' array work:
-    on the demo's six runs 0.47 s one after the other, 0.24 s two at a time on 2 cores. Each
-    run in flight holds its points and their patch temporaries (about 250 B a shot).
+    on the demo's six runs 0.47 s one after the other, 0.24 s two at a time on 2 cores.
     """
     def one(i: int) -> Patches:
         return extract_patches(georeference_run(runs[i], est), runs[i].t, cfg, i)
 
-    workers = min(len(runs), _cores())
+    longest = max((len(r) for r in runs), default=1)
+    workers = min(len(runs), _cores(), max(SHOTS_IN_FLIGHT // max(longest, 1), 1))
     if workers <= 1:
         return [one(i) for i in range(len(runs))]
     _one_malloc_arena()

@@ -382,7 +382,9 @@ def test_row_groups_are_numpys_distinct_rows(high):
 
 def test_patches_on_several_cores_are_those_made_one_run_after_another(drive, monkeypatch):
     """The association's runs side by side on threads give the same patches to the bit as one
-    after the other, in run order."""
+    after the other, in run order; as many threads as the cores and SHOTS_IN_FLIGHT allow."""
+    from concurrent.futures import ThreadPoolExecutor
+
     import graphcal.adjustment as adjustment
     from graphcal.model import Estimate
 
@@ -393,6 +395,15 @@ def test_patches_on_several_cores_are_those_made_one_run_after_another(drive, mo
                           rng.normal(0, 0.02, (len(r.node_times), 3))] for r in drive.runs])
     monkeypatch.setattr(adjustment, "_cores", lambda: 3)
     threaded = adjustment.run_patches(drive.runs, est, cfg)
+    used = []
+    monkeypatch.setattr(adjustment, "ThreadPoolExecutor",
+                        lambda n: used.append(n) or ThreadPoolExecutor(n))
+    longest = max(len(r) for r in drive.runs)
+    monkeypatch.setattr(adjustment, "SHOTS_IN_FLIGHT", 2 * longest)  # two runs fit, not three
+    adjustment.run_patches(drive.runs, est, cfg)
+    monkeypatch.setattr(adjustment, "SHOTS_IN_FLIGHT", longest)  # one run at a time
+    adjustment.run_patches(drive.runs, est, cfg)
+    assert used == [2]
     monkeypatch.setattr(adjustment, "_cores", lambda: 1)
     serial = adjustment.run_patches(drive.runs, est, cfg)
     assert [p.run for p in threaded] == list(range(len(drive.runs)))
