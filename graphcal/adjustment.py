@@ -30,10 +30,8 @@ enough to change the patches, until the RMS, the last three iterations and the c
 from __future__ import annotations
 
 import copy
-import ctypes
 import functools
 import os
-import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -44,6 +42,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
+from graphcal import heap
 from graphcal.config import PatchConfig, ProjectConfig
 from graphcal.covariance import CliqueCovariance, fill_reducing_ordering, information_diagonal
 from graphcal.errors import ConfigError, SolverError
@@ -332,15 +331,8 @@ def _one_malloc_arena() -> None:
     otherwise. An arena of each association thread's own keeps what it freed: the demo's
     calibrate peaked at 0.61 GB with them, 0.55 GB sharing one, in the same wall time (numpy's
     allocations are few and large: the threads hardly wait for each other's)."""
-    if "MALLOC_ARENA_MAX" in os.environ or not sys.platform.startswith("linux"):
-        return
-    try:
-        ctypes.CDLL(None).mallopt(_M_ARENA_MAX, 1)
-    except (AttributeError, OSError):  # not glibc (musl has no arenas to share)
-        pass
-
-
-_M_ARENA_MAX = -8  # glibc's malloc.h
+    if "MALLOC_ARENA_MAX" not in os.environ:
+        heap.mallopt(heap.M_ARENA_MAX, 1)
 
 
 class Adjustment:

@@ -11,7 +11,6 @@ lidar's calibration also records its odometry against the INS
 
 from __future__ import annotations
 
-import ctypes
 import os
 import tempfile
 from collections.abc import Callable, Mapping, Sequence
@@ -22,6 +21,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from graphcal import heap
 from graphcal.errors import OutputError
 from graphcal.model import Estimate, RunGeometry, georeference_run
 from graphcal.sections import facade_of, select_cross_section, thin_evenly
@@ -230,10 +230,7 @@ def _return_freed_memory() -> None:
     What the calibration freed stays in glibc's heap, and rerun's runtime allocates beside it
     rather than in it: measured on the demo, 479 MB resident before the trim, 196 after.
     """
-    try:
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):  # not glibc
-        pass
+    heap.trim()
 
 
 class Before(NamedTuple):

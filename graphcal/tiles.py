@@ -20,7 +20,6 @@ in one process, whatever the tiling.
 
 from __future__ import annotations
 
-import ctypes
 import functools
 import logging
 import os
@@ -32,6 +31,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from graphcal import heap
 from graphcal.config import MatchingConfig, PatchConfig, TileConfig
 from graphcal.errors import ConfigError
 from graphcal.matching import Correspondences, match_patches, pair_priority
@@ -155,14 +155,7 @@ def _reuse_freed_memory() -> None:
     association ran 2.3x slower on a worker than here (0.83 against 0.36 s for a 1.1 M-shot
     tile). 32 MB is the largest threshold glibc takes (and where its own adaptive one stops).
     """
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallopt(_M_MMAP_THRESHOLD, 32 * 1024 * 1024)
-    except (OSError, AttributeError):  # not glibc: nothing to tune
-        pass
-
-
-_M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter
+    heap.mallopt(heap.M_MMAP_THRESHOLD, 32 * 1024 * 1024)
 
 
 def associate_tile(tile: Tile, est: Estimate, patch_cfg: PatchConfig, match_cfg: MatchingConfig,
