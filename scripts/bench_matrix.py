@@ -5,6 +5,8 @@ streets that are not the estimator's own model, with PASS/FAIL per drive.
     .venv/bin/python scripts/bench_matrix.py --only weak_sinusoids perfect_a  # merged in
     .venv/bin/python scripts/bench_matrix.py --quick      # two short drives -> bench/matrix_quick.*
     .venv/bin/python scripts/bench_matrix.py --oracle     # told the truth -> bench/matrix_oracle.*
+    .venv/bin/python scripts/bench_matrix.py --mode boresight-only  # the seed's method on the
+                                                          # same drives -> bench/matrix_boresight-only.*
 
 Each case is :func:`graphcal.simulate.variety.random_drive_config` of its seed with the
 overrides that make the case (:data:`CASES`); everything not named by the case is drawn (street,
@@ -145,7 +147,7 @@ def told_the_truth(out_dir: Path) -> dict:
     return {"solver": {**ORACLE_SOLVER, "correlation_time_s": tau}}
 
 
-def child_calibrate(out_dir: Path, oracle: bool = False) -> dict:
+def child_calibrate(out_dir: Path, oracle: bool = False, mode: str = "joint") -> dict:
     from graphcal.config import load_project
     from graphcal.evaluation import compare_to_truth
     from graphcal.pipeline import calibrate
@@ -153,7 +155,7 @@ def child_calibrate(out_dir: Path, oracle: bool = False) -> dict:
     overrides: dict = {"output": {"rerun": False}, **(told_the_truth(out_dir) if oracle else {})}
     project = load_project(out_dir / "project.toml", overrides)
     t0 = time.perf_counter()
-    calib = calibrate(project, "joint")
+    calib = calibrate(project, mode)
     wall = time.perf_counter() - t0
     res = calib.result
     cmp = compare_to_truth(calib, out_dir / "truth.json")
@@ -190,15 +192,22 @@ def child(args) -> None:
     case = json.loads(args.case_json)
     out_dir = Path(args.dir)
     data = (child_simulate(case, out_dir) if args.child == "simulate"
-            else child_calibrate(out_dir, case.get("oracle", False)))
-    (out_dir / f"{args.child}.json").write_text(json.dumps(clean(data), indent=1))
+            else child_calibrate(out_dir, case.get("oracle", False), case.get("mode", "joint")))
+    (out_dir / f"{args.child}{_tag(case)}.json").write_text(json.dumps(clean(data), indent=1))
+
+
+def _tag(case: dict) -> str:
+    """The suffix of a child's files: a mode other than joint keeps the joint's files."""
+    mode = case.get("mode", "joint")
+    return "" if mode == "joint" else f"_{mode}"
 
 
 # ================================================================================== parent
 
 def spawn(step: str, case: dict, out_dir: Path) -> dict:
     """Run one child; its JSON plus wall time and peak RSS (from the child's own rusage)."""
-    log = out_dir / f"{step}.log"
+    tag = _tag(case) if step == "calibrate" else ""
+    log = out_dir / f"{step}{tag}.log"
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", step,
            "--case-json", json.dumps(case), "--dir", str(out_dir)]
     t0 = time.perf_counter()
@@ -210,7 +219,7 @@ def spawn(step: str, case: dict, out_dir: Path) -> dict:
     if proc.returncode != 0:
         tail = log.read_text().strip().splitlines()[-12:]
         return {"error": "\n".join(tail), "wall_s": wall}
-    data = json.loads((out_dir / f"{step}.json").read_text())
+    data = json.loads((out_dir / f"{step}{tag}.json").read_text())
     data.update({"wall_s": wall, "peak_rss_mb": usage.ru_maxrss / 1024.0})
     return data
 
@@ -384,7 +393,10 @@ def oracle_markdown(doc: dict) -> str:
 def markdown(doc: dict) -> str:
     drives = doc["drives"]
     n_pass = sum(d.get("pass", False) for d in drives.values())
-    L = [f"# graphcal drive matrix ({doc['meta']['date']}, {doc['meta']['machine']}, "
+    mode = doc["meta"].get("mode", "joint")
+    what = "" if mode == "joint" else \
+        f", {mode} (the seed's method: the navigation held as it is)"
+    L = [f"# graphcal drive matrix{what} ({doc['meta']['date']}, {doc['meta']['machine']}, "
          f"commit {doc['meta']['commit']})", "",
          f"**{n_pass} of {len(drives)} drives pass.** Targets: boresight within "
          f"{' / '.join(f'{t:g}' for t in BORESIGHT_TOLERANCE_DEG)} deg and |error| <= "
@@ -447,6 +459,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="two short drives, the smoke test")
     ap.add_argument("--oracle", action="store_true",
                     help="twelve drives calibrated as usual and told the truth's error model")
+    ap.add_argument("--mode", choices=["joint", "boresight-only"], default="joint",
+                    help="calibrate the drives in this mode (boresight-only: the seed's method, "
+                    "the trajectory held; results to matrix_boresight-only.*)")
     ap.add_argument("--only", nargs="+", metavar="NAME", help="run only these cases "
                     f"(merged into an existing matrix.json): {', '.join(CASES)}")
     ap.add_argument("--replicates", type=int, default=3,
@@ -471,10 +486,14 @@ def main() -> None:
     unknown = sorted(set(args.only or []) - set(cases))
     if unknown:
         ap.error(f"unknown case(s) {', '.join(unknown)}; cases: {', '.join(cases)}")
-    selected = {k: v for k, v in cases.items() if not args.only or k in args.only}
+    if args.mode != "joint" and (args.oracle or args.quick):
+        ap.error("--mode is for the matrix itself, not --oracle or --quick")
+    selected = {k: {**v, "mode": args.mode} if args.mode != "joint" else v
+                for k, v in cases.items() if not args.only or k in args.only}
     out = Path(args.out)
     work = out / "out" / "matrix"
-    stem = "matrix_oracle" if args.oracle else "matrix_quick" if args.quick else "matrix"
+    stem = ("matrix_oracle" if args.oracle else "matrix_quick" if args.quick
+            else "matrix" if args.mode == "joint" else f"matrix_{args.mode}")
     # The children share the cores: two drives at a time with two BLAS threads each took twice
     # as long (weak_random_walk_s207: 206 s against 96 with one thread each).
     threads = str(max(1, (os.cpu_count() or 1) // max(1, args.jobs)))
@@ -496,7 +515,7 @@ def main() -> None:
     drives = {k: drives[k] for k in cases if k in drives}
     doc = clean({
         "meta": {"date": time.strftime("%Y-%m-%d %H:%M"), "quick": args.quick,
-                 "oracle": args.oracle,
+                 "oracle": args.oracle, "mode": args.mode,
                  "machine": f"{os.uname().machine}, {os.cpu_count()} cores",
                  "commit": code_identity()["commit"], "total_s": time.perf_counter() - t0,
                  "targets": {"boresight_deg": BORESIGHT_TOLERANCE_DEG,
