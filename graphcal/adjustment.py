@@ -221,6 +221,9 @@ class Solution:
     time_offset_var: list[float | None] = field(default_factory=list)
     time_offset_cond_sigma: list[float | None] = field(default_factory=list)
     time_offset_lever_cov: list[Array | None] = field(default_factory=list)
+    # with the trajectory held: what the navigation's own errors put into each scanner's
+    # boresight, (3, 3) rad^2, beside the data's boresight_cov (None: the trajectory was free)
+    held_navigation_cov: list[Array] | None = None
 
 
 def node_key(offset: int) -> int:
@@ -1516,6 +1519,8 @@ class Adjustment:
                     [np.diag(block(node_key(first + k))) for k in range(len(times))])))
             else:
                 node_sigma.append(np.zeros((len(times), 6)))
+        held = (None if self.trajectory_free
+                else self.held_navigation_covariance(state, bore_cov))
         self.timings["covariance"] += time.perf_counter() - t0
         res = last.residuals
         predicted = float(np.sqrt(np.mean(self.patch_noise(last.patches, last.corr)[last.inliers]
@@ -1544,8 +1549,61 @@ class Adjustment:
             predicted_std_m=predicted, residual_std_m=rms_inliers, inliers=last.inliers,
             converged=state.converged,
             warnings=warnings, time_offset_var=offset_var, time_offset_cond_sigma=offset_cond,
-            time_offset_lever_cov=offset_lever,
+            time_offset_lever_cov=offset_lever, held_navigation_cov=held,
         )
+
+    def held_navigation_covariance(self, state: _SolveState, boresight_cov: list[Array]
+                                   ) -> list[Array]:
+        """(3, 3) per scanner, rad^2: what the navigation's errors move the boresight by when
+        the trajectory is held as the navigation gives it (boresight-only, the seed's method).
+
+        The held mode takes the navigation as exact, so its covariance is the data's alone:
+        on the 42 drives of bench/matrix_boresight-only.md that put 92 of 126 angles beyond 3
+        sigma (errors of 50-130 mdeg RMS against sigmas of 2-3). Yet the navigation states its
+        accuracy (smrmsg, the prior chain's correlation time): an error e of the nodes with
+        that covariance Sigma moves the estimate by Q J_b^T W J_n e (Q the boresight's
+        covariance ``boresight_cov``, J_b and J_n the observations' Jacobians by the boresight
+        and the nodes, W their final weights), which adds Q J_b^T W J_n Sigma J_n^T W J_b Q to
+        it. Sigma is
+        each node group's chain of PriorRows, whose information is sparse; it is solved per
+        group against the (3, 6K) sensitivities.
+        """
+        last = state.last
+        est = state.est
+        sums = last.data
+        _, J_nodes, J_rpy, _, _ = sums.rows(np.concatenate(est.nodes), est.boresight_rpy,
+                                           est.lever_arm, offset=est.time_offset)
+        weight = np.where(last.inliers, 1.0 / last.sigmas**2, 0.0)
+        n_params = 6 * int(self.node_offset[-1] + len(self.node_times[-1]))
+        valid = sums.nodes >= 0
+        cols = (6 * np.where(valid, sums.nodes, 0)[:, :, None] + np.arange(6)).reshape(-1)
+        rows = self.prior_rows()
+        comps = (state.prior_variance if state.prior_variance is not None
+                 else np.ones((len(rows), len(PRIOR_COMPONENTS))))
+        out = []
+        for s, sc in enumerate(self.p.scanners):
+            if not sc.estimate_boresight:
+                out.append(np.zeros((3, 3)))
+                continue
+            Q = boresight_cov[s]
+            J_b = np.einsum("mka,mk->ma", J_rpy, (sums.scanners == s).astype(float))
+            G = Q @ (J_b * weight[:, None]).T  # (3, M): the estimate's change per residual
+            # (3, P): through the node slots (unused slots have zero Jacobians)
+            contrib = G[:, :, None, None] * (J_nodes * valid[:, :, None])[None]
+            B = np.stack([np.bincount(cols, weights=c.reshape(-1), minlength=n_params)
+                          for c in contrib])
+            cov = np.zeros((3, 3))
+            for g, rg in enumerate(rows):
+                first = 6 * int(self.node_offset[g])
+                K = 6 * len(self.node_times[g])
+                A = np.zeros((len(rg.nodes), K))
+                np.add.at(A, (np.arange(len(rg.nodes))[:, None], rg.columns() - first),
+                          rg.coef)
+                N = (A.T / comps[g][rg.component]) @ A
+                Bg = B[:, first:first + K]
+                cov += Bg @ np.linalg.solve(N, Bg.T)
+            out.append(cov)
+        return out
 
     def _relinearise(self, isam: gtsam.ISAM2, values: gtsam.Values, order: gtsam.Ordering,
                      max_updates: int, tolerance: float = 1e-7) -> gtsam.Values:

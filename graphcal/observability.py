@@ -3,6 +3,8 @@
 An angle is "not determined" when its posterior sigma is above NOT_DETERMINED_RATIO of its prior
 (the data add little), "weak" when it is above WEAK_SIGMA_DEG, or above WEAK_INFLATED_SIGMA_DEG
 while the trajectory unknowns inflate it more than WEAK_INFLATION times (it trades with them).
+With the trajectory held (boresight-only) the sigma includes what the navigation's stated errors
+move the boresight by, and a weak angle says so.
 Roll is never determined when every run drives the same way (the seed's protocol needs opposite
 directions): a geometry rule on top of the covariance, which is formal there.
 """
@@ -36,6 +38,12 @@ def observability(sigma_deg: Array, cond_sigma_deg: Array, prior_deg: float, mod
         elif sigma > WEAK_SIGMA_DEG or (mode == "joint" and inflation > WEAK_INFLATION
                                          and sigma > WEAK_INFLATED_SIGMA_DEG):
             verdict = "weak"
+            if mode == "boresight-only":
+                note = (f"sigma {sigma:.4f} deg, {inflation:.0f}x the value were the "
+                        "navigation exact: the held trajectory's own errors (as its smrmsg "
+                        "states them) move it; the joint mode estimates them")
+                out.append(AngleObservability(angle, sigma, prior_deg, verdict, note))
+                continue
             trades = ("lateral shifts of the trajectory nodes" if angle == "yaw"
                       else f"the nodes' {angle} corrections")
             manoeuvre = ("pass the same walls at other headings (turns both ways, loops)"

@@ -154,10 +154,15 @@ def scanner_rows(s: Mapping[str, Any]) -> list[tuple[str, str, str, str, str, st
 
 def sigma_origin(s: Mapping[str, Any]) -> str | None:
     """Where the 1-sigma column comes from, when a jackknife ran ([solver] jackknife,
-    jackknife_blocks)."""
+    jackknife_blocks) or the trajectory was held (the navigation's errors added)."""
     runs, blocks = s.get("boresight_sigma_jackknife_deg"), s.get(
         "boresight_sigma_block_jackknife_deg")
     if not runs and not blocks:
+        if s.get("boresight_sigma_formal_deg"):  # the trajectory held (boresight-only)
+            return ("1-sigma: the data's formal ("
+                    f"{format_vector(s.get('boresight_sigma_formal_deg'), '{:.4f}')}) with what "
+                    "the held navigation's stated errors (smrmsg, the prior chain) move the "
+                    "boresight by, deg")
         return None
     parts = [f"the formal ({format_vector(s.get('boresight_sigma_formal_deg'), '{:.4f}')})"]
     if runs:

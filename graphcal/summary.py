@@ -36,11 +36,17 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
     warnings: list[str] = []
     for s, sc in enumerate(problem.scanners):
         formal = np.degrees(np.sqrt(np.clip(np.diag(sol.boresight_cov[s]), 0, None)))
+        held = None
+        if sol.held_navigation_cov is not None:  # the trajectory held: its errors count too
+            held = np.degrees(np.sqrt(np.clip(np.diag(sol.boresight_cov[s]
+                                                      + sol.held_navigation_cov[s]), 0, None)))
         spread = (jackknife.sigma_deg[s] if jackknife is not None
                   and jackknife.sigma_deg is not None else None)
         block = (jackknife.block_sigma_deg[s] if jackknife is not None
                  and jackknife.block_sigma_deg is not None else None)
         sigma = formal if spread is None else np.maximum(formal, spread)
+        if held is not None:
+            sigma = np.maximum(sigma, held)
         if block is not None:
             sigma = np.maximum(sigma, block)
         cond = np.degrees(sol.boresight_cond_sigma[s])
@@ -61,7 +67,8 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
             lever_arm_m=sol.estimate.lever_arm[s].copy(), lever_arm_sigma_m=lever_sigma,
             nominal_boresight_rpy_deg=np.degrees(sc.boresight_rpy),
             estimated=sc.estimate_boresight, observability=obs,
-            formal_sigma_deg=formal if spread is not None or block is not None else None,
+            formal_sigma_deg=(formal if spread is not None or block is not None
+                              or held is not None else None),
             jackknife_sigma_deg=spread,
             jackknife_groups=jackknife.groups if jackknife is not None and spread is not None
             and jackknife.grouped else None,

@@ -130,6 +130,20 @@ def test_weak_gnss_joint_beats_the_seeds_boresight_only(sims):
     assert joint.good_rms_after_m <= joint.good_rms_before_m
 
 
+def test_boresight_only_sigma_counts_the_held_navigation(sims):
+    """The seed's method takes the navigation as exact; its stated errors (smrmsg, the prior
+    chain) still move the boresight, and the reported sigma says by how much: it covers the
+    error that the data-only sigma puts at many sigmas, and the verdicts name the cause."""
+    calib, cmp = run("weak_gnss", sims, "boresight-only")
+    s = calib.result.scanners["VZ-400"]
+    ratio = np.abs(cmp.boresight_error_deg["VZ-400"]) / s.formal_sigma_deg
+    print("boresight-only error", cmp.boresight_error_deg["VZ-400"], "sigma",
+          s.boresight_sigma_deg, "data alone", s.formal_sigma_deg, "error / data-alone", ratio)
+    assert np.all(cmp.sigma_ratio["VZ-400"] <= 3.0), cmp.sigma_ratio
+    assert ratio.max() > 3.0  # what the data-only sigma claimed
+    assert all(o.verdict != "determined" and "navigation" in o.note for o in s.observability)
+
+
 def test_nodes_closer_together_where_gnss_is_weak(sims):
     """By default ([solver] weak_node_interval_s = 0.1) the nodes are 0.1 s apart where the
     smrmsg is raised (above 1.5x its median) and node_interval_s (1 s) elsewhere, and the weak

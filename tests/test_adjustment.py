@@ -242,6 +242,12 @@ def test_boresight_only_sigma_is_far_too_small(drive):
     assert np.abs(err_bo[:2]).max() > 1.5 * np.abs(err_jt[:2]).max()
     # residuals: the nav errors stay in them
     assert bo.residuals_after.std() > 5 * jt.residuals_after.std()
+    # what the result reports: the held navigation's stated errors counted too, which covers
+    held = np.degrees(np.sqrt(np.diag(bo.boresight_cov[0] + bo.held_navigation_cov[0])))
+    print(f"boresight-only sigma with the held navigation {held} deg")
+    assert np.all(np.abs(err_bo) <= 3 * held)
+    assert np.all(held > 3 * s_bo)
+    assert jt.held_navigation_cov is None  # the joint estimates the trajectory instead
 
 
 def test_one_driving_direction_flags_roll(joint):

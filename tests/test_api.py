@@ -64,6 +64,11 @@ def test_write_outputs_then_adjust_with_the_calibration(sim, calib, tmp_path):
     data = json.loads((tmp_path / "cal" / "calibration.json").read_text())
     np.testing.assert_allclose(data["scanners"]["VZ-400"]["boresight_rpy_deg"],
                                calib.result.scanners["VZ-400"].boresight_rpy_deg)
+    # boresight-only: the sigma counts the held navigation's stated errors, and says so
+    protocol = (tmp_path / "cal" / "protocol.txt").read_text()
+    assert "the held navigation's stated errors" in protocol
+    s = data["scanners"]["VZ-400"]
+    assert np.all(np.array(s["boresight_sigma_deg"]) > np.array(s["boresight_sigma_formal_deg"]))
 
     strips = graphcal.adjust(sim.project, tmp_path / "cal")
     assert strips.result.mode == "strip"
