@@ -369,6 +369,7 @@ class Adjustment:
         self.trajectory_free = problem.estimate_trajectory
         # Correlation time of each prior component (PRIOR_COMPONENTS), s.
         self.tau = np.full(len(PRIOR_COMPONENTS), float(self.cfg.solver.correlation_time_s))
+        self._linear_cache: LinearResiduals | None = None  # the variance iterations' residuals
         self.timings: dict[str, float] = {"patches": 0.0, "matching": 0.0, "factors": 0.0,
                                           "solve": 0.0, "covariance": 0.0,
                                           "correlation_time": 0.0, "jackknife": 0.0}
@@ -1328,9 +1329,10 @@ class Adjustment:
         share = inliers.mean()
         sigma0 = 1.0
         delta = np.zeros_like(x0)
+        linear = self._linear_residuals(data, est)
         for step in range(steps or cfg.variance_iterations):
             delta, q, tr_obs = system.solve(f_obs, prior)
-            res = self.residuals(data, self._from_vector(x0 + delta, est))
+            res = linear.at(self._from_vector(x0 + delta, est))
             omega = float(np.sum((res[inliers] / sigmas[inliers]) ** 2)) / f_obs
             r_obs = n_obs - tr_obs * share
             ratio_obs = omega / max(r_obs, 1.0)
@@ -1346,6 +1348,15 @@ class Adjustment:
             if change < 1e-2:
                 break
         return f_obs, prior, delta, sigma0
+
+    def _linear_residuals(self, data: PairSums, est: Estimate) -> LinearResiduals:
+        """The residuals of ``data`` to first order about ``est``, made once for every
+        variance iteration on that linearisation (the main one and each candidate
+        correlation time's)."""
+        kept = self._linear_cache
+        if kept is None or kept.data is not data or not kept.about(est):
+            kept = self._linear_cache = LinearResiduals(data, est)
+        return kept
 
     def _prior_components(self, rows: list[PriorRows], x: Array, q: list[Array], prior: Array
                           ) -> Array:
@@ -1694,6 +1705,48 @@ class Adjustment:
     def _max_change(a: gtsam.Values, b: gtsam.Values, order: gtsam.Ordering) -> float:
         return max(float(np.max(np.abs(a.atVector(order.at(i)) - b.atVector(order.at(i)))))
                    for i in range(order.size()))
+
+
+class LinearResiduals:
+    """The correspondences' residuals to first order about an estimate: r0 + J (x - x0).
+
+    The variance components iterate on the problem linearised at an estimate (the chain is
+    linear, the observations to first order), so their residuals at each step's solution can
+    be the linearisation's too: one evaluation of the sums with Jacobians per outer iteration
+    instead of one without them per step. In the nodes the small-angle residual is linear
+    already (up to its product with the boresight's change); what the first order drops is
+    the residual's curvature in the boresight, below 0.01 mm over 30 m of range for a step of
+    0.1 mdeg, and the steps of an iteration's variance components are smaller than that.
+    """
+
+    def __init__(self, data: PairSums, est: Estimate) -> None:
+        self.data, self.est = data, est.copy()
+        self.r0, self.J_nodes, self.J_rpy, self.J_lever, self.J_offset = data.rows(
+            np.concatenate(est.nodes), est.boresight_rpy, est.lever_arm,
+            offset=est.time_offset)
+        # unused slots have zero Jacobians: any index does for them
+        self.nodes = np.where(data.nodes >= 0, data.nodes, 0)
+        self.scanners = np.where(data.scanners >= 0, data.scanners, 0)
+
+    def about(self, est: Estimate) -> bool:
+        """Whether ``est`` is the estimate these were made about."""
+        a, b = self.est, est
+        return (np.array_equal(a.boresight_rpy, b.boresight_rpy)
+                and np.array_equal(a.lever_arm, b.lever_arm)
+                and np.array_equal(a.time_offset, b.time_offset)
+                and all(np.array_equal(x, y) for x, y in zip(a.nodes, b.nodes, strict=True)))
+
+    def at(self, est: Estimate) -> Array:
+        """(M,) the residuals at ``est`` to first order."""
+        d_nodes = np.concatenate(est.nodes) - np.concatenate(self.est.nodes)
+        r = self.r0 + np.einsum("mjk,mjk->m", self.J_nodes, d_nodes[self.nodes])
+        for J, d in ((self.J_rpy, est.boresight_rpy - self.est.boresight_rpy),
+                     (self.J_lever, est.lever_arm - self.est.lever_arm)):
+            r += np.einsum("msk,msk->m", J, d[self.scanners])
+        if self.J_offset is not None:
+            r += np.sum(self.J_offset * (est.time_offset - self.est.time_offset)[self.scanners],
+                        axis=1)
+        return r
 
 
 @dataclass

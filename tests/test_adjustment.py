@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graphcal.adjustment import (BLOCK_MAX_NODES, Adjustment, NodePrior, PriorRows, Problem,
-                                 ScannerSetup)
+from graphcal.adjustment import (BLOCK_MAX_NODES, Adjustment, LinearResiduals, NodePrior,
+                                 PriorRows, Problem, ScannerSetup)
 from graphcal.config import parse_config
 from graphcal.errors import SolverError
 from graphcal.model import RunGeometry
@@ -219,6 +219,32 @@ def test_isam2_and_lm_agree(joint, joint_lm):
     assert abs(diff[2]) < 0.1 * _sigma_deg(joint)[2]
     nodes = np.concatenate(joint.estimate.nodes) - np.concatenate(joint_lm.estimate.nodes)
     assert np.abs(nodes[:, 3:]).max() < 1e-3
+
+
+def test_linear_residuals_are_the_residuals_to_first_order(drive):
+    """The variance iterations take the residuals of each step from the linearisation: exact
+    in the nodes (the small-angle model is linear in them), first order in the boresight."""
+    prob = Problem(drive.runs, [ScannerSetup("s", np.zeros(3), LEVER.copy())],
+                   _priors(drive.runs), _config())
+    adj = Adjustment(prob)
+    est = adj.initial_estimate()
+    patches, corr = adj.associate(est)
+    data, _ = adj.sums_in_block_order(patches, corr)
+    at = moved_estimate(est, seed=3)
+    linear = LinearResiduals(data, at)
+    assert linear.about(at) and not linear.about(est)
+    nodes_only = at.copy()
+    for a, b in zip(nodes_only.nodes, moved_estimate(est, seed=4).nodes):
+        a[:] = b
+    exact = adj.residuals(data, nodes_only)
+    assert np.abs(linear.at(nodes_only) - exact).max() < 1e-9 * np.abs(exact).max()
+    # a step of 0.1 mdeg in each angle: the dropped curvature is far below the patch noise
+    step = nodes_only.copy()
+    step.boresight_rpy += np.radians(1e-4)
+    gap = np.abs(linear.at(step) - adj.residuals(data, step)).max()
+    moved = np.abs(adj.residuals(data, step) - exact).max()
+    print(f"first-order gap {gap * 1e6:.3f} um for a step that moves residuals {moved * 1e3:.3f} mm")
+    assert gap < 1e-6 and gap < 0.01 * moved
 
 
 def test_boresight_only_sigma_is_far_too_small(drive):
