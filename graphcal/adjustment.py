@@ -1250,6 +1250,7 @@ class Adjustment:
                                                               state.est, start[1], start[0])
         state.obs_variance = float(np.clip(state.obs_variance * f_obs, 1e-6, 1e4))
         state.prior_variance = prior
+        self._linear_cache = None  # the next iteration linearises elsewhere
         return sigma0
 
     def _linear_system(self, rows: list[PriorRows], priors: gtsam.NonlinearFactorGraph,
@@ -1570,14 +1571,14 @@ class Adjustment:
 
         The held mode takes the navigation as exact, so its covariance is the data's alone:
         on the 42 drives of bench/matrix_boresight-only.md that put 92 of 126 angles beyond 3
-        sigma (errors of 50-130 mdeg RMS against sigmas of 2-3). Yet the navigation states its
-        accuracy (smrmsg, the prior chain's correlation time): an error e of the nodes with
-        that covariance Sigma moves the estimate by Q J_b^T W J_n e (Q the boresight's
-        covariance ``boresight_cov``, J_b and J_n the observations' Jacobians by the boresight
-        and the nodes, W their final weights), which adds Q J_b^T W J_n Sigma J_n^T W J_b Q to
-        it. Sigma is
-        each node group's chain of PriorRows, whose information is sparse; it is solved per
-        group against the (3, 6K) sensitivities.
+        sigma (errors of 50-130 mdeg RMS against sigmas of 2-3 mdeg). Yet the navigation
+        states its accuracy (smrmsg, the prior chain's correlation time): an error e of the
+        nodes with that covariance Sigma moves the estimate by Q J_b^T W J_n e (Q the
+        boresight's covariance ``boresight_cov``, J_b and J_n the observations' Jacobians by
+        the boresight and the nodes, W their final weights), which adds
+        Q J_b^T W J_n Sigma J_n^T W J_b Q to it. Sigma is each node group's chain of
+        PriorRows: its information is solved per group against the (3, 6K) sensitivities.
+        A lever arm estimated in this mode keeps the data's sigma.
         """
         last = state.last
         est = state.est
