@@ -369,7 +369,6 @@ class Adjustment:
         self.trajectory_free = problem.estimate_trajectory
         # Correlation time of each prior component (PRIOR_COMPONENTS), s.
         self.tau = np.full(len(PRIOR_COMPONENTS), float(self.cfg.solver.correlation_time_s))
-        self._linear_cache: LinearResiduals | None = None  # the variance iterations' residuals
         self.timings: dict[str, float] = {"patches": 0.0, "matching": 0.0, "factors": 0.0,
                                           "solve": 0.0, "covariance": 0.0,
                                           "correlation_time": 0.0, "jackknife": 0.0}
@@ -734,11 +733,7 @@ class Adjustment:
         index = np.arange(len(sums)) if mask is None else np.flatnonzero(mask)
         if len(index) == 0:
             return np.zeros(0), []
-        kernel = self.cfg.solver.robust_kernel
-        u = self.residuals(sums, est)[index] / sigmas[index]
-        row_sigma = np.full(len(sums), np.inf)
-        row_sigma[index] = sigmas[index] / np.sqrt(robust_weights(u, kernel,
-                                                                  self.cfg.solver.robust_k))
+        row_sigma = self.row_sigmas(sums, sigmas, est, index)
         nodes, scanners = sums.nodes[index], sums.scanners[index]
         key = (block_keys(nodes, scanners, self.block_windows()) if self.trajectory_free
                else scanners)
@@ -753,6 +748,17 @@ class Adjustment:
         blocks = list(zip(np.split(rows, bounds[1:-1]), block_nodes,
                           (u.tolist() for u in used), strict=True))
         return row_sigma, blocks
+
+    def row_sigmas(self, sums: PairSums, sigmas: Array, est: Estimate,
+                   index: NDArray[np.int64]) -> Array:
+        """(M,) each correspondence's sigma with the robust kernel's weight at ``est`` folded
+        in, infinite outside ``index`` (the rows the factors hold)."""
+        cfg = self.cfg.solver
+        u = self.residuals(sums, est)[index] / sigmas[index]
+        row_sigma = np.full(len(sums), np.inf)
+        row_sigma[index] = sigmas[index] / np.sqrt(robust_weights(u, cfg.robust_kernel,
+                                                                  cfg.robust_k))
+        return row_sigma
 
     def observation_blocks(self, sums: PairSums, sigmas: Array, est: Estimate,
                            mask: NDArray[np.bool_] | None = None) -> list[gtsam.CustomFactor]:
@@ -1231,13 +1237,14 @@ class Adjustment:
         rows = self.prior_rows() if self.trajectory_free else []
         system = self._linear_system(rows, priors, obs, values, order, x0, state.prior_variance,
                                      priors_at)
-        f_obs, prior, _, sigma0 = self._variance_iteration(system, data, sigmas, inliers,
+        linear = LinearResiduals(data, state.est)  # every step's residuals on this system
+        f_obs, prior, _, sigma0 = self._variance_iteration(system, linear, sigmas, inliers,
                                                            state.est, state.prior_variance)
         if rows and cfg.select_correlation_time and not state.tau_settled:
             # chosen again at each iteration until a choice keeps the last one
             t_select = time.perf_counter()
             full = state.tau_selections == 0
-            tau, start = self._select_correlation_times(system, data, sigmas, inliers,
+            tau, start = self._select_correlation_times(system, linear, sigmas, inliers,
                                                         state.est, f_obs, prior, full)
             state.tau_changed = bool(np.any(tau != self.tau))
             state.tau_settled = state.tau_selections > 0 and not state.tau_changed
@@ -1246,11 +1253,10 @@ class Adjustment:
             if state.tau_changed:  # the chosen chain's components, on from the candidate's
                 self.tau = tau
                 system = system.with_rows(self.prior_rows())
-                f_obs, prior, _, _ = self._variance_iteration(system, data, sigmas, inliers,
+                f_obs, prior, _, _ = self._variance_iteration(system, linear, sigmas, inliers,
                                                               state.est, start[1], start[0])
         state.obs_variance = float(np.clip(state.obs_variance * f_obs, 1e-6, 1e4))
         state.prior_variance = prior
-        self._linear_cache = None  # the next iteration linearises elsewhere
         return sigma0
 
     def _linear_system(self, rows: list[PriorRows], priors: gtsam.NonlinearFactorGraph,
@@ -1264,7 +1270,8 @@ class Adjustment:
         return kind(self, rows, priors, obs, fixed, values, order, x0, prior)
 
     def _select_correlation_times(self, system: _SparseVariances | _DenseVariances,
-                                  data: PairSums, sigmas: Array, inliers: NDArray[np.bool_],
+                                  linear: LinearResiduals, sigmas: Array,
+                                  inliers: NDArray[np.bool_],
                                   est: Estimate, f_obs: float, prior: Array, full: bool
                                   ) -> tuple[Array, tuple[float, Array]]:
         """The correlation time of each prior component with the largest evidence, and the
@@ -1294,8 +1301,9 @@ class Adjustment:
 
         def evidence(tau: Array, start: tuple[float, Array]) -> tuple[float, tuple[float, Array]]:
             trial = system.with_rows(self._rows_for(tau))
-            f, comps, _, _ = self._variance_iteration(trial, data, sigmas, inliers, est, start[1],
-                                                      start[0], steps=SELECTION_VCE_STEPS)
+            f, comps, _, _ = self._variance_iteration(trial, linear, sigmas, inliers, est,
+                                                      start[1], start[0],
+                                                      steps=SELECTION_VCE_STEPS)
             return trial.log_evidence(f, comps, n_obs), (f, comps)
 
         best_tau, best_at = self.tau.copy(), (f_obs, prior)
@@ -1312,12 +1320,14 @@ class Adjustment:
                     best, best_tau, best_at = ev, cand, at
         return best_tau, best_at
 
-    def _variance_iteration(self, system: _SparseVariances | _DenseVariances, data: PairSums,
-                            sigmas: Array, inliers: NDArray[np.bool_], est: Estimate,
-                            prior: Array, f_obs: float = 1.0, steps: int | None = None
-                            ) -> tuple[float, Array, Array, float]:
+    def _variance_iteration(self, system: _SparseVariances | _DenseVariances,
+                            linear: LinearResiduals, sigmas: Array, inliers: NDArray[np.bool_],
+                            est: Estimate, prior: Array, f_obs: float = 1.0,
+                            steps: int | None = None) -> tuple[float, Array, Array, float]:
         """Foerstner's iteration on one linearised system from the components ``prior`` and
-        ``f_obs`` (the observations' factor on the variance their ``sigmas`` state).
+        ``f_obs`` (the observations' factor on the variance their ``sigmas`` state), the
+        residuals of each step's solution from ``linear`` (the observations linearised at
+        ``est``, the system's point).
 
         Returns the observations' factor on their current variance, the prior components, the
         step from the linearisation point, and sigma0 at the first step's weights.
@@ -1330,7 +1340,6 @@ class Adjustment:
         share = inliers.mean()
         sigma0 = 1.0
         delta = np.zeros_like(x0)
-        linear = self._linear_residuals(data, est)
         for step in range(steps or cfg.variance_iterations):
             delta, q, tr_obs = system.solve(f_obs, prior)
             res = linear.at(self._from_vector(x0 + delta, est))
@@ -1349,15 +1358,6 @@ class Adjustment:
             if change < 1e-2:
                 break
         return f_obs, prior, delta, sigma0
-
-    def _linear_residuals(self, data: PairSums, est: Estimate) -> LinearResiduals:
-        """The residuals of ``data`` to first order about ``est``, made once for every
-        variance iteration on that linearisation (the main one and each candidate
-        correlation time's)."""
-        kept = self._linear_cache
-        if kept is None or kept.data is not data or not kept.about(est):
-            kept = self._linear_cache = LinearResiduals(data, est)
-        return kept
 
     def _prior_components(self, rows: list[PriorRows], x: Array, q: list[Array], prior: Array
                           ) -> Array:
@@ -1487,10 +1487,11 @@ class Adjustment:
         return est
 
     @staticmethod
-    def _dense_rows(rows: PriorRows, n_cols: int) -> Array:
-        """The chain rows as a dense (L, P) matrix (both nodes of the first row are one)."""
+    def _dense_rows(rows: PriorRows, n_cols: int, first: int = 0) -> Array:
+        """The chain rows as a dense (L, P) matrix over the columns from ``first`` on (both
+        nodes of the first row are one)."""
         A = np.zeros((len(rows.nodes), n_cols))
-        cols = rows.columns()
+        cols = rows.columns() - first
         np.add.at(A, (np.arange(len(cols))[:, None], cols), rows.coef)
         return A
 
@@ -1585,7 +1586,8 @@ class Adjustment:
         sums = last.data
         _, J_nodes, J_rpy, _, _ = sums.rows(np.concatenate(est.nodes), est.boresight_rpy,
                                            est.lever_arm, offset=est.time_offset)
-        weight = np.where(last.inliers, 1.0 / last.sigmas**2, 0.0)
+        # the weights the covariance has: the final sigmas with the kernel's weights folded in
+        weight = 1.0 / self.row_sigmas(sums, last.sigmas, est, np.flatnonzero(last.inliers))**2
         n_params = 6 * int(self.node_offset[-1] + len(self.node_times[-1]))
         valid = sums.nodes >= 0
         cols = (6 * np.where(valid, sums.nodes, 0)[:, :, None] + np.arange(6)).reshape(-1)
@@ -1608,9 +1610,7 @@ class Adjustment:
             for g, rg in enumerate(rows):
                 first = 6 * int(self.node_offset[g])
                 K = 6 * len(self.node_times[g])
-                A = np.zeros((len(rg.nodes), K))
-                np.add.at(A, (np.arange(len(rg.nodes))[:, None], rg.columns() - first),
-                          rg.coef)
+                A = self._dense_rows(rg, K, first)  # the group's own columns
                 N = (A.T / comps[g][rg.component]) @ A
                 Bg = B[:, first:first + K]
                 cov += Bg @ np.linalg.solve(N, Bg.T)
@@ -1721,21 +1721,13 @@ class LinearResiduals:
     """
 
     def __init__(self, data: PairSums, est: Estimate) -> None:
-        self.data, self.est = data, est.copy()
+        self.est = est.copy()
         self.r0, self.J_nodes, self.J_rpy, self.J_lever, self.J_offset = data.rows(
             np.concatenate(est.nodes), est.boresight_rpy, est.lever_arm,
             offset=est.time_offset)
         # unused slots have zero Jacobians: any index does for them
         self.nodes = np.where(data.nodes >= 0, data.nodes, 0)
         self.scanners = np.where(data.scanners >= 0, data.scanners, 0)
-
-    def about(self, est: Estimate) -> bool:
-        """Whether ``est`` is the estimate these were made about."""
-        a, b = self.est, est
-        return (np.array_equal(a.boresight_rpy, b.boresight_rpy)
-                and np.array_equal(a.lever_arm, b.lever_arm)
-                and np.array_equal(a.time_offset, b.time_offset)
-                and all(np.array_equal(x, y) for x, y in zip(a.nodes, b.nodes, strict=True)))
 
     def at(self, est: Estimate) -> Array:
         """(M,) the residuals at ``est`` to first order."""
