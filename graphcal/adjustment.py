@@ -149,8 +149,12 @@ BLOCK_MAX_NODES = 8
 # The shortest correlation time the evidence may choose, in node intervals.
 MIN_TAU_NODE_INTERVALS = 2.5
 # Foerstner steps for each candidate correlation time (from the components converged under the
-# current one; the chosen one then iterates to convergence).
-SELECTION_VCE_STEPS = 2
+# current one; the chosen one then iterates to convergence). One step takes a component most of
+# the way (an iteration's steps shrink about 0.4x each) and the evidence is flat at its maximum.
+SELECTION_VCE_STEPS = 1
+# A variance-component iteration on one linearisation has settled when no log component moves by
+# more than this fraction of [solver] variance_tolerance in a step (the stage's own test).
+VCE_STEP_SHARE = 1 / 3
 # The block factors' robust weights are made again at each solution of an association until the
 # points move less than this (a bound over 30 m of range), at most IRLS_PASSES times more (a pass
 # is one Gauss-Newton step).
@@ -1327,7 +1331,9 @@ class Adjustment:
         """Foerstner's iteration on one linearised system from the components ``prior`` and
         ``f_obs`` (the observations' factor on the variance their ``sigmas`` state), the
         residuals of each step's solution from ``linear`` (the observations linearised at
-        ``est``, the system's point).
+        ``est``, the system's point). Where a component's last three steps shrink by one rate
+        (the iteration converges linearly, slowly where a component is barely seen: 0.75 a step
+        on the city's first iteration), it goes on to their limit (:func:`extrapolated_limit`).
 
         Returns the observations' factor on their current variance, the prior components, the
         step from the linearisation point, and sigma0 at the first step's weights.
@@ -1340,6 +1346,8 @@ class Adjustment:
         share = inliers.mean()
         sigma0 = 1.0
         delta = np.zeros_like(x0)
+        lo, hi = cfg.prior_scale_bounds
+        path: list[Array] = []  # the iterates since the first step or the last extrapolation
         for step in range(steps or cfg.variance_iterations):
             delta, q, tr_obs = system.solve(f_obs, prior)
             res = linear.at(self._from_vector(x0 + delta, est))
@@ -1355,8 +1363,19 @@ class Adjustment:
             change = max(abs(np.log(new_f / f_obs)),
                          float(np.max(np.abs(np.log(new_prior / prior)))) if prior.size else 0.0)
             f_obs, prior = new_f, new_prior
-            if change < 1e-2:
+            if change < VCE_STEP_SHARE * cfg.variance_tolerance:
                 break
+            path.append(np.log(np.r_[f_obs, prior.ravel()]))
+            if len(path) == 4:  # the last three steps: on to where their geometric decay ends
+                u = extrapolated_limit(*path)
+                path.pop(0)
+                moved = u != path[-1]
+                if np.any(moved):  # within the components' bounds (the held ones stay put)
+                    f_obs = float(np.exp(u[0]))
+                    prior = np.where(moved[1:].reshape(prior.shape),
+                                     np.clip(np.exp(u[1:]).reshape(prior.shape), lo**2, hi**2),
+                                     prior)
+                    path = [np.log(np.r_[f_obs, prior.ravel()])]
         return f_obs, prior, delta, sigma0
 
     def _prior_components(self, rows: list[PriorRows], x: Array, q: list[Array], prior: Array
@@ -1775,6 +1794,23 @@ class _SolveState:
     tau_changed: bool = False  # whether the last choice changed them
     tau_settled: bool = False  # a later choice kept them: not chosen again
     warnings: list[str] = field(default_factory=list)
+
+
+def extrapolated_limit(u0: Array, u1: Array, u2: Array, u3: Array, max_rate: float = 0.8,
+                       agree: float = 0.2) -> Array:
+    """The limit of a linearly converging fixed-point iteration from four of its iterates,
+    component by component (Aitken's delta-squared): where the steps shrink by the same rate
+    0 < rho <= ``max_rate`` twice in a row (within ``agree``), the remaining steps sum to
+    d3 rho / (1 - rho). A component whose steps do not decay so (the first steps of an
+    iteration, which jump as components become seen or pooled; a step that grew, turned or
+    vanished) stays at ``u3``: the extrapolation is at most ``max_rate / (1 - max_rate)`` times
+    the last step."""
+    d1, d2, d3 = u1 - u0, u2 - u1, u3 - u2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r1 = np.where(np.abs(d1) > 1e-12, d2 / d1, 0.0)
+        r2 = np.where(np.abs(d2) > 1e-12, d3 / d2, 0.0)
+    rate = np.where((r2 > 0.0) & (r2 <= max_rate) & (np.abs(r2 - r1) <= agree), r2, 0.0)
+    return u3 + d3 * rate / (1.0 - rate)
 
 
 def block_keys(nodes: NDArray[np.int64], scanners: NDArray[np.int64], window: NDArray[np.int64]

@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import graphcal.adjustment as adjustment
 from graphcal.adjustment import (BLOCK_MAX_NODES, Adjustment, LinearResiduals, NodePrior,
-                                 PriorRows, Problem, ScannerSetup)
+                                 PriorRows, Problem, ScannerSetup, extrapolated_limit)
 from graphcal.config import parse_config
 from graphcal.errors import SolverError
 from graphcal.model import RunGeometry
@@ -342,6 +343,62 @@ def test_chain_log_determinant_is_that_of_its_dense_information():
     A = Adjustment._dense_rows(rows, 6 * (4 + len(times)))[:, 24:]
     _, expected = np.linalg.slogdet((A.T / variance[rows.component]) @ A)
     assert rows.log_det_information(variance) == pytest.approx(expected, rel=1e-10)
+
+
+def test_extrapolated_limit_of_geometric_steps():
+    """Components whose steps shrink geometrically go to their limit in one extrapolation; a
+    component whose steps grew, turned, vanished, changed their rate or decay slower than the
+    bound stays where the last step left it."""
+    limit = np.array([0.0, 1.0, -2.0, 0.5, 0.3, 0.0])
+    rate = np.array([0.3, 0.75, 0.5, 1.5, -0.5, 0.9])
+    first = np.array([1.0, -0.4, 0.8, 0.1, 0.2, 0.5])
+    u = [limit - first * rate**k / (1.0 - rate) for k in range(4)]
+    got = extrapolated_limit(*u)
+    assert got[:3] == pytest.approx(limit[:3], abs=1e-12)
+    assert got[3:] == pytest.approx(u[3][3:], abs=1e-12)  # grew, turned, beyond 0.8
+    assert extrapolated_limit(*[u[0]] * 4) == pytest.approx(u[0])  # no step: nothing to extend
+    jump = [u[0] - 5.0 * first, *u[1:]]  # the first step no part of the decay: rates disagree
+    assert extrapolated_limit(*jump)[:3] == pytest.approx(u[3][:3], abs=1e-12)
+
+
+def test_extrapolated_variance_components_settle_where_the_plain_steps_do(monkeypatch):
+    """The extrapolation changes how fast the Foerstner iteration settles, never where: on a
+    joint's last linearised system, from components far off (the prior at 1/20, the
+    observations at 20x), the iteration with it (which here extrapolates some components) and
+    without it end at the same components, the extrapolated one in no more steps. (The synthetic
+    drives settle within five steps, too few to gain from it: the city's first iteration, 12
+    steps at a rate of 0.75, is where it pays.)"""
+    calls = []
+    iterate = Adjustment._variance_iteration
+    monkeypatch.setattr(Adjustment, "_variance_iteration",
+                        lambda self, *a, **k: calls.append((self, a, k)) or iterate(self, *a, **k))
+    _solve(make_drive(node_interval=0.5).runs)
+    adj, (system, linear, sigmas, inliers, est, prior), _ = [c for c in calls if not c[2]][-1]
+    monkeypatch.undo()
+    steps, moved = [], []
+    solve, extrapolate = type(system).solve, adjustment.extrapolated_limit
+    monkeypatch.setattr(type(system), "solve",
+                        lambda self, *a: steps.append(1) or solve(self, *a))
+
+    def settle(limit):
+        monkeypatch.setattr(adjustment, "extrapolated_limit", limit)
+        steps.clear()
+        f, comps, _, _ = adj._variance_iteration(system, linear, sigmas, inliers, est,
+                                                 0.05 * prior, 20.0)
+        return f, comps, len(steps)
+
+    def counted(*u):
+        out = extrapolate(*u)
+        moved.append(int(np.sum(out != u[-1])))
+        return out
+
+    f_fast, comps_fast, n_fast = settle(counted)
+    f_plain, comps_plain, n_plain = settle(lambda *u: u[-1])
+    print(f"steps: {n_fast} extrapolated ({moved} components moved), {n_plain} plain")
+    assert sum(moved) > 0 and n_fast <= n_plain
+    assert np.log(comps_fast / comps_plain) == pytest.approx(0.0, abs=0.05)
+    assert np.log(f_fast / f_plain) == pytest.approx(0.0, abs=0.05)
+    assert abs(np.log(f_fast / 20.0)) > 2.0  # it left the start
 
 
 @pytest.mark.parametrize("periods, fast", [((3.0, 5.0), True), ((400.0, 800.0), False)])
