@@ -228,6 +228,7 @@ class Solution:
     # with the trajectory held: what the navigation's own errors put into each scanner's
     # boresight, (3, 3) rad^2, beside the data's boresight_cov (None: the trajectory was free)
     held_navigation_cov: list[Array] | None = None
+    sums: PairSums | None = None  # the correspondences' sums (the drop-outs linearise them)
 
 
 def node_key(offset: int) -> int:
@@ -729,15 +730,15 @@ class Adjustment:
         return factors
 
     def _blocks(self, sums: PairSums, sigmas: Array, est: Estimate,
-                mask: NDArray[np.bool_] | None) -> tuple[Array, list[tuple[NDArray[np.int64],
-                                                                        Array, list[int]]]]:
+                mask: NDArray[np.bool_] | None, residuals: Array | None = None
+                ) -> tuple[Array, list[tuple[NDArray[np.int64], Array, list[int]]]]:
         """How :meth:`observation_blocks` groups the correspondences ``mask``: the rows' sigmas
         with the robust weights at ``est`` folded in, and per block its rows (into ``sums``),
-        its nodes (global indices) and its scanners."""
+        its nodes (global indices) and its scanners. ``residuals``: at ``est``, if known."""
         index = np.arange(len(sums)) if mask is None else np.flatnonzero(mask)
         if len(index) == 0:
             return np.zeros(0), []
-        row_sigma = self.row_sigmas(sums, sigmas, est, index)
+        row_sigma = self.row_sigmas(sums, sigmas, est, index, residuals)
         nodes, scanners = sums.nodes[index], sums.scanners[index]
         key = (block_keys(nodes, scanners, self.block_windows()) if self.trajectory_free
                else scanners)
@@ -754,11 +755,13 @@ class Adjustment:
         return row_sigma, blocks
 
     def row_sigmas(self, sums: PairSums, sigmas: Array, est: Estimate,
-                   index: NDArray[np.int64]) -> Array:
+                   index: NDArray[np.int64], residuals: Array | None = None) -> Array:
         """(M,) each correspondence's sigma with the robust kernel's weight at ``est`` folded
-        in, infinite outside ``index`` (the rows the factors hold)."""
+        in, infinite outside ``index`` (the rows the factors hold); ``residuals`` at ``est``,
+        if known."""
         cfg = self.cfg.solver
-        u = self.residuals(sums, est)[index] / sigmas[index]
+        r = self.residuals(sums, est) if residuals is None else residuals
+        u = r[index] / sigmas[index]
         row_sigma = np.full(len(sums), np.inf)
         row_sigma[index] = sigmas[index] / np.sqrt(robust_weights(u, cfg.robust_kernel,
                                                                   cfg.robust_k))
@@ -806,7 +809,8 @@ class Adjustment:
         return factors
 
     def linear_observation_blocks(self, sums: PairSums, sigmas: Array, est: Estimate,
-                                  mask: NDArray[np.bool_] | None
+                                  mask: NDArray[np.bool_] | None,
+                                  evaluated: LinearResiduals | None = None
                                   ) -> Callable[[Estimate], list[gtsam.LinearContainerFactor]]:
         """The block factors of :meth:`observation_blocks` (weights at ``est``) as a function
         of the point they are linearised at: linear factors in the unknowns themselves, what
@@ -818,8 +822,13 @@ class Adjustment:
         of all its keys (built through a GaussianConditional, the one binding that takes any
         number of terms), held at the zero point (LinearContainerFactor), exact at any values
         as the navigation priors are.
+
+        ``evaluated``: the sums' rows at ``est`` (their residuals and Jacobians), when the
+        caller has them: the blocks at ``est`` of many masks (the drop-outs') then take them
+        from there instead of evaluating the sums again for each.
         """
-        row_sigma, blocks = self._blocks(sums, sigmas, est, mask)
+        row_sigma, blocks = self._blocks(sums, sigmas, est, mask,
+                                         None if evaluated is None else evaluated.r0)
         if not blocks:
             return lambda at: []
         rows = np.concatenate([r for r, _, _ in blocks])
@@ -859,8 +868,11 @@ class Adjustment:
 
         def at(x: Estimate) -> list[gtsam.LinearContainerFactor]:
             all_nodes = np.concatenate(x.nodes)
-            r, J_nodes, J_rpy, J_lever, J_offset = sums.rows(all_nodes, x.boresight_rpy,
-                                                             x.lever_arm, offset=x.time_offset)
+            if evaluated is not None and evaluated.holds(x):
+                r, J_nodes, J_rpy, J_lever, J_offset = evaluated.rows
+            else:
+                r, J_nodes, J_rpy, J_lever, J_offset = sums.rows(
+                    all_nodes, x.boresight_rpy, x.lever_arm, offset=x.time_offset)
             b = -r[rows] * w
             A_nodes = np.zeros((len(rows), max(k_max, 1), 6))
             if self.trajectory_free:
@@ -1435,8 +1447,9 @@ class Adjustment:
         t0 = time.perf_counter()
         order, _ = self.ordering()
         est = sol.estimate
-        data = self.pair_sums(sol.patches, sol.correspondences)
-        obs_at = self.linearised_observations(data, sol.observation_sigma, est)
+        data = (sol.sums if sol.sums is not None
+                else self.pair_sums(sol.patches, sol.correspondences))
+        evaluated = LinearResiduals(data, est)  # the sums' rows at est, once for every drop
         values = self.values_of(est)
         priors = self.prior_factors(sol.prior_variance, at=est)
         x0 = self._vector(est)
@@ -1446,8 +1459,11 @@ class Adjustment:
         rpy, lever, offset = [], [], []
         for drop in drops:
             keep = sol.inliers & ~drop
-            system = self._linear_system(rows, priors, obs_at(keep), values, order, x0, prior,
-                                         est)
+            obs = (self._graph(self.linear_observation_blocks(
+                data, sol.observation_sigma, est, keep, evaluated)(est))
+                if self.cfg.solver.factor_core != "custom"
+                else self.linearised_observations(data, sol.observation_sigma, est)(keep))
+            system = self._linear_system(rows, priors, obs, values, order, x0, prior, est)
             step = self._from_vector(x0 + system.step(1.0, prior), est)
             rpy.append(step.boresight_rpy.copy())
             lever.append(step.lever_arm.copy())
@@ -1572,7 +1588,7 @@ class Adjustment:
             residuals_before=state.residuals_before, residuals_after=res,
             residuals_final_at_start=self.residuals(last.data, self.initial_estimate()),
             correspondences=last.corr, patches=last.patches, associated_at=last.associated_at,
-            variance_factor=state.obs_variance, sigma0=state.history[-1].sigma0,
+            sums=last.data, variance_factor=state.obs_variance, sigma0=state.history[-1].sigma0,
             observation_sigma=last.sigmas, history=state.history, timings=dict(self.timings),
             iterations=len(state.history), graph=self._graph(last.priors, last.obs),
             initial_values=self.values_of(self.initial_estimate()),
@@ -1741,12 +1757,20 @@ class LinearResiduals:
 
     def __init__(self, data: PairSums, est: Estimate) -> None:
         self.est = est.copy()
-        self.r0, self.J_nodes, self.J_rpy, self.J_lever, self.J_offset = data.rows(
-            np.concatenate(est.nodes), est.boresight_rpy, est.lever_arm,
-            offset=est.time_offset)
+        self.rows = data.rows(np.concatenate(est.nodes), est.boresight_rpy, est.lever_arm,
+                              offset=est.time_offset)  # residuals and Jacobians at est
+        self.r0, self.J_nodes, self.J_rpy, self.J_lever, self.J_offset = self.rows
         # unused slots have zero Jacobians: any index does for them
         self.nodes = np.where(data.nodes >= 0, data.nodes, 0)
         self.scanners = np.where(data.scanners >= 0, data.scanners, 0)
+
+    def holds(self, est: Estimate) -> bool:
+        """Whether ``est`` is the estimate these rows were evaluated at."""
+        return (np.array_equal(self.est.boresight_rpy, est.boresight_rpy)
+                and np.array_equal(self.est.lever_arm, est.lever_arm)
+                and np.array_equal(self.est.time_offset, est.time_offset)
+                and len(self.est.nodes) == len(est.nodes)
+                and all(np.array_equal(a, b) for a, b in zip(self.est.nodes, est.nodes)))
 
     def at(self, est: Estimate) -> Array:
         """(M,) the residuals at ``est`` to first order."""

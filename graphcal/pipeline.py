@@ -133,6 +133,7 @@ def _solve(project: Project, drive: Drive, problem: Problem, mode: str, recorder
         adjustment, solution, tiling = adjust(problem)
         solution.warnings.insert(0, note + f" ({1000 * solution.residual_std_m:.1f} mm then)")
     spread = _jackknife(adjustment, drive, problem, solution, mode, progress)
+    solution.sums = None  # the drop-outs are done: the exports need no correspondence sums
     result = to_result(drive, problem, solution, time.perf_counter() - start, spread)
     if tiling:
         result.settings["tiles"] = tiling

@@ -172,19 +172,46 @@ def test_block_windows_span_two_usual_steps_and_hold_at_most_eight_nodes(drive):
     assert len(sizes) < 5 + (len(adj.node_times[1]) + 1) // 2  # fewer windows than 2 a node
 
 
-def test_linear_blocks_are_the_block_factors_linearised(drive):
-    """The solves take the block factors linearised in numpy (no gtsam callback, which
-    copies every value of the graph at each call): at a point away from where the robust
-    weights were made, their information matrix, information vector and error are the
-    block factors' own to 1e-9, relative."""
+def _joint_blocks(drive):
+    """A joint adjustment of ``drive`` at its start: the estimate, the sums in block order and
+    their sigmas."""
     prob = Problem(drive.runs, [ScannerSetup("s", np.zeros(3), LEVER.copy())], _priors(drive.runs),
                    _config(), estimate_trajectory=True)
     adj = Adjustment(prob)
     est = adj.initial_estimate()
     patches, corr = adj.associate(est)
     data, corr = adj.sums_in_block_order(patches, corr)
-    sigmas = adj.base_sigmas(patches, corr)
+    return adj, est, data, adj.base_sigmas(patches, corr)
+
+
+def test_linear_blocks_are_the_block_factors_linearised(drive):
+    """The solves take the block factors linearised in numpy (no gtsam callback, which
+    copies every value of the graph at each call): at a point away from where the robust
+    weights were made, their information matrix, information vector and error are the
+    block factors' own to 1e-9, relative."""
+    adj, est, data, sigmas = _joint_blocks(drive)
     assert_linear_blocks_match(adj, data, sigmas, est, moved_estimate(est, seed=3))
+
+
+def test_linear_blocks_from_rows_evaluated_once_are_those_evaluated_per_mask(drive):
+    """The drop-outs build the blocks of many masks at one estimate from the sums' rows
+    evaluated once there (LinearResiduals): the same linear system as evaluating per mask,
+    and a moved estimate is evaluated afresh, not taken from the stored rows."""
+    adj, est, data, sigmas = _joint_blocks(drive)
+    evaluated = LinearResiduals(data, est)
+    order, _ = adj.ordering()
+    moved = moved_estimate(est, seed=5)
+    assert evaluated.holds(est) and not evaluated.holds(moved)
+    for drop in (np.arange(len(data)) % 5 == 0, np.arange(len(data)) < len(data) // 3):
+        for at in (est, moved):
+            values = adj.values_of(at)
+            once = adj._graph(adj.linear_observation_blocks(data, sigmas, est, ~drop,
+                                                            evaluated)(at))
+            fresh = adj._graph(adj.linear_observation_blocks(data, sigmas, est, ~drop)(at))
+            info_o, eta_o = once.linearize(values).hessian(order)
+            info_f, eta_f = fresh.linearize(values).hessian(order)
+            np.testing.assert_array_equal(info_o, info_f)
+            np.testing.assert_array_equal(eta_o, eta_f)
 
 
 def test_joint_recovers_the_boresight(drive, joint):
