@@ -9,6 +9,8 @@ along-track, cross-track, up) for the variance components the adjustment estimat
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -83,21 +85,60 @@ def node_groups(spans: list[tuple[float, float]]) -> tuple[list[int], list[tuple
 
 
 WEAK_GNSS_FACTOR = 1.5  # weak GNSS: the horizontal smrmsg above 1.5x its median over the drive
+# Weak passages count as seeing the same place when they cross one square of this size (about a
+# patch window's length of street at 10 m/s; the passages of one street share its squares).
+WEAK_PLACE_CELL_M = 25.0
+
+
+def weak_passages_per_place(group_times: list[Array], weak: list[NDArray[np.bool_]],
+                            position: Callable[[Array], Array]) -> list[Array]:
+    """Per group and node step, how many weak passages see the place of that step: the most,
+    over the step's start, middle and end, of the passages (stretches of consecutive weak steps,
+    over all groups) that cross the same WEAK_PLACE_CELL_M square; 0 on steps that are not weak.
+
+    Every passage over one weak street is coupled to every other through the patches they share:
+    the elimination puts their nodes at that place into one clique.
+    """
+    t0 = np.concatenate([t[:-1][w] for t, w in zip(group_times, weak)])
+    t1 = np.concatenate([t[1:][w] for t, w in zip(group_times, weak)])
+    out = [np.zeros(len(w)) for w in weak]
+    if len(t0) == 0:
+        return out
+    starts = np.concatenate([w & ~np.r_[False, w[:-1]] for w in weak])  # a passage's first step
+    passage = np.cumsum(starts)[np.concatenate(weak)]
+    samples = np.stack([t0, 0.5 * (t0 + t1), t1], -1)  # (n, 3)
+    xy = position(samples.ravel())[:, :2]
+    cell = np.floor(xy / WEAK_PLACE_CELL_M).astype(np.int64)
+    _, cell_id = np.unique(cell, axis=0, return_inverse=True)
+    cell_id = cell_id.ravel()
+    seen = np.unique(np.stack([cell_id, np.repeat(passage, 3)], -1), axis=0)
+    count = np.bincount(seen[:, 0], minlength=int(cell_id.max()) + 1)
+    per_step = count[cell_id].reshape(-1, 3).max(axis=1).astype(float)
+    at = np.cumsum([0] + [int(w.sum()) for w in weak])
+    for g, w in enumerate(weak):
+        out[g][w] = per_step[at[g]:at[g + 1]]
+    return out
 
 
 def refine_weak(group_times: list[Array], accuracy: TrajectoryAccuracy | None, fine_s: float,
-                budget: int = 0) -> tuple[list[Array], str | None]:
+                budget: int = 0, position: Callable[[Array], Array] | None = None,
+                density: float = 0.0) -> tuple[list[Array], str | None]:
     """Node times with every step that touches weak GNSS split into steps of at most ``fine_s``,
-    and a note when the ``budget`` made them coarser.
+    and a note when the ``density`` or the ``budget`` made them coarser.
 
     Where the smrmsg is raised the navigation error is larger and faster (decimetres within a
     few seconds): nodes a second apart, linearly interpolated, cannot follow it, and what they
     miss goes into the other runs and the boresight. Weak: the horizontal smrmsg at a node above
-    WEAK_GNSS_FACTOR x its median over all the drive's nodes. ``budget`` (0: none) bounds the
-    nodes the splitting adds, over all groups: a city's canyon, seen by many runs, otherwise
-    makes cliques of thousands of variables in the elimination (cost as their cube), so there
-    the weak steps are split as finely as the budget allows. Without an accuracy file, or with
-    ``fine_s`` 0, the times are kept.
+    WEAK_GNSS_FACTOR x its median over all the drive's nodes.
+
+    Where many passages see one weak street (a city's canyon), the patches couple all their
+    nodes at that place into one clique of the elimination, at a cost that grows faster than
+    linearly with its size. ``density`` (0: none; ``position`` gives the local position at any
+    time) bounds the nodes a second of one place holds over all its passages: a step that P
+    passages see (:func:`weak_passages_per_place`) is split into steps of about P / ``density``
+    s (its length over that, rounded). ``budget`` (0: none) bounds the nodes the splitting adds
+    over all groups, splitting every weak step as finely as it allows. Without an accuracy
+    file, or with ``fine_s`` 0, the times are kept.
     """
     if accuracy is None or fine_s <= 0:
         return group_times, None
@@ -108,22 +149,39 @@ def refine_weak(group_times: list[Array], accuracy: TrajectoryAccuracy | None, f
     seconds = float(sum(d[w].sum() for d, w in zip(dt, weak)))
     splits = [np.where(w, np.maximum(np.ceil(d / fine_s - 1e-9), 1), 1).astype(np.int64)
               for d, w in zip(dt, weak)]
+    notes = []
+    if density > 0 and position is not None and seconds > 0:
+        passages = weak_passages_per_place(group_times, weak, position)
+        wide = [p / density > fine_s for p in passages]  # steps of about P / density there
+        splits = [np.where(c, np.minimum(n, np.maximum(np.rint(d * density / np.maximum(p, 1)),
+                                                       1)), n).astype(np.int64)
+                  for n, c, d, p in zip(splits, wide, dt, passages)]
+        if any(c.any() for c in wide):
+            most = int(max(float(p.max(initial=0)) for p in passages))
+            notes.append(f"weak-GNSS nodes up to {most / density:.2f} s apart instead of "
+                         f"{fine_s:g} where {most} passages see the same place ([solver] "
+                         f"weak_node_density {density:g} nodes a second of one place)")
     added = sum(int((n - 1).sum()) for n in splits)
-    note = None
-    if 0 < budget < added:  # each weak step split into floor(its length / step) parts
+    if 0 < budget < added:  # each weak step split into floor(its length / step) parts, at most
         step = max(seconds / (budget + int(sum(w.sum() for w in weak))), fine_s)
-        splits = [np.where(w, np.maximum(np.floor(d / step + 1e-9), 1), 1).astype(np.int64)
-                  for d, w in zip(dt, weak)]
+        splits = [np.minimum(n, np.where(w, np.maximum(np.floor(d / step + 1e-9), 1), 1)
+                             ).astype(np.int64) for n, d, w in zip(splits, dt, weak)]
         parts = sum(int(n[w].sum()) for n, w in zip(splits, weak))
-        note = (f"weak-GNSS nodes {seconds / parts:.2f} s apart instead of {fine_s:g}: "
-                f"{seconds:.0f} s of weak GNSS would have added {added} nodes, more than "
-                f"[solver] weak_node_budget ({budget})")
+        notes.append(f"weak-GNSS nodes {seconds / parts:.2f} s apart on average instead of "
+                     f"{fine_s:g}: {seconds:.0f} s of weak GNSS would have added {added} nodes, "
+                     f"more than [solver] weak_node_budget ({budget})")
     out = []
     for times, d, n in zip(group_times, dt, splits):
         first = np.repeat(np.cumsum(n) - n, n)
         frac = (np.arange(n.sum()) - first) / np.repeat(n, n)
         out.append(np.r_[np.repeat(times[:-1], n) + np.repeat(d, n) * frac, times[-1]])
-    return out, note
+    return out, "; ".join(notes) or None
+
+
+def positions_of(local: LocalTrajectory) -> Callable[[Array], Array]:
+    """The trajectory's local position at any times (linear between its epochs)."""
+    return lambda t: np.stack([np.interp(t, local.time, local.p_local[:, k]) for k in range(3)],
+                              -1)
 
 
 def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | None = None,
@@ -140,7 +198,8 @@ def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | Non
     group_of, spans = node_groups([(float(r.t.min()), float(r.t.max())) for r in chosen])
     group_times, note = refine_weak(
         [node_times_for(t0, t1, solver.node_interval_s) for t0, t1 in spans], drive.accuracy,
-        solver.weak_node_interval_s, solver.weak_node_budget)
+        solver.weak_node_interval_s, solver.weak_node_budget, positions_of(drive.local),
+        solver.weak_node_density)
     priors = [node_priors(drive.local, drive.accuracy, times, solver.default_position_sigma_m,
                           solver.default_attitude_sigma_deg) for times in group_times]
     runs = []

@@ -10,7 +10,7 @@ import pytest
 from graphcal.api import calibrate
 from graphcal.config import load_project
 from graphcal.evaluation import compare_to_truth
-from graphcal.problem import WEAK_GNSS_FACTOR, refine_weak
+from graphcal.problem import WEAK_GNSS_FACTOR, refine_weak, weak_passages_per_place
 from sims import simulate_small, small_street
 
 
@@ -113,3 +113,54 @@ def test_a_smooth_navigation_error_keeps_its_nodes(smooth):
     assert calib.result.residual_std_after_m < 2.0 * noise.predicted_residual_std_m
     assert calib.result.settings["node_interval_s"] == 1.0
     assert not any(w.startswith("trajectory nodes") for w in calib.result.warnings)
+
+
+def _street(t):
+    """A street driven along x at 10 m/s out (0-20 s), back (30-50 s) and out again (60-80 s)."""
+    x = np.interp(t, [0.0, 20.0, 30.0, 50.0, 60.0, 80.0], [0.0, 200.0, 200.0, 0.0, 0.0, 200.0])
+    return np.stack([x, np.zeros_like(x), np.zeros_like(x)], -1)
+
+
+def test_passages_over_one_weak_place_are_counted_across_groups():
+    """Three passages of one street, two in one node group and one in another: where all three
+    are weak each step counts 3, where only one is weak it counts 1, elsewhere 0."""
+    coarse = [np.arange(0.0, 51.0), np.arange(60.0, 81.0)]
+    weak = [((t[:-1] >= 5) & (t[1:] <= 15)) | ((t[:-1] >= 35) & (t[1:] <= 45)) for t in coarse[:1]]
+    weak.append((coarse[1][:-1] >= 65) & (coarse[1][1:] <= 75))  # x 50-150 on every passage
+    weak[0] |= (coarse[0][:-1] >= 0) & (coarse[0][1:] <= 2)  # x 0-20: weak on the first only
+    passages = weak_passages_per_place(coarse, weak, _street)
+    for p, w in zip(passages, weak):
+        assert np.all(p[~w] == 0)
+    t = coarse[0][:-1]
+    np.testing.assert_array_equal(passages[0][(t >= 7) & (t < 13)], 3)
+    np.testing.assert_array_equal(passages[0][t < 2], 1)
+    np.testing.assert_array_equal(passages[1][(coarse[1][:-1] >= 67) & (coarse[1][:-1] < 73)], 3)
+
+
+def test_the_density_spreads_the_nodes_where_passages_share_a_weak_place():
+    """The same street weak on all three passages (x 50-150): at 10 nodes a second of one place
+    and 0.1 s nodes, three passages get steps of 0.3 s and the note names the key; one weak
+    passage elsewhere keeps 0.1 s; without positions or density nothing changes."""
+
+    class Weak:
+        def at(self, t):
+            x = _street(t)[:, 0]
+            sigma = np.where((x > 50) & (x < 150) & ((t < 20) | (t > 30)), 0.3, 0.02)
+            sigma = np.where((t > 30) & (t < 50) & (x > 50) & (x < 150), 0.3, sigma)
+            sigma = np.where((t > 0.5) & (t < 1.5), 0.3, sigma)  # x 5-15: the first only
+            return np.stack([sigma, sigma, 1.5 * sigma], -1), None
+
+    coarse = [np.arange(0.0, 51.0), np.arange(60.0, 81.0)]
+    plain, note = refine_weak(coarse, Weak(), 0.1)
+    assert note is None
+    spread, note = refine_weak(coarse, Weak(), 0.1, position=_street, density=10.0)
+    assert note is not None and "weak_node_density 10" in note and "3 passages" in note
+    t = spread[0]
+    dt = np.diff(t)
+    middle = (t[:-1] >= 7) & (t[1:] <= 13)  # x 70-130 out: all three passages weak
+    np.testing.assert_allclose(dt[middle], 1 / 3)  # 0.3 s at least: each second into 3
+    alone = (t[:-1] >= 0) & (t[1:] <= 2)  # x 0-20: one passage
+    np.testing.assert_allclose(dt[alone], 0.1)
+    np.testing.assert_array_equal(spread[0][np.isin(spread[0], coarse[0])], coarse[0])
+    for a, b in zip(refine_weak(coarse, Weak(), 0.1, density=10.0)[0], plain):
+        np.testing.assert_array_equal(a, b)  # without positions: no place to count

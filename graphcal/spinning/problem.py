@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from graphcal.adjustment import Problem, ScannerSetup
 from graphcal.drive import Drive
 from graphcal.model import RunGeometry, node_times_for
-from graphcal.problem import node_priors, refine_weak
+from graphcal.problem import node_priors, positions_of, refine_weak
 from graphcal.rotations import rpy_to_matrix
 from graphcal.spinning.drive import OFFSET_MARGIN_S
 from graphcal.spinning.relative import RelativeMotions, relative_motions, weighted
@@ -81,7 +81,8 @@ def spinning_problem(drive: Drive, time_offset_s: float) -> Problem:
     t_min, t_max = max(t_min, drive.local.time[0]), min(t_max, drive.local.time[-1])
     (node_times,), note = refine_weak([node_times_for(t_min, t_max, solver.node_interval_s)],
                                       drive.accuracy, solver.weak_node_interval_s,
-                                      solver.weak_node_budget)
+                                      solver.weak_node_budget, positions_of(drive.local),
+                                      solver.weak_node_density)
     # A node may fall inside a trajectory gap (chunks skip it, the nodes do not): its prior's
     # attitude (which only turns the covariance into the local frame) is interpolated across it.
     local = drive.local
