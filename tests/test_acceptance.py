@@ -146,8 +146,9 @@ def test_boresight_only_sigma_counts_the_held_navigation(sims):
 
 def test_nodes_closer_together_where_gnss_is_weak(sims):
     """By default ([solver] weak_node_interval_s = 0.1) the nodes are 0.1 s apart where the
-    smrmsg is raised (above 1.5x its median) and node_interval_s (1 s) elsewhere, and the weak
-    stretches come out closer to the truth than with 1 s nodes everywhere."""
+    smrmsg is raised (above 1.5x its median) and node_interval_s (1 s) elsewhere, 0.125 s where
+    the three weak runs overlap (weak_node_density 24: 3 / 24 s), and the weak stretches come
+    out closer to the truth than with 1 s nodes everywhere."""
     calib, cmp = run("weak_gnss", sims)
     data = sims / "weak_gnss"
     even_calib = calibrate(load_project(data / "project.toml",
@@ -167,11 +168,13 @@ def test_nodes_closer_together_where_gnss_is_weak(sims):
         weak = horizontal(t) > limit
         short = np.diff(t) < 0.3
         assert np.all(short[weak[:-1] & weak[1:]]), r.name  # inside weak GNSS: short steps
-        assert np.all(np.diff(t)[short] <= 0.1 + 1e-9), r.name  # of weak_node_interval_s
+        assert np.all(np.diff(t)[short] <= 0.125 + 1e-9), r.name  # of weak_node_interval_s
         if short.any():  # and short steps only within one node interval of weak GNSS
             mid = 0.5 * (t[:-1] + t[1:])[short]
             assert np.abs(mid[:, None] - t[weak][None, :]).min(axis=1).max() < 1.0, r.name
     assert any(np.diff(r.node_times).min() < 0.3 for r in runs)
+    steps = np.concatenate([np.diff(r.node_times) for r in runs])
+    assert np.isclose(steps, 0.1, atol=1e-3).any() and np.isclose(steps, 0.125, atol=1e-3).any()
     print("weak stretches: navigation", cmp.weak_rms_before_m, "with 0.1 s nodes there",
           cmp.weak_rms_after_m, "with 1 s nodes", even.weak_rms_after_m)
     assert cmp.weak_rms_after_m < 0.9 * even.weak_rms_after_m
