@@ -158,8 +158,9 @@ def refine_weak(group_times: list[Array], accuracy: TrajectoryAccuracy | None, f
                   for n, c, d, p in zip(splits, wide, dt, passages)]
         if any(c.any() for c in wide):
             most = int(max(float(p.max(initial=0)) for p in passages))
-            notes.append(f"weak-GNSS nodes up to {most / density:.2f} s apart instead of "
-                         f"{fine_s:g} where {most} passages see the same place ([solver] "
+            widest = max(float((d / n)[w].max(initial=0.0)) for d, n, w in zip(dt, splits, weak))
+            notes.append(f"weak-GNSS nodes up to {widest:.2f} s apart instead of {fine_s:g} "
+                         f"where up to {most} passages see the same place ([solver] "
                          f"weak_node_density {density:g} nodes a second of one place)")
     added = sum(int((n - 1).sum()) for n in splits)
     if 0 < budget < added:  # each weak step split into floor(its length / step) parts, at most
