@@ -168,7 +168,7 @@ def test_nodes_closer_together_where_gnss_is_weak(sims):
         weak = horizontal(t) > limit
         short = np.diff(t) < 0.3
         assert np.all(short[weak[:-1] & weak[1:]]), r.name  # inside weak GNSS: short steps
-        assert np.all(np.diff(t)[short] <= 0.125 + 1e-9), r.name  # of weak_node_interval_s
+        assert np.all(np.diff(t)[short] <= 0.125 + 1e-9), r.name  # 0.1 s, or 3 / density
         if short.any():  # and short steps only within one node interval of weak GNSS
             mid = 0.5 * (t[:-1] + t[1:])[short]
             assert np.abs(mid[:, None] - t[weak][None, :]).min(axis=1).max() < 1.0, r.name
