@@ -198,7 +198,7 @@ class Solution:
     boresight_cov: list[Array]  # (3, 3) per scanner, rad^2
     boresight_cond_sigma: list[Array]  # (3,) sigma if every other unknown were known, rad
     lever_cov: list[Array | None]
-    node_sigma: list[Array]  # (K, 6) per run
+    node_sigma: list[Array]  # (K, 6) per node group: sqrt of node_cov's diagonal
     residuals_before: Array
     residuals_after: Array
     residuals_final_at_start: Array  # the last correspondences at the starting values
@@ -229,6 +229,9 @@ class Solution:
     # boresight, (3, 3) rad^2, beside the data's boresight_cov (None: the trajectory was free)
     held_navigation_cov: list[Array] | None = None
     sums: PairSums | None = None  # the correspondences' sums (the drop-outs linearise them)
+    # (K, 6, 6) per node group: the covariance of each node's [theta, d] (local ENU); zeros
+    # with the trajectory held
+    node_cov: list[Array] = field(default_factory=list)
 
 
 def node_key(offset: int) -> int:
@@ -1559,14 +1562,14 @@ class Adjustment:
                 offset_var.append(None)
                 offset_cond.append(None)
                 offset_lever.append(None)
-        node_sigma = []
+        node_cov = []
         for g, times in enumerate(self.node_times):
             if self.trajectory_free:
                 first = int(self.node_offset[g])
-                node_sigma.append(np.sqrt(np.stack(
-                    [np.diag(block(node_key(first + k))) for k in range(len(times))])))
+                node_cov.append(np.stack([block(node_key(first + k)) for k in range(len(times))]))
             else:
-                node_sigma.append(np.zeros((len(times), 6)))
+                node_cov.append(np.zeros((len(times), 6, 6)))
+        node_sigma = [np.sqrt(np.maximum(np.diagonal(c, axis1=1, axis2=2), 0.0)) for c in node_cov]
         held = (None if self.trajectory_free
                 else self.held_navigation_covariance(state, bore_cov))
         self.timings["covariance"] += time.perf_counter() - t0
@@ -1584,7 +1587,7 @@ class Adjustment:
                 "cross-section in the recording")
         return Solution(
             estimate=state.est, boresight_cov=bore_cov, boresight_cond_sigma=bore_cond,
-            lever_cov=lever_cov, node_sigma=node_sigma,
+            lever_cov=lever_cov, node_sigma=node_sigma, node_cov=node_cov,
             residuals_before=state.residuals_before, residuals_after=res,
             residuals_final_at_start=self.residuals(last.data, self.initial_estimate()),
             correspondences=last.corr, patches=last.patches, associated_at=last.associated_at,

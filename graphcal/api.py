@@ -120,11 +120,12 @@ def adjust(project: Project | PathLike, calibration: PathLike, *, optimizer: str
 def write_outputs(calib: Calibration, out_dir: PathLike, *, export_points: bool = False
                   ) -> list[Path]:
     """Write calibration.json, protocol.txt, residuals.png, cross_section.png (when the drive has
-    a facade), config_effective.json and the corrected SBET into out_dir (created when missing), and with ``export_points`` the corrected
+    a facade), config_effective.json, the corrected SBET and its accuracy (smrmsg_adjusted.out) into out_dir (created when missing), and with ``export_points`` the corrected
     LAS/LAZ of every run. A spinning lidar's drive also writes map.laz, its georeferenced map (the
     chunks' points; every scan point with ``export_points``). Each file is written whole or not at all; returns the paths written.
     """
     from graphcal.export import (
+        write_corrected_accuracy,
         write_corrected_points,
         write_corrected_sbet,
         write_cross_section,
@@ -141,6 +142,9 @@ def write_outputs(calib: Calibration, out_dir: PathLike, *, export_points: bool 
     write_text_atomic(effective, json.dumps(json.loads(config.model_dump_json()), indent=2))
     written = [paths["result"], paths["protocol"], paths["residuals"], effective,
                write_corrected_sbet(calib, out)]
+    accuracy = write_corrected_accuracy(calib, out)
+    if accuracy is not None:
+        written.append(accuracy)
     if calib.drive.spinning is None:  # what `adjust --add` needs to add runs to this one
         from graphcal.incremental import save_state
 

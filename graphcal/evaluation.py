@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from graphcal.errors import InputError
 from graphcal.model import Estimate, RunGeometry, interpolate_nodes, node_segments
 from graphcal.pipeline import Calibration
+from graphcal.problem import accuracy_between_nodes
 
 Array = NDArray[np.float64]
 
@@ -37,6 +38,10 @@ class RunRms(NamedTuple):
     rms_after_m: float | None
     axes_before_m: tuple[float, float, float] | None = None
     axes_after_m: tuple[float, float, float] | None = None
+    # the corrected trajectory's a-posteriori position sigma (smrmsg_adjusted.out): its 3D RMS
+    # over the run, and the RMS of error / sigma per axis east, north, up (1 for honest sigmas)
+    sigma_after_m: float | None = None
+    z_after: tuple[float, float, float] | None = None
 
 
 @dataclass
@@ -91,8 +96,15 @@ def compare_to_truth(calib: Calibration, truth_json: str | Path) -> TruthCompari
         after.append(e + _correction_at(run, est, t))  # corrected = nav + d; error = nav + d - true
         is_weak.append(w)
         axes = _run_axes(run)
+        sigma, z = None, None
+        if problem.estimate_trajectory and calib.solution.node_cov:
+            ned = accuracy_between_nodes(calib.drive.local, run.node_times,
+                                         calib.solution.node_cov[run.group], t)[0]
+            enu = np.maximum(ned[:, [1, 0, 2]], 1e-9)
+            sigma = _rms(enu)
+            z = _axis_rms(after[-1] / enu)
         runs.append(RunRms(run.name, "weak" if w.any() else "good", _rms(e), _rms(after[-1]),
-                           _axis_rms(e @ axes.T), _axis_rms(after[-1] @ axes.T)))
+                           _axis_rms(e @ axes.T), _axis_rms(after[-1] @ axes.T), sigma, z))
     b, a, w = np.concatenate(before), np.concatenate(after), np.concatenate(is_weak)
     return TruthComparison(
         errors, ratios, _rms(b), _rms(a),

@@ -17,7 +17,7 @@ from graphcal.errors import ConfigError
 from graphcal.io.atomic import write_text_atomic
 from graphcal.io.calibration_json import RESULT_FILE, result_json
 from graphcal.io.las import write_like, write_points
-from graphcal.io.sbet import write_sbet
+from graphcal.io.sbet import write_sbet, write_smrmsg
 from graphcal.model import (
     Estimate,
     georeference_run,
@@ -29,7 +29,8 @@ from graphcal.plots import CROSS_SECTION_FILE, RESIDUALS_FILE, plot_cross_sectio
 from graphcal.protocol import PROTOCOL_FILE, protocol_from_json
 from graphcal.result import CalibrationResult
 from graphcal.sections import SectionPlane, facade_of, select_cross_section
-from graphcal.trajectory import LocalTrajectory, Trajectory
+from graphcal.problem import accuracy_between_nodes
+from graphcal.trajectory import LocalTrajectory, Trajectory, TrajectoryAccuracy
 
 if TYPE_CHECKING:
     from graphcal.pipeline import Calibration
@@ -156,6 +157,51 @@ def write_corrected_sbet(calib: Calibration, out_dir: Path) -> Path:
     """The corrected navigation as out_dir/sbet_adjusted.out (see :func:`corrected_trajectory`)."""
     out = out_dir / "sbet_adjusted.out"
     write_sbet(out, corrected_trajectory(calib.drive, calib.problem, calib.solution.estimate))
+    return out
+
+
+ADJUSTED_ACCURACY_FILE = "smrmsg_adjusted.out"
+
+
+def corrected_accuracy(drive: Drive, problem: Problem, node_cov: list[Array]
+                       ) -> TrajectoryAccuracy:
+    """The accuracy of the corrected trajectory at the navigation's epochs, as an smrmsg states it.
+
+    Inside every run's span the position and attitude RMS are the adjustment's a-posteriori
+    sigmas of the nodes (``node_cov``, per node group, from Solution.node_cov), interpolated
+    linearly between nodes (:func:`graphcal.problem.accuracy_between_nodes`). Outside the runs, and for the velocity everywhere
+    (graphcal does not estimate velocities), the navigation's own accuracy as it was: the input
+    smrmsg, or without one the [solver] default sigmas and a velocity RMS of zero.
+    """
+    local, acc = drive.local, drive.accuracy
+    t = local.time
+    if acc is not None:
+        def at(columns: Array) -> Array:
+            return np.stack([np.interp(t, acc.time, c) for c in columns.T], -1)
+        position, attitude, velocity = at(acc.position_rms), at(acc.attitude_rms), \
+            at(acc.velocity_rms)
+    else:
+        solver = drive.project.config.solver
+        position = np.tile(np.asarray(solver.default_position_sigma_m, float), (len(t), 1))
+        attitude = np.tile(np.radians(solver.default_attitude_sigma_deg), (len(t), 1))
+        velocity = np.zeros((len(t), 3))
+    for nt, cov in zip(problem.node_times, node_cov):
+        sel = np.flatnonzero((t >= nt[0]) & (t <= nt[-1]))
+        if len(sel) == 0:
+            continue
+        position[sel], attitude[sel] = accuracy_between_nodes(local, nt, cov, t[sel])
+    return TrajectoryAccuracy(t.copy(), position, velocity, attitude,
+                              source=ADJUSTED_ACCURACY_FILE)
+
+
+def write_corrected_accuracy(calib: Calibration, out_dir: Path) -> Path | None:
+    """The corrected trajectory's accuracy as out_dir/smrmsg_adjusted.out, record for record
+    beside sbet_adjusted.out (see :func:`corrected_accuracy`); None with the trajectory held
+    (``--mode boresight-only``: sbet_adjusted.out is the navigation, its accuracy the input's)."""
+    if not calib.problem.estimate_trajectory:
+        return None
+    out = out_dir / ADJUSTED_ACCURACY_FILE
+    write_smrmsg(out, corrected_accuracy(calib.drive, calib.problem, calib.solution.node_cov))
     return out
 
 

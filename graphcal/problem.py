@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from graphcal.adjustment import NodePrior, Problem, ScannerSetup
 from graphcal.drive import Drive
-from graphcal.model import RunGeometry, node_times_for
+from graphcal.model import RunGeometry, node_segments, node_times_for
 from graphcal.observability import one_driving_direction
 from graphcal.trajectory import LocalTrajectory, ShotNavigation, TrajectoryAccuracy
 
@@ -64,6 +64,29 @@ def node_priors(local: LocalTrajectory, accuracy: TrajectoryAccuracy | None, nod
     previous[1:, 3:, 3:] = Q[1:] / sigma_enu[:-1, None, :]
     previous[1:, :3, :3] = whitening[:-1, :3, :3]
     return NodePrior(cov, whitening, previous)
+
+
+def node_accuracy(local: LocalTrajectory, node_times: Array, cov: Array) -> tuple[Array, Array]:
+    """The accuracy an smrmsg would state for nodes whose [theta, d] have covariance ``cov``
+    (K, 6, 6): position RMS (K, 3) north, east, down in metres and attitude RMS (K, 3) roll,
+    pitch, heading in radians, about the body's x and y axes and the vertical (the inverse of
+    :func:`node_priors`' mapping: diag(R_local_body^T cov_theta R_local_body))."""
+    _, R = local.interpolate(np.clip(node_times, local.time[0], local.time[-1]), source="nodes",
+                             check=False)
+    attitude = np.einsum("nji,njk,nki->ni", R, cov[:, :3, :3], R)
+    position = np.diagonal(cov[:, 3:, 3:], axis1=1, axis2=2)[:, [1, 0, 2]]
+    return np.sqrt(np.maximum(position, 0.0)), np.sqrt(np.maximum(attitude, 0.0))
+
+
+def accuracy_between_nodes(local: LocalTrajectory, node_times: Array, cov: Array, t: Array
+                           ) -> tuple[Array, Array]:
+    """:func:`node_accuracy` at times ``t`` inside the nodes' span, each sigma interpolated
+    linearly between its nodes: the sigma of the interpolated correction were neighbouring
+    nodes fully correlated, so never below it."""
+    pos, att = node_accuracy(local, node_times, cov)
+    seg, alpha = node_segments(node_times, t)
+    a = alpha[:, None]
+    return (1 - a) * pos[seg] + a * pos[seg + 1], (1 - a) * att[seg] + a * att[seg + 1]
 
 
 def node_groups(spans: list[tuple[float, float]]) -> tuple[list[int], list[tuple[float, float]]]:

@@ -299,16 +299,27 @@ def protocol_from_json(data: Mapping[str, Any]) -> str:
     corrections = data.get("corrections") or []
     if corrections:
         lines += ["", "Trajectory corrections"]
+
+        def sigma_cm(c: dict, kind: str) -> str:
+            v = (c.get("position_sigma_m") or {}).get(kind)
+            return "-" if not v else " / ".join(_num(None if x is None else 100 * x, "{:.1f}") for x in v)
+
         rows = [
             (
                 str(c.get("name", "")),
                 _num(c.get("n_nodes"), "{:d}"),
                 _num(json_float(c.get("max_rotation_deg")), "{:.4f}"),
                 _num(json_float(c.get("max_translation_m")), "{:.4f}"),
+                sigma_cm(c, "navigation"),
+                sigma_cm(c, "adjusted"),
             )
             for c in corrections
         ]
-        lines += _table(("Run", "Nodes", "Max rot. [deg]", "Max shift [m]"), rows, "lrrr")
+        lines += _table(("Run", "Nodes", "Max rot. [deg]", "Max shift [m]",
+                         "smrmsg N/E/D [cm]", "Adjusted N/E/D [cm]"), rows, "lrrrrr")
+        if any("adjusted" in (c.get("position_sigma_m") or {}) for c in corrections):
+            lines.append("  position sigma (RMS over the run's nodes): the navigation's smrmsg, "
+                         "and the corrected trajectory's a-posteriori one (smrmsg_adjusted.out)")
 
     warnings = data.get("warnings") or []
     lines += ["", "Warnings", *([f"  - {w}" for w in warnings] or ["  none"])]

@@ -103,13 +103,18 @@ class RunCorrection:
     """Trajectory corrections of one run at its nodes, local ENU.
 
     times (K,), rotation (K, 3) small-angle rotation vector (rad, local frame, applied on the left
-    of R_local_body), translation (K, 3) metres added to the IMU position.
+    of R_local_body), translation (K, 3) metres added to the IMU position; the nodes are those
+    of the run's group inside the run's time span.
     """
 
     name: str
     times: Array
     rotation: Array
     translation: Array
+    # (K, 3) position RMS north / east / down at the nodes, metres: as the navigation's smrmsg
+    # states it, and the corrected trajectory's a-posteriori one (None with the trajectory held)
+    navigation_sigma_m: Array | None = None
+    adjusted_sigma_m: Array | None = None
 
 
 @dataclass

@@ -13,7 +13,9 @@ import numpy as np
 from graphcal.adjustment import Problem, Solution
 from graphcal.drive import Drive
 from graphcal.jackknife import Jackknife
+from graphcal.model import RunGeometry
 from graphcal.observability import boresight_verdicts
+from graphcal.problem import node_accuracy
 from graphcal.result import (
     CalibrationResult,
     IterationStats,
@@ -100,8 +102,7 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
     noise_model = NoiseModel(sol.variance_factor, prior_scale, sol.predicted_std_m,
                              sol.converged, None if sol.correlation_time_s is None
                              else [float(t) for t in sol.correlation_time_s])
-    corrections = [RunCorrection(r.name, r.node_times, sol.estimate.nodes[r.group][:, :3],
-                                 sol.estimate.nodes[r.group][:, 3:]) for r in problem.runs]
+    corrections = [run_correction(drive, problem, sol, r) for r in problem.runs]
     timings = dict(drive.timings)
     timings.update({k: v for k, v in sol.timings.items() if k != "total"})
     return CalibrationResult(
@@ -129,3 +130,19 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
         warnings=warnings, noise_model=noise_model,
     )
 
+
+
+def run_correction(drive: Drive, problem: Problem, sol: Solution, run: RunGeometry
+                   ) -> RunCorrection:
+    """The corrections of ``run`` at its group's nodes inside its time span (and the one node
+    either side), with the position sigmas before (smrmsg) and after the adjustment."""
+    nt, g = run.node_times, run.group
+    inside = np.flatnonzero((nt >= run.t.min()) & (nt <= run.t.max())) if len(run.t) else []
+    lo = max(int(inside[0]) - 1, 0) if len(inside) else 0
+    hi = min(int(inside[-1]) + 2, len(nt)) if len(inside) else len(nt)
+    k = slice(lo, hi)
+    nodes = sol.estimate.nodes[g][k]
+    before = node_accuracy(drive.local, nt[k], problem.node_priors[g].covariance[k])[0]
+    after = (node_accuracy(drive.local, nt[k], sol.node_cov[g][k])[0]
+             if problem.estimate_trajectory and sol.node_cov else None)
+    return RunCorrection(run.name, nt[k], nodes[:, :3], nodes[:, 3:], before, after)

@@ -62,6 +62,19 @@ def test_demo_recovers_the_boresight_within_its_sigma(sims):
                for o in calib.result.scanners["VZ-400"].observability)
 
 
+def test_corrected_trajectorys_sigma_covers_its_error(sims):
+    """smrmsg_adjusted.out's promise: the corrected trajectory's error against the truth, per
+    axis over the runs, about within its a-posteriori sigma (measured RMS error / sigma east /
+    north / up 1.29 / 0.50 / 0.27; over the 42-drive matrix 1.45 / 1.32 / 1.16), and that sigma
+    below the navigation's smrmsg (2 / 2 / 3 cm) where the patches see the trajectory."""
+    calib, cmp = run("demo", sims)
+    z = np.array([r.z_after for r in cmp.runs])
+    sigma = np.array([r.sigma_after_m for r in cmp.runs])
+    print("demo trajectory error / sigma E/N/U", np.sqrt(np.mean(z**2, axis=0)), "sigma", sigma)
+    assert np.all(np.sqrt(np.mean(z**2, axis=0)) < 2.0), z
+    assert np.all(sigma < np.sqrt(0.02**2 + 0.02**2 + 0.03**2)), sigma
+
+
 def test_degenerate_geometry_is_flagged(sims):
     calib, cmp = run("degenerate", sims)
     print("degenerate error", cmp.boresight_error_deg["VZ-400"], "ratio", cmp.sigma_ratio["VZ-400"])

@@ -66,10 +66,37 @@ def test_calibrate_writes_the_result_file_of_the_conventions(calibrated):
     assert data["observations"] > 100
     assert data["residual_std_m"]["after"] < data["residual_std_m"]["before"]
     assert data["iterations"] >= 1 and data["runtime_s"] > 0
-    for name in ("protocol.txt", "residuals.png", "sbet_adjusted.out", "graphcal.rrd",
-                 "config_effective.json"):
+    for name in ("protocol.txt", "residuals.png", "sbet_adjusted.out", "smrmsg_adjusted.out",
+                 "graphcal.rrd", "config_effective.json"):
         assert (calibrated / name).stat().st_size > 0
     assert not list(calibrated.glob("*.part")) and not list(calibrated.glob(".*.part"))
+
+
+def test_calibrate_writes_the_corrected_trajectorys_accuracy(drive, calibrated):
+    """smrmsg_adjusted.out: an smrmsg record for every record of sbet_adjusted.out; inside the
+    runs the adjustment's sigmas (below the navigation's), outside them the input's as it was."""
+    from graphcal.io.sbet import read_sbet, read_smrmsg
+
+    sbet = read_sbet(calibrated / "sbet_adjusted.out")
+    after = read_smrmsg(calibrated / "smrmsg_adjusted.out")
+    before = read_smrmsg(drive / "smrmsg.out")
+    np.testing.assert_array_equal(after.time, sbet.time)
+    t_runs = [laspy.read(p).gps_time for p in sorted(drive.glob("run_*.las"))]
+    inside = np.any([(after.time > t.min() + 1) & (after.time < t.max() - 1) for t in t_runs],
+                    axis=0)
+    assert inside.any() and (~inside).any()
+    nav = np.stack([np.interp(after.time, before.time, c) for c in before.position_rms.T], -1)
+    # the runs' patches fix height and cross-track: every axis tighter than the navigation says
+    assert np.all(after.position_rms[inside] < nav[inside]), after.position_rms[inside].max(0)
+    outside = ~np.any([(after.time >= t.min() - 2) & (after.time <= t.max() + 2)
+                       for t in t_runs], axis=0)
+    np.testing.assert_allclose(after.position_rms[outside], nav[outside], rtol=1e-9)
+    protocol = (calibrated / "protocol.txt").read_text()
+    assert "Adjusted N/E/D [cm]" in protocol
+    runs = json.loads((calibrated / "calibration.json").read_text())["corrections"]
+    for run in runs:
+        sigma = run["position_sigma_m"]
+        assert np.all(np.less(sigma["adjusted"], sigma["navigation"])), run
 
 
 def test_calibration_is_close_to_the_truth(drive, calibrated):

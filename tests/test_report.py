@@ -143,7 +143,7 @@ def test_protocol_has_the_seed_table_3_fields_and_numbers(result: CalibrationRes
     assert "robust_kernel" in text and "huber" in text  # settings beyond the named ones
     assert "yaw of VZ-400 is weakly determined" in text
     assert "[" not in text.replace("[m]", "").replace("[deg]", "").replace("[s]", "").replace(
-        "[%]", ""
+        "[%]", "").replace("[cm]", ""
     ), "no rich markup in the plain protocol"
 
 

@@ -148,6 +148,12 @@ def result_json(result: CalibrationResult) -> dict[str, Any]:
                 "max_translation_m": json_float(np.linalg.norm(tra, axis=1).max()) if len(tra) else None,
             }
         )
+        sigmas = {kind: _floats(np.sqrt(np.mean(np.asarray(v, float) ** 2, axis=0)))
+                  for kind, v in (("navigation", c.navigation_sigma_m),
+                                  ("adjusted", c.adjusted_sigma_m))
+                  if v is not None and len(v)}
+        if sigmas:  # RMS over the run's nodes, north / east / down
+            corrections[-1]["position_sigma_m"] = sigmas
 
     return {
         "mode": str(result.mode),

@@ -46,6 +46,7 @@ from graphcal.drive import Drive, Progress
 from graphcal.errors import ConfigError
 from graphcal.jackknife import Jackknife, with_blocks
 from graphcal.model import Estimate, interpolate_nodes, node_segments
+from graphcal.problem import node_accuracy
 from graphcal.recording import Recorder, record_after, record_before
 from graphcal.result import ANGLES, CalibrationResult, RunCorrection
 from graphcal.rotations import rpy_to_matrix
@@ -300,8 +301,11 @@ def _spinning_result(result: CalibrationResult, drive: Drive, problem: Problem, 
     # One trajectory for all chunks: one correction entry and one prior-scale entry.
     nodes = sol.estimate.nodes[0]
     result.settings["chunks"] = len(problem.runs)
-    result.corrections = [RunCorrection(f"{name} drive ({len(problem.runs)} chunks)",
-                                        problem.node_times[0], nodes[:, :3], nodes[:, 3:])]
+    nt = problem.node_times[0]
+    result.corrections = [RunCorrection(
+        f"{name} drive ({len(problem.runs)} chunks)", nt, nodes[:, :3], nodes[:, 3:],
+        node_accuracy(drive.local, nt, problem.node_priors[0].covariance)[0],
+        node_accuracy(drive.local, nt, sol.node_cov[0])[0])]
     if result.noise_model is not None and result.noise_model.prior_scale:
         scale = next(iter(result.noise_model.prior_scale.values()))
         result.noise_model.prior_scale = {f"{name} drive": scale}
