@@ -123,6 +123,9 @@ class Problem:
     motions: RelativeMotions | None = None
     start: Estimate | None = None  # where the solve starts, when not at initial (finer nodes)
     notes: list[str] = field(default_factory=list)  # how it was built, for the warnings
+    # (G,) per node group the group just before it in time on the same navigation (-1: none),
+    # whose last node its prior chain continues from ([solver] chain_runs); None: no links
+    preceding_group: NDArray[np.int64] | None = None
 
     @property
     def node_times(self) -> list[Array]:
@@ -256,6 +259,20 @@ def robust_std(x: Array) -> float:
 
 
 @dataclass
+class ChainLink:
+    """Where a node group's prior chain continues from: the last node of the group before it
+    on the same navigation (global index), its time, and its whitening in the first node's
+    channels (6, 6): a world-fixed position error stays one error across the turn between.
+    The attitude's rows start afresh (an absolute prior): whether an attitude error keeps its
+    world axis through a U-turn (an INS's tilt) or its body axis (an error of the angles) is
+    the navigation's own, and the boresight would follow the wrong guess."""
+
+    node: int
+    time: float
+    whitening: Array
+
+
+@dataclass
 class PriorRows:
     """The navigation prior of one node group as unit-variance linear rows (before the components).
 
@@ -271,21 +288,30 @@ class PriorRows:
 
     @staticmethod
     def chain(first_node: int, times: Array, whitening: Array, tau: float | Array,
-              previous: Array | None = None) -> PriorRows:
+              previous: Array | None = None, before: ChainLink | None = None) -> PriorRows:
         """``tau``: one correlation time, or one per component (PRIOR_COMPONENTS), s.
         ``previous`` (K, 6, 6): row k is node k-1's whitening in node k's channels (see
-        :class:`NodePrior`); without it, node k-1's own."""
+        :class:`NodePrior`); without it, node k-1's own. ``before``: the node the first node's
+        row continues the chain from (the last node of the run before, on the same
+        navigation); without it, the first node's row is its absolute prior."""
         K = len(times)
         tau_channel = np.broadcast_to(np.asarray(tau, float), (len(PRIOR_COMPONENTS),))[_CHANNEL_COMPONENT]
-        rho = np.exp(-np.diff(times)[:, None] / tau_channel)  # (K-1, 6) per channel
+        t_prev = np.r_[times[0] if before is None else before.time, times[:-1]]
+        rho = np.exp(-(times - t_prev)[:, None] / tau_channel)  # (K, 6) per channel
+        if before is None:
+            rho[0] = 0.0  # the first node: absolute prior (its pair is itself)
+        else:  # the attitude's errors start afresh: only the position's run on (ChainLink)
+            rho[0, :3] = 0.0
         scale = 1.0 / np.sqrt(np.maximum(1.0 - rho**2, 1e-12))
         coef = np.zeros((K, 6, 12))
-        coef[0, :, 6:] = whitening[0]  # the first node: absolute prior (its pair is itself)
-        before = whitening[:-1] if previous is None else previous[1:]
-        coef[1:, :, :6] = -(rho * scale)[:, :, None] * before
-        coef[1:, :, 6:] = scale[:, :, None] * whitening[1:]
-        k = np.arange(K)
-        nodes = np.stack([np.r_[0, k[:-1]], k], -1) + first_node
+        coef[0, :, 6:] = scale[0][:, None] * whitening[0]
+        if before is not None:
+            coef[0, :, :6] = -(rho[0] * scale[0])[:, None] * before.whitening
+        prior = whitening[:-1] if previous is None else previous[1:]
+        coef[1:, :, :6] = -(rho[1:] * scale[1:])[:, :, None] * prior
+        coef[1:, :, 6:] = scale[1:, :, None] * whitening[1:]
+        k = np.arange(K) + first_node
+        nodes = np.stack([np.r_[k[0] if before is None else before.node, k[:-1]], k], -1)
         return PriorRows(np.repeat(nodes, 6, axis=0), coef.reshape(K * 6, 12),
                          np.tile(_CHANNEL_COMPONENT, K))
 
@@ -465,8 +491,26 @@ class Adjustment:
 
     def _rows_for(self, tau: Array) -> list[PriorRows]:
         return [PriorRows.chain(int(self.node_offset[g]), times, prior.whitening, tau,
-                                prior.whitening_previous)
+                                prior.whitening_previous, self._link(g))
                 for g, (times, prior) in enumerate(zip(self.node_times, self.p.node_priors))]
+
+    def _link(self, g: int) -> ChainLink | None:
+        """Group g's chain continued from the group before it in time ([solver] chain_runs):
+        one navigation solution's errors run on through the turn between two runs."""
+        before = self.p.preceding_group
+        if before is None or before[g] < 0 or not self.cfg.solver.chain_runs:
+            return None
+        h = int(before[g])
+        W_last, W_first = self.p.node_priors[h].whitening[-1], self.p.node_priors[g].whitening[0]
+        # W = [R^T / sigma_att (rows), Q / sigma_enu (columns)] with unit R^T rows and Q
+        # columns: the last node's sigmas, the first node's axes
+        att = np.linalg.norm(W_first[:3, :3], axis=1) / np.linalg.norm(W_last[:3, :3], axis=1)
+        pos = np.linalg.norm(W_first[3:, 3:], axis=0) / np.linalg.norm(W_last[3:, 3:], axis=0)
+        W = np.zeros((6, 6))
+        W[:3, :3] = W_first[:3, :3] / att[:, None]
+        W[3:, 3:] = W_first[3:, 3:] / pos[None, :]
+        return ChainLink(int(self.node_offset[h]) + len(self.node_times[h]) - 1,
+                         float(self.node_times[h][-1]), W)
 
     def prior_factors(self, prior_variance: Array | None = None, chain: bool = True,
                       at: Estimate | None = None) -> gtsam.NonlinearFactorGraph:

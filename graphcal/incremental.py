@@ -211,7 +211,7 @@ def build_added_problem(drive, state: StoredAdjustment, boresight_deg, lever_arm
     stored runs after them, each node group of theirs after the drive's groups.
     """
     from graphcal.adjustment import Problem
-    from graphcal.problem import build_problem, node_priors
+    from graphcal.problem import build_problem, node_priors, preceding_groups
 
     cfg = drive.project.config
     if len(state.boresight_rpy) != len(cfg.scanner):
@@ -223,6 +223,7 @@ def build_added_problem(drive, state: StoredAdjustment, boresight_deg, lever_arm
     spans = [(t[0], t[-1]) for t in new.node_times]
     groups: dict[int, int] = {}
     runs, nodes, start_nodes, priors = list(new.runs), [], [], list(new.node_priors)
+    group_times = list(new.node_times)
     for stored in state.runs:
         geom = stored.geometry
         if geom.group not in groups:
@@ -236,6 +237,7 @@ def build_added_problem(drive, state: StoredAdjustment, boresight_deg, lever_arm
             groups[geom.group] = g_new + len(groups)
             nodes.append(stored.nodes.copy())
             start_nodes.append(stored.associated_nodes.copy())
+            group_times.append(t)
             priors.append(node_priors(drive.local, drive.accuracy, t,
                                       cfg.solver.default_position_sigma_m,
                                       cfg.solver.default_attitude_sigma_deg))
@@ -260,7 +262,7 @@ def build_added_problem(drive, state: StoredAdjustment, boresight_deg, lever_arm
     return Problem(runs, new.scanners, priors, new.config, estimate_trajectory=True,
                    initial=Estimate(bore, lever, zeros + nodes), frozen=frozen,
                    stored_paths={int(i): s.path for i, s in zip(stored_index, state.runs)},
-                   notes=new.notes)
+                   notes=new.notes, preceding_group=preceding_groups(group_times))
 
 
 @dataclass

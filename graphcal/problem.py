@@ -208,6 +208,15 @@ def positions_of(local: LocalTrajectory) -> Callable[[Array], Array]:
                               -1)
 
 
+def preceding_groups(node_times: list[Array]) -> NDArray[np.int64]:
+    """For each node group (disjoint in time), the group just before it in time (-1: the
+    first)."""
+    order = np.argsort([t[0] for t in node_times], kind="stable")
+    out = np.full(len(node_times), -1, np.int64)
+    out[order[1:]] = order[:-1]
+    return out
+
+
 def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | None = None,
                   lever_arm: dict[str, Array] | None = None, only: list[int] | None = None
                   ) -> Problem:
@@ -264,5 +273,6 @@ def build_problem(drive: Drive, mode: str, boresight_deg: dict[str, Array] | Non
         # a worse fixed point than the joint's own: RMS 0.695 against 0.675 mm).
         cfg_mode.solver.coarse_to_fine = False
     return Problem(runs, scanners, priors, cfg_mode, estimate_trajectory=mode != "boresight-only",
-                   run_pairs=run_pairs, notes=[note] if note else [])
+                   run_pairs=run_pairs, notes=[note] if note else [],
+                   preceding_group=preceding_groups(group_times))
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import graphcal.adjustment as adjustment
-from graphcal.adjustment import (BLOCK_MAX_NODES, Adjustment, LinearResiduals, NodePrior,
-                                 PriorRows, Problem, ScannerSetup, extrapolated_limit)
+from graphcal.adjustment import (BLOCK_MAX_NODES, Adjustment, ChainLink, LinearResiduals,
+                                 NodePrior, PriorRows, Problem, ScannerSetup, extrapolated_limit)
 from graphcal.config import parse_config
 from graphcal.errors import SolverError
 from graphcal.model import RunGeometry
@@ -370,6 +370,62 @@ def test_chain_log_determinant_is_that_of_its_dense_information():
     A = Adjustment._dense_rows(rows, 6 * (4 + len(times)))[:, 24:]
     _, expected = np.linalg.slogdet((A.T / variance[rows.component]) @ A)
     assert rows.log_det_information(variance) == pytest.approx(expected, rel=1e-10)
+
+
+def test_runs_chained_in_time_are_one_gauss_markov_process_of_the_position():
+    """[solver] chain_runs: the second run's chain continues from the first run's last node.
+    The two runs' rows together are then the stationary first-order Gauss-Markov process of the
+    position across the gap between them (covariance sigma^2 exp(-|dt| / tau) between any two
+    nodes, either run), the attitude of the second run independent of the first's; and the
+    log-determinant (the evidence's prior term) is still that of the dense information."""
+    sigma = np.array([1e-4, 2e-4, 3e-4, 0.02, 0.03, 0.05])  # roll, pitch, heading, E, N, U
+    tau = np.array([60.0, 60.0, 15.0, 40.0, 240.0])  # tilt, heading, along, cross, vertical
+    first, second = np.arange(0.0, 5.0), np.arange(13.0, 19.0)  # an 8 s turn between
+    # heading east (along = east, cross = -north): whitening of a level vehicle, see node_priors
+    R = np.diag([1.0, -1.0, -1.0])
+    Q = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]])
+    W = np.zeros((6, 6))
+    W[:3, :3] = R.T / sigma[:3, None]
+    W[3:, 3:] = Q / sigma[None, 3:]
+    rows_a = PriorRows.chain(0, first, np.tile(W, (5, 1, 1)), tau)
+    link = ChainLink(4, float(first[-1]), W)
+    rows_b = PriorRows.chain(5, second, np.tile(W, (6, 1, 1)), tau, before=link)
+    A = np.vstack([Adjustment._dense_rows(r, 66) for r in (rows_a, rows_b)])
+    cov = np.linalg.inv(A.T @ A).reshape(11, 6, 11, 6)
+    t = np.r_[first, second]
+    dt = np.abs(t[:, None] - t[None, :])
+    # east is along-track (tau 15 s), north cross-track (40 s), up vertical (240 s)
+    for axis, tau_axis in ((3, 15.0), (4, 40.0), (5, 240.0)):
+        np.testing.assert_allclose(cov[:, axis, :, axis],
+                                   sigma[axis] ** 2 * np.exp(-dt / tau_axis), rtol=1e-9)
+    np.testing.assert_allclose(cov[:5, :3, 5:, :3], 0.0, atol=1e-18)  # attitude starts afresh
+    np.testing.assert_allclose(cov[5:, 0, 5:, 0], sigma[0] ** 2 * np.exp(-dt[5:, 5:] / 60.0),
+                               rtol=1e-9)
+    variance = np.array([1.0, 0.5, 2.0, 0.3, 1.7])
+    rows = [rows_a, rows_b]
+    scaled = np.vstack([Adjustment._dense_rows(r, 66) / np.sqrt(variance[r.component])[:, None]
+                        for r in rows])
+    _, expected = np.linalg.slogdet(scaled.T @ scaled)
+    got = sum(r.log_det_information(variance) for r in rows)
+    assert got == pytest.approx(expected, rel=1e-10)
+
+
+def test_chain_runs_links_each_run_to_the_one_before_it_in_time():
+    """The problem's preceding groups (by time, whatever their order) reach the rows only with
+    [solver] chain_runs: then each later run's first rows pair its first node with the last node
+    of the run before it."""
+    from graphcal.problem import preceding_groups
+
+    times = [np.arange(20.0, 25.0), np.arange(0.0, 6.0), np.arange(40.0, 44.0)]
+    before = preceding_groups(times)
+    assert before.tolist() == [1, -1, 0]
+    runs = [RunGeometry(f"r{g}", g, 0, t.copy(), np.zeros((len(t), 3)), np.zeros((len(t), 3)),
+                        np.repeat(np.eye(3)[None], len(t), 0), t) for g, t in enumerate(times)]
+    for chain, expected in ((False, [(0, 0), (5, 5), (11, 11)]), (True, [(10, 0), (5, 5), (4, 11)])):
+        prob = Problem(runs, [ScannerSetup("s", np.zeros(3), LEVER.copy())], _priors(runs),
+                       _config(chain_runs=chain), preceding_group=before)
+        rows = Adjustment(prob).prior_rows()
+        assert [tuple(r.nodes[0]) for r in rows] == expected, chain
 
 
 def test_extrapolated_limit_of_geometric_steps():
