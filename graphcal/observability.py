@@ -6,7 +6,11 @@ while the trajectory unknowns inflate it more than WEAK_INFLATION times (it trad
 With the trajectory held (boresight-only) the sigma includes what the navigation's stated errors
 move the boresight by, and a weak angle says so.
 Roll is never determined when every run drives the same way (the seed's protocol needs opposite
-directions): a geometry rule on top of the covariance, which is formal there.
+directions): a geometry rule on top of the covariance, which is formal there, and the reported
+sigma is then the prior's. The covariance does not see the degeneracy: a roll about the track
+turns every run alike, and what separates it from the trajectory is second order (the body's
+sway tilts the axis a little, run by run); on configs/degenerate.toml it said 0.011 deg where
+the roll came out 0.052 deg off.
 """
 
 from __future__ import annotations
@@ -80,8 +84,12 @@ def boresight_verdicts(sigma_deg: Array, cond_sigma_deg: Array, prior_deg: float
     """
     verdicts = observability(sigma_deg, cond_sigma_deg, prior_deg, mode, spinning)
     if not spinning and one_driving_direction(runs):
-        verdicts[0].verdict = "not determined"
-        verdicts[0].note = ("every run drives the same way: a roll error moves all runs alike, "
-                            "so nothing separates it (the seed's protocol needs opposite "
-                            "directions); the sigma is formal only")
+        roll = verdicts[0]
+        formal = roll.sigma_deg
+        roll.verdict = "not determined"
+        roll.sigma_deg = max(formal, prior_deg)
+        roll.note = ("every run drives the same way: a roll error turns all runs alike about "
+                     "the track, so nothing separates it (the seed's protocol needs opposite "
+                     f"directions); the sigma is the prior's (the covariance's {formal:.4f} deg "
+                     "rests on the vehicle's sway alone)")
     return verdicts

@@ -56,6 +56,8 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
                                  [r for r in problem.runs if r.scanner == s],
                                  spinning=drive.spinning is not None) \
             if sc.estimate_boresight else []
+        if obs:  # a verdict may widen a sigma (roll with one driving direction: the prior's)
+            sigma = np.maximum(sigma, [o.sigma_deg for o in obs])
         lever_formal = (np.sqrt(np.clip(np.diag(sol.lever_cov[s]), 0, None))
                         if sol.lever_cov[s] is not None else None)
         lever_block = (jackknife.block_lever_sigma_m[s] if lever_formal is not None
@@ -70,7 +72,7 @@ def to_result(drive: Drive, problem: Problem, sol: Solution, runtime_s: float,
             nominal_boresight_rpy_deg=np.degrees(sc.boresight_rpy),
             estimated=sc.estimate_boresight, observability=obs,
             formal_sigma_deg=(formal if spread is not None or block is not None
-                              or held is not None else None),
+                              or held is not None or np.any(sigma > formal) else None),
             jackknife_sigma_deg=spread,
             jackknife_groups=jackknife.groups if jackknife is not None and spread is not None
             and jackknife.grouped else None,

@@ -13,7 +13,6 @@ import pytest
 from graphcal.adjustment import Adjustment
 from graphcal.config import load_project
 from graphcal.evaluation import compare_to_truth
-from graphcal.observability import observability
 from graphcal.pipeline import calibrate
 from graphcal.simulate.config import load_simulation_config
 from graphcal.simulate.run import simulate
@@ -88,7 +87,7 @@ def test_degenerate_geometry_is_flagged(sims):
 def test_degenerate_geometry_skips_the_held_first_stage(sims):
     """With the trajectory held, lateral navigation errors between one-way runs pass for a roll
     boresight: that first stage took roll 1.53 deg off. Started from the nominal, the joint stays
-    near it (measured -0.052 deg), though the data cannot pin it (see the xfail below)."""
+    near it (measured -0.052 deg), though the data cannot pin it (see the prior's sigma below)."""
     calib, cmp = run("degenerate", sims)
     assert calib.problem.config.solver.coarse_to_fine is False
     assert [h.stage for h in calib.solution.history] == ["joint"] * len(calib.solution.history)
@@ -105,29 +104,30 @@ def test_degenerate_roll_sigma_grows_against_both_directions(sims):
     assert roll[0] > 3 * roll[1]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9, honest sigmas: the covariance does not show "
-                   "the one-direction roll degeneracy: measured roll error -0.052 deg against a "
-                   "reported sigma of 0.011 deg (pitch 0.0045, yaw 0.0102; 4.7 sigma); the "
-                   "verdict comes from the geometry rule (observability.one_driving_direction)")
-def test_degenerate_roll_shows_in_the_covariance(sims):
-    """What the verdict should follow from: the reported roll sigma covers the roll error, is
-    large against the well-determined pitch, and alone gives "not determined".
+def test_degenerate_roll_reports_the_prior_sigma(sims):
+    """Every run one way: the reported roll sigma is the prior's and covers the roll error; the
+    covariance's own stays beside it (formal_sigma_deg, and in the verdict's note).
 
-    Measured: from the coarse-to-fine first stage (trajectory held, no longer used on such
-    drives) roll ended 1.53 deg off with the same 0.011 deg sigma and an RMS only 3 % higher
-    (0.695 against 0.675 mm): the data barely tell the two apart, the covariance says they can.
+    The covariance does not show the degeneracy: it said 0.011 deg (pitch 0.0045, yaw 0.0102)
+    where the roll came out -0.052 deg off (4.7 formal sigma). A roll about the track turns all
+    runs alike; what the covariance separates it by is the vehicle's sway, second order. From
+    the coarse-to-fine first stage (trajectory held, no longer used on such drives) roll ended
+    1.53 deg off with the same 0.011 deg and an RMS only 3 % higher (0.695 against 0.675 mm).
     """
     calib, cmp = run("degenerate", sims)
-    sol = calib.solution
-    sigma = np.degrees(np.sqrt(np.diag(sol.boresight_cov[0])))
-    cond = np.degrees(sol.boresight_cond_sigma[0])
+    sc = calib.result.scanners["VZ-400"]
     prior = calib.problem.config.solver.boresight_prior_sigma_deg
-    alone = observability(sigma, cond, prior, "joint")[0]
-    print("degenerate roll error", cmp.boresight_error_deg["VZ-400"][0], "sigma", sigma,
-          "sigma with the trajectory held", cond, "covariance-only roll verdict", alone.verdict)
+    formal = np.degrees(np.sqrt(np.diag(calib.solution.boresight_cov[0])))
+    print("degenerate roll error", cmp.boresight_error_deg["VZ-400"][0], "reported sigma",
+          sc.boresight_sigma_deg, "formal", formal)
+    assert sc.boresight_sigma_deg[0] == pytest.approx(prior)
     assert cmp.sigma_ratio["VZ-400"][0] <= 3.0
-    assert sigma[0] > 10 * sigma[1]
-    assert alone.verdict == "not determined"
+    assert formal[0] < 0.1 * prior  # the covariance alone would have called it determined
+    np.testing.assert_allclose(sc.formal_sigma_deg, formal, rtol=1e-12)
+    assert f"{formal[0]:.4f} deg" in sc.observability[0].note
+    # pitch and yaw keep sigmas of their own: at least the covariance's, far below the prior
+    assert np.all(sc.boresight_sigma_deg[1:] >= formal[1:] - 1e-12)
+    assert np.all(sc.boresight_sigma_deg[1:] < 0.1 * prior)
 
 
 def test_weak_gnss_joint_beats_the_seeds_boresight_only(sims):
