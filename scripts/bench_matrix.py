@@ -330,6 +330,15 @@ def summary(drives: dict) -> list[str]:
         for k, ok in d["checks"].items():
             checks.setdefault(k, [0, 0])[0 if ok else 1] += 1
     good = [d["good_run_ratio_max"] for d in done if d.get("good_run_ratio_max") is not None]
+    z = [r["z_after"] for d in done for r in d["calibrate"].get("runs", [])
+         if r.get("z_after") is not None]
+    trajectory = ([] if not z else [
+        "", "The corrected trajectory's a-posteriori sigma (smrmsg_adjusted.out) against its "
+        "error: RMS of error / sigma east / north / up over the drives' runs "
+        + " / ".join(f"{x:.2f}" for x in np.sqrt(np.mean(np.square(z), axis=0)))
+        + f" (1 for honest sigmas; {len(z)} runs). After the adjustment the runs share one "
+        "error, the block's (what the navigation's errors have in common where the runs meet): "
+        "a run whose navigation was better than that comes out worse."])
     return [
         "Failures per target: " + "; ".join(f"{k} {bad} of {ok + bad}"
                                             for k, (ok, bad) in checks.items()) + ".",
@@ -342,6 +351,7 @@ def summary(drives: dict) -> list[str]:
         + f"{int((ratio > MAX_SIGMA_RATIO).sum())} of {ratio.size}"
         + (f"; worst good run after / before {max(good):.2f}, mean of the drives' worst "
            f"{np.mean(good):.2f}" if good else "") + ".",
+        *trajectory,
     ]
 
 
@@ -434,10 +444,12 @@ def markdown(doc: dict) -> str:
     L += ["", "## Where the trajectory errors go", "",
           "Per drive, the good run with the largest after / before and every weak run: RMS "
           "position error before -> after [cm] along-track / cross-track / up (of the run's "
-          "heading), and the prior's correlation times as the evidence chose them "
+          "heading), the corrected trajectory's a-posteriori sigma (3D RMS) and its error / "
+          "sigma per axis, and the prior's correlation times as the evidence chose them "
           "(tilt / heading / along / cross / vertical, s).", "",
-          "| drive | run | kind | along [cm] | cross [cm] | up [cm] | ratio | correlation times [s] |",
-          "|---|---|---|---|---|---|---:|---|"]
+          "| drive | run | kind | along [cm] | cross [cm] | up [cm] | ratio | sigma after [cm] "
+          "| error / sigma E / N / U | correlation times [s] |",
+          "|---|---|---|---|---|---|---:|---:|---|---|"]
     for name, d in drives.items():
         c = d.get("calibrate") or {}
         runs = [r for r in c.get("runs", []) if r.get("axes_before_m") and r["rms_before_m"] > 0]
@@ -449,8 +461,10 @@ def markdown(doc: dict) -> str:
         for r in shown:
             axes = " | ".join(f"{100 * b:.1f} -> {100 * a:.1f}"
                               for b, a in zip(r["axes_before_m"], r["axes_after_m"]))
+            sigma = "-" if r.get("sigma_after_m") is None else f"{100 * r['sigma_after_m']:.1f}"
+            z = "-" if r.get("z_after") is None else " / ".join(f"{x:.2f}" for x in r["z_after"])
             L.append(f"| {name} | {r['name']} | {r['kind']} | {axes} | "
-                     f"{r['rms_after_m'] / r['rms_before_m']:.2f} | {tau} |")
+                     f"{r['rms_after_m'] / r['rms_before_m']:.2f} | {sigma} | {z} | {tau} |")
     return "\n".join(L) + "\n"
 
 
