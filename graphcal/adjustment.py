@@ -485,20 +485,24 @@ class Adjustment:
         return order, blocks
 
     # ------------------------------------------------------------------------------- priors
-    def prior_rows(self) -> list[PriorRows]:
-        """The navigation prior of every node group, unit-variance rows (see PriorRows)."""
-        return self._rows_for(self.tau)
+    def prior_rows(self, linked: bool | None = None) -> list[PriorRows]:
+        """The navigation prior of every node group, unit-variance rows (see PriorRows);
+        ``linked``: each run's chain continued from the run before it (None: [solver]
+        chain_runs)."""
+        return self._rows_for(self.tau, linked)
 
-    def _rows_for(self, tau: Array) -> list[PriorRows]:
+    def _rows_for(self, tau: Array, linked: bool | None = None) -> list[PriorRows]:
         return [PriorRows.chain(int(self.node_offset[g]), times, prior.whitening, tau,
-                                prior.whitening_previous, self._link(g))
+                                prior.whitening_previous, self._link(g, linked))
                 for g, (times, prior) in enumerate(zip(self.node_times, self.p.node_priors))]
 
-    def _link(self, g: int) -> ChainLink | None:
+    def _link(self, g: int, linked: bool | None = None) -> ChainLink | None:
         """Group g's chain continued from the group before it in time ([solver] chain_runs):
         one navigation solution's errors run on through the turn between two runs."""
         before = self.p.preceding_group
-        if before is None or before[g] < 0 or not self.cfg.solver.chain_runs:
+        if linked is None:
+            linked = self.cfg.solver.chain_runs
+        if before is None or before[g] < 0 or not linked:
             return None
         h = int(before[g])
         W_last, W_first = self.p.node_priors[h].whitening[-1], self.p.node_priors[g].whitening[0]
@@ -513,17 +517,19 @@ class Adjustment:
                          float(self.node_times[h][-1]), W)
 
     def prior_factors(self, prior_variance: Array | None = None, chain: bool = True,
-                      at: Estimate | None = None) -> gtsam.NonlinearFactorGraph:
+                      at: Estimate | None = None, linked: bool | None = None
+                      ) -> gtsam.NonlinearFactorGraph:
         """Navigation priors (scaled per group and component), the weak mounting priors and,
         with ``at``, the lidar odometry's relative-pose factors made at that estimate's
         mounting (:meth:`motion_factors`). ``chain=False``: all but the navigation prior (the
-        factors whose weights the variance components do not change)."""
+        factors whose weights the variance components do not change). ``linked``: see
+        :meth:`prior_rows`."""
         graph = gtsam.NonlinearFactorGraph()
         solver = self.cfg.solver
         if self.trajectory_free and chain:
             G = len(self.node_times)
             comps = np.ones((G, len(PRIOR_COMPONENTS))) if prior_variance is None else prior_variance
-            for g, rows in enumerate(self.prior_rows()):
+            for g, rows in enumerate(self.prior_rows(linked)):
                 self._chain_factors(graph, rows, np.sqrt(comps[g][rows.component]))
         for s, sc in enumerate(self.p.scanners):
             if sc.estimate_boresight:
@@ -1606,11 +1612,23 @@ class Adjustment:
                 offset_var.append(None)
                 offset_cond.append(None)
                 offset_lever.append(None)
+        if self._links_for_sigmas():
+            # The estimate treats the runs' navigation errors apart ([solver] chain_runs off:
+            # its correlation time, chosen within runs, need not hold between them); the
+            # trajectory's sigmas take them as the one process they are, correlated from run
+            # to run: apart, the block of runs seems to know its common error better than it
+            # does (bench/matrix.md: error / sigma 1.45 / 1.32 / 1.16 -> 1.15 / 1.10 / 0.98).
+            del block, info_diagonal  # the first covariance's cliques go before the second's
+            linked = self.prior_factors(state.prior_variance, at=state.est, linked=True)
+            node_block, _ = self._covariance(linked, obs, last.values, order)
+        else:
+            node_block = block
         node_cov = []
         for g, times in enumerate(self.node_times):
             if self.trajectory_free:
                 first = int(self.node_offset[g])
-                node_cov.append(np.stack([block(node_key(first + k)) for k in range(len(times))]))
+                node_cov.append(np.stack([node_block(node_key(first + k))
+                                          for k in range(len(times))]))
             else:
                 node_cov.append(np.zeros((len(times), 6, 6)))
         node_sigma = [np.sqrt(np.maximum(np.diagonal(c, axis1=1, axis2=2), 0.0)) for c in node_cov]
@@ -1646,6 +1664,15 @@ class Adjustment:
             warnings=warnings, time_offset_var=offset_var, time_offset_cond_sigma=offset_cond,
             time_offset_lever_cov=offset_lever, held_navigation_cov=held,
         )
+
+    def _links_for_sigmas(self) -> bool:
+        """Whether the trajectory's sigmas come from a covariance of their own, under the
+        navigation prior linked across runs ([solver] trajectory_sigma_linked, where the
+        estimate's prior is not linked and some run follows another)."""
+        before = self.p.preceding_group
+        return bool(self.trajectory_free and self.cfg.solver.trajectory_sigma_linked
+                    and not self.cfg.solver.chain_runs and before is not None
+                    and np.any(before >= 0))
 
     def held_navigation_covariance(self, state: _SolveState, boresight_cov: list[Array]
                                    ) -> list[Array]:

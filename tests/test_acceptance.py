@@ -64,8 +64,9 @@ def test_demo_recovers_the_boresight_within_its_sigma(sims):
 def test_corrected_trajectorys_sigma_covers_its_error(sims):
     """smrmsg_adjusted.out's promise: the corrected trajectory's error against the truth, per
     axis over the runs, about within its a-posteriori sigma (measured RMS error / sigma east /
-    north / up 1.29 / 0.50 / 0.27; over the 42-drive matrix 1.45 / 1.32 / 1.16), and that sigma
-    below the navigation's smrmsg (2 / 2 / 3 cm) where the patches see the trajectory."""
+    north / up 0.94 / 0.35 / 0.13, the prior linked across runs; 1.29 / 0.50 / 0.27 apart; over
+    the 42-drive matrix 1.15 / 1.10 / 0.98), and that sigma below the navigation's smrmsg
+    (2 / 2 / 3 cm) where the patches see the trajectory."""
     calib, cmp = run("demo", sims)
     z = np.array([r.z_after for r in cmp.runs])
     sigma = np.array([r.sigma_after_m for r in cmp.runs])

@@ -428,6 +428,26 @@ def test_chain_runs_links_each_run_to_the_one_before_it_in_time():
         assert [tuple(r.nodes[0]) for r in rows] == expected, chain
 
 
+def test_trajectory_sigmas_linked_across_runs_leave_the_estimate_alone(drive, joint):
+    """[solver] trajectory_sigma_linked: the node sigmas come from the prior chained from run to
+    run (the navigation's errors one process), wider than the runs apart say, and the estimate
+    is the same to the bit (only the covariance is made again)."""
+    from graphcal.problem import preceding_groups
+
+    runs = drive.runs
+    prob = Problem(runs, [ScannerSetup("s", np.zeros(3), LEVER.copy())], _priors(runs),
+                   _config(), preceding_group=preceding_groups([r.node_times for r in runs]))
+    linked = Adjustment(prob).solve()
+    for a, b in zip(linked.estimate.nodes, joint.estimate.nodes):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(linked.estimate.boresight_rpy, joint.estimate.boresight_rpy)
+    np.testing.assert_array_equal(linked.boresight_cov[0], joint.boresight_cov[0])
+    wide = np.sqrt(np.mean(np.concatenate(linked.node_sigma)[:, 3:] ** 2, axis=0))
+    apart = np.sqrt(np.mean(np.concatenate(joint.node_sigma)[:, 3:] ** 2, axis=0))
+    print("node position sigma E/N/U linked", wide, "apart", apart)
+    assert np.all(wide > apart), (wide, apart)
+
+
 def test_extrapolated_limit_of_geometric_steps():
     """Components whose steps shrink geometrically go to their limit in one extrapolation; a
     component whose steps grew, turned, vanished, changed their rate or decay slower than the
