@@ -230,6 +230,8 @@ def test_options_override_the_project_only_when_given(drive, tmp_path):
         effective = json.loads((out / "config_effective.json").read_text())
         assert effective["solver"]["mode"] == mode and effective["output"]["rerun"] == rrd
         assert (out / "graphcal.rrd").exists() == rrd, args
+        # the trajectory's accuracy only where the trajectory was adjusted
+        assert (out / "smrmsg_adjusted.out").exists() == (mode == "joint"), args
 
 
 def test_recording_passes_rerun_verify(calibrated):

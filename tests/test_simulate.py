@@ -432,10 +432,11 @@ def _fake_calibration(truth_runs: list[tuple[float, float]], d: list[float], err
     nodes = [np.tile(np.r_[0.0, 0.0, 0.0, d], (10, 1)) for _ in runs]
     scanner = SimpleNamespace(boresight_rpy_deg=np.asarray(error_deg, float),
                               boresight_sigma_deg=np.array([0.01, 0.01, 0.02]))
+    # no covariance: the trajectory's sigmas are not compared (RunRms.sigma_after_m None)
     return SimpleNamespace(result=SimpleNamespace(scanners={"VZ-400": scanner}),
-                           problem=SimpleNamespace(runs=runs),
+                           problem=SimpleNamespace(runs=runs, estimate_trajectory=True),
                            solution=SimpleNamespace(estimate=Estimate(
-                               np.zeros((1, 3)), np.zeros((1, 3)), nodes)))
+                               np.zeros((1, 3)), np.zeros((1, 3)), nodes), node_cov=[]))
 
 
 def test_compare_to_truth_lists_every_run_good_or_weak(survey):
@@ -447,6 +448,7 @@ def test_compare_to_truth_lists_every_run_good_or_weak(survey):
     assert [r.kind for r in cmp.runs] == ["good", "weak", "good", "good", "good", "good"]
     for r in cmp.runs:
         assert r.rms_after_m == pytest.approx(r.rms_before_m) and r.rms_before_m > 0.005
+        assert r.sigma_after_m is None and r.z_after is None
     assert cmp.weak_rms_before_m > cmp.good_rms_before_m
     np.testing.assert_allclose(cmp.boresight_error_deg["VZ-400"], 0.0, atol=1e-12)
 
