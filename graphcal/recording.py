@@ -87,6 +87,11 @@ class Recorder:
         time_s (K,) the scans' times on the navigation's clock; p_* (K, 3) IMU positions there.
         """
 
+    def trajectory_sigma(self, run_name: str, time_s: ArrayLike, navigation_m: ArrayLike,
+                         adjusted_m: ArrayLike) -> None:
+        """One run's position sigma at its nodes, (K, 3) north / east / down metres: the
+        smrmsg's and the corrected trajectory's."""
+
     def patches(self, run_name: str, centroids: ArrayLike, normals: ArrayLike, sizes: ArrayLike,
                 run_index: int = 0) -> None:
         """The plane patches of one run."""
@@ -195,6 +200,11 @@ class DeferredRecorder(Recorder):
         self._keep("odometry_vs_ins", scanner, *(np.array(a) for a in (
             time_s, p_odometry, p_navigation, p_corrected)))
 
+    def trajectory_sigma(self, run_name: str, time_s: ArrayLike, navigation_m: ArrayLike,
+                         adjusted_m: ArrayLike) -> None:
+        self._keep("trajectory_sigma", run_name, *(np.array(a) for a in (
+            time_s, navigation_m, adjusted_m)))
+
     def patches(self, run_name: str, centroids: ArrayLike, normals: ArrayLike, sizes: ArrayLike,
                 run_index: int = 0) -> None:
         self._keep("patches", run_name, np.array(centroids), np.array(normals), np.array(sizes),
@@ -277,9 +287,11 @@ def _navigation_at_nodes(drive: Drive, run: RunGeometry) -> tuple[NDArray[np.int
 
 def record_after(recorder: Recorder, problem: Problem, sol: Solution, before: Before | None,
                  width_m: float, max_points: int, drive: Drive) -> None:
-    """Record the adjusted clouds, trajectory, patches, residuals and a before/after section."""
+    """Record the adjusted clouds, trajectory and its sigmas, patches, residuals and a
+    before/after section."""
     if not recorder.enabled:
         return
+    from graphcal.summary import run_correction
     plane = facade_of(sol.patches)
     section_before, section_after = {}, {}
     before_runs = {g.name: g for g in before.problem.runs} if before is not None else {}
@@ -297,6 +309,9 @@ def record_after(recorder: Recorder, problem: Problem, sol: Solution, before: Be
         del after
         k, p_nav = _navigation_at_nodes(drive, r)
         recorder.trajectory("corrected", r.name, p_nav + sol.estimate.nodes[r.group][k, 3:], i)
+        if problem.estimate_trajectory:
+            c = run_correction(drive, problem, sol, r)
+            recorder.trajectory_sigma(r.name, c.times, c.navigation_sigma_m, c.adjusted_sigma_m)
         p = sol.patches[i]
         recorder.patches(r.name, p.centroid, p.normal, p.size, i)
     corr = sol.correspondences

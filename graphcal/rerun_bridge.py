@@ -19,6 +19,10 @@ Entity paths (``<run>`` and ``<scanner>`` are escaped entity-path parts):
 ``odometry_minus_ins/<scanner>/<series>``   Scalars (m) per scan: east_m, north_m, up_m and
                                             distance_m, on the ``scan`` and ``scan_time``
                                             (seconds since the first scan) timelines
+``trajectory_sigma/<run>/<kind>/<axis>``    Scalars (m) at the run's nodes: position sigma, kind
+                                            "smrmsg" (the navigation's) or "adjusted" (the
+                                            corrected trajectory's), axis north_m, east_m or
+                                            down_m, on the ``gps_time`` timeline (s of week)
 ``world/patches/<run>/centroids``           Points3D at the patch centroids (+ ``size_m``)
 ``world/patches/<run>/normals``             Arrows3D, short normals at the centroids
 ``world/<stage>/correspondences``           LineStrips3D centroid to centroid, coloured by
@@ -65,6 +69,7 @@ STAGES = ("before", "after")
 TRAJECTORY_KINDS = ("navigation", "corrected")
 ITERATION_TIMELINE = "iteration"
 SCAN_TIMELINES = ("scan", "scan_time")
+SIGMA_TIMELINE = "gps_time"
 DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
 
 NAVIGATION_COLOR = np.array([200, 200, 200], dtype=np.uint8)
@@ -257,6 +262,33 @@ def log_odometry_vs_ins(
             indexes=index,
             columns=rr.Scalars.columns(scalars=values),
         )
+
+
+def log_trajectory_sigma(
+    rec: rr.RecordingStream,
+    run: str,
+    time_s: ArrayLike,
+    navigation_m: ArrayLike,
+    adjusted_m: ArrayLike,
+) -> None:
+    """Log one run's position sigma at its nodes as time series: as the navigation's smrmsg
+    states it and as the adjustment leaves it (where GNSS was weak, where the patches held).
+
+    Parameters
+    ----------
+    run : the run's name (entity path part).
+    time_s : (K,) the nodes' times, GPS seconds of week.
+    navigation_m, adjusted_m : (K, 3) float64 position RMS north, east, down, metres.
+    """
+    t = np.asarray(time_s, dtype=np.float64).reshape(-1)
+    if not len(t):
+        return
+    index = [rr.TimeColumn(SIGMA_TIMELINE, duration=t)]
+    for kind, sigma in (("smrmsg", navigation_m), ("adjusted", adjusted_m)):
+        values = np.asarray(sigma, dtype=np.float64).reshape(len(t), 3)
+        for axis, column in zip(("north_m", "east_m", "down_m"), values.T):
+            rec.send_columns(f"trajectory_sigma/{_part(run)}/{kind}/{axis}", indexes=index,
+                             columns=rr.Scalars.columns(scalars=column))
 
 
 def log_patches(
@@ -637,6 +669,12 @@ class RerunRecorder(Recorder):
         """A spinning lidar's odometry against the INS; see :func:`log_odometry_vs_ins`."""
         if self._rec is not None:
             log_odometry_vs_ins(self._rec, scanner, time_s, p_odometry, p_navigation, p_corrected)
+
+    def trajectory_sigma(self, run_name: str, time_s: ArrayLike, navigation_m: ArrayLike,
+                         adjusted_m: ArrayLike) -> None:
+        """One run's position sigma before and after; see :func:`log_trajectory_sigma`."""
+        if self._rec is not None:
+            log_trajectory_sigma(self._rec, run_name, time_s, navigation_m, adjusted_m)
 
     def patches(
         self,

@@ -49,6 +49,9 @@ def record_session(rec: Recorder) -> None:
         rec.trajectory("corrected", run, np.hstack([20 * t - 10, 0.01 + 0 * t, 2 + 0 * t]), i)
         normals = np.tile([0.0, 1.0, 0.0], (20, 1))
         rec.patches(run, rng.uniform(-10, 10, (20, 3)), normals, np.ones(20), i)
+        nodes = 300_000 + np.arange(10.0)
+        rec.trajectory_sigma(run, nodes, np.tile([0.02, 0.02, 0.03], (10, 1)),
+                             np.tile([0.007, 0.009, 0.013], (10, 1)) * (1 + i))
     t = np.linspace(0.0, 1.0, SCANS)[:, None]
     ins = np.hstack([20 * t - 10, np.zeros_like(t), 2 + 0 * t])
     rec.odometry_vs_ins("VLP-16", 300_000 + 10 * t[:, 0], ins + [0.0, 0.1, 0.0] * t, ins,
@@ -137,6 +140,8 @@ def test_recording_has_every_entity(rrd: Path) -> None:
                                                                 "corrected")}
     expected |= {f"/odometry_minus_ins/VLP-16/{a}" for a in ("east_m", "north_m", "up_m",
                                                              "distance_m")}
+    expected |= {f"/trajectory_sigma/{run}/{kind}/{a}" for run in ("run_1", "run\\ 2")
+                 for kind in ("smrmsg", "adjusted") for a in ("north_m", "east_m", "down_m")}
     assert expected <= paths, sorted(expected - paths)
 
 
@@ -155,6 +160,10 @@ def test_recording_contents(rrd: Path) -> None:
     assert all("iteration" in line for line in rms)
     assert sum(int(line.split("rows=")[1].split()[0]) for line in rms) == 3 + 4
     assert any("BarChart" in line for line in lines("/histogram/after"))
+    sigma = lines("/trajectory_sigma/run_1/adjusted/down_m")
+    assert sigma and all("timelines=['gps_time']" in line for line in sigma)
+    np.testing.assert_allclose(scalar_series(rrd, "/trajectory_sigma/run_1/adjusted/down_m"),
+                               0.013)
     drift = lines("/odometry_minus_ins/VLP-16/north_m")
     assert drift and all("timelines=['scan', 'scan_time']" in line for line in drift)
     north = scalar_series(rrd, "/odometry_minus_ins/VLP-16/north_m")
@@ -204,7 +213,8 @@ def test_a_deferred_recording_is_the_same_recording(rrd: Path, tmp_path: Path) -
         assert len(list(spill.glob("cloud_*.npy"))) == 2 * len(RUNS)
     assert [p.name for p in tmp_path.iterdir()] == ["graphcal.rrd"]
     assert entity_paths(path) == entity_paths(rrd)
-    for entity in ("/odometry_minus_ins/VLP-16/north_m", "/metrics/rms_m"):
+    for entity in ("/odometry_minus_ins/VLP-16/north_m", "/metrics/rms_m",
+                   "/trajectory_sigma/run_1/adjusted/down_m"):
         np.testing.assert_allclose(scalar_series(path, entity), scalar_series(rrd, entity))
 
 
