@@ -26,10 +26,10 @@ from graphcal.model import (
     rotate_vectors,
 )
 from graphcal.plots import CROSS_SECTION_FILE, RESIDUALS_FILE, plot_cross_section, plot_residuals
+from graphcal.problem import accuracy_between_nodes
 from graphcal.protocol import PROTOCOL_FILE, protocol_from_json
 from graphcal.result import CalibrationResult
 from graphcal.sections import SectionPlane, facade_of, select_cross_section
-from graphcal.problem import accuracy_between_nodes
 from graphcal.trajectory import LocalTrajectory, Trajectory, TrajectoryAccuracy
 
 if TYPE_CHECKING:
@@ -169,9 +169,10 @@ def corrected_accuracy(drive: Drive, problem: Problem, node_cov: list[Array]
 
     Inside every run's span the position and attitude RMS are the adjustment's a-posteriori
     sigmas of the nodes (``node_cov``, per node group, from Solution.node_cov), interpolated
-    linearly between nodes (:func:`graphcal.problem.accuracy_between_nodes`). Outside the runs, and for the velocity everywhere
-    (graphcal does not estimate velocities), the navigation's own accuracy as it was: the input
-    smrmsg, or without one the [solver] default sigmas and a velocity RMS of zero.
+    linearly between nodes (:func:`graphcal.problem.accuracy_between_nodes`). Outside the runs,
+    and for the velocity everywhere (graphcal does not estimate velocities), the navigation's
+    own accuracy as it was: the input smrmsg, or without one the [solver] default sigmas and a
+    velocity RMS of zero.
     """
     local, acc = drive.local, drive.accuracy
     t = local.time

@@ -302,7 +302,9 @@ def protocol_from_json(data: Mapping[str, Any]) -> str:
 
         def sigma_cm(c: dict, kind: str) -> str:
             v = (c.get("position_sigma_m") or {}).get(kind)
-            return "-" if not v else " / ".join(_num(None if x is None else 100 * x, "{:.1f}") for x in v)
+            if not v:
+                return "-"
+            return " / ".join(_num(None if x is None else 100 * x, "{:.1f}") for x in v)
 
         rows = [
             (

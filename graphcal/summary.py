@@ -142,9 +142,16 @@ def run_correction(drive: Drive, problem: Problem, sol: Solution, run: RunGeomet
     inside = np.flatnonzero((nt >= run.t.min()) & (nt <= run.t.max())) if len(run.t) else []
     lo = max(int(inside[0]) - 1, 0) if len(inside) else 0
     hi = min(int(inside[-1]) + 2, len(nt)) if len(inside) else len(nt)
-    k = slice(lo, hi)
+    return group_correction(drive, problem, sol, run.name, g, slice(lo, hi))
+
+
+def group_correction(drive: Drive, problem: Problem, sol: Solution, name: str, g: int,
+                     k: slice = slice(None)) -> RunCorrection:
+    """The corrections of node group g at its nodes ``k``, with the position sigmas before
+    (smrmsg) and after the adjustment (None with the trajectory held)."""
+    nt = problem.node_times[g][k]
     nodes = sol.estimate.nodes[g][k]
-    before = node_accuracy(drive.local, nt[k], problem.node_priors[g].covariance[k])[0]
-    after = (node_accuracy(drive.local, nt[k], sol.node_cov[g][k])[0]
+    before = node_accuracy(drive.local, nt, problem.node_priors[g].covariance[k])[0]
+    after = (node_accuracy(drive.local, nt, sol.node_cov[g][k])[0]
              if problem.estimate_trajectory and sol.node_cov else None)
-    return RunCorrection(run.name, nt[k], nodes[:, :3], nodes[:, 3:], before, after)
+    return RunCorrection(name, nt, nodes[:, :3], nodes[:, 3:], before, after)

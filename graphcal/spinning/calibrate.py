@@ -46,16 +46,15 @@ from graphcal.drive import Drive, Progress
 from graphcal.errors import ConfigError
 from graphcal.jackknife import Jackknife, with_blocks
 from graphcal.model import Estimate, interpolate_nodes, node_segments
-from graphcal.problem import node_accuracy
 from graphcal.recording import Recorder, record_after, record_before
-from graphcal.result import ANGLES, CalibrationResult, RunCorrection
+from graphcal.result import ANGLES, CalibrationResult
 from graphcal.rotations import rpy_to_matrix
 from graphcal.spinning.drive import OFFSET_MARGIN_S
 from graphcal.spinning.handeye import HandEyeResult
 from graphcal.spinning.odometry import odometry_in_local, pose_matrix
 from graphcal.spinning.problem import spinning_problem, with_time_offset
 from graphcal.spinning.timing import apply_step, offset_step
-from graphcal.summary import to_result
+from graphcal.summary import group_correction, to_result
 
 if TYPE_CHECKING:
     from graphcal.config import Project
@@ -299,13 +298,9 @@ def _spinning_result(result: CalibrationResult, drive: Drive, problem: Problem, 
                                "against the hand-eye's rotation (calibration.json 'rotation' "
                                "holds the full R_bs)")
     # One trajectory for all chunks: one correction entry and one prior-scale entry.
-    nodes = sol.estimate.nodes[0]
     result.settings["chunks"] = len(problem.runs)
-    nt = problem.node_times[0]
-    result.corrections = [RunCorrection(
-        f"{name} drive ({len(problem.runs)} chunks)", nt, nodes[:, :3], nodes[:, 3:],
-        node_accuracy(drive.local, nt, problem.node_priors[0].covariance)[0],
-        node_accuracy(drive.local, nt, sol.node_cov[0])[0])]
+    result.corrections = [group_correction(drive, problem, sol,
+                                           f"{name} drive ({len(problem.runs)} chunks)", 0)]
     if result.noise_model is not None and result.noise_model.prior_scale:
         scale = next(iter(result.noise_model.prior_scale.values()))
         result.noise_model.prior_scale = {f"{name} drive": scale}
